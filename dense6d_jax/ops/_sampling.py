@@ -1,0 +1,59 @@
+"""Farthest point sampling (FPS)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from dense6d_jax.ops import _checks
+
+
+def farthest_point_sample(points: jax.Array, num_samples: int, mask: jax.Array | None = None,
+                          start_index: int | jax.Array = 0) -> tuple[jax.Array, jax.Array]:
+  """Greedy farthest point sampling of one cloud.
+
+  Args:
+    points: (N, 3) float positions (any units; only distances matter).
+    num_samples: S, a static Python int (S may exceed the number of valid points).
+    mask: (N,) bool, True for real points; masked points are never chosen. None means all valid.
+    start_index: index of the first sample. If that point is masked, the first valid point is used
+      instead (PyG's `fps(random_start=False)` starts at the cloud's first point).
+
+  Returns:
+    indices: (S,) int32 into `points`. Slot j holds the point farthest (Euclidean) from the
+      samples 0..j-1; ties go to the lowest index.
+    valid: (S,) bool, `j < min(S, number of valid points)`. Padding slots (valid False) repeat
+      `indices[0]`, so they are always safe to gather. With no valid point at all, every slot is 0.
+
+  The loop over samples is a `lax.fori_loop` whose body is one fused distance update plus one argmax
+  reduction over N; `vmap` it over a batch of clouds to get one loop over all of them. A prefix
+  `indices[:s]` is exactly FPS with `s` samples, which is how PyG's ratio-based sample count is
+  applied on top of a static S (see `models.pointnet2`).
+  """
+  _checks.points("points", points)
+  num_samples = _checks.positive_int("num_samples", num_samples)
+  n = points.shape[0]
+  mask = _checks.mask("mask", mask, n)
+  points = jnp.asarray(points, jnp.float32)
+  start_index = jnp.asarray(start_index, jnp.int32)
+  first_valid = jnp.argmax(mask).astype(jnp.int32)
+  start = jnp.where(mask[start_index], start_index, first_valid)
+
+  # min squared distance to the chosen set; masked points sit at -1 so argmax never picks them
+  # while any valid point remains (valid distances are >= 0).
+  dist = jnp.where(mask, jnp.inf, -1.0).astype(jnp.float32)
+  out = jnp.zeros((num_samples,), jnp.int32).at[0].set(start)
+
+  def body(j, carry):
+    out, dist, last = carry
+    d = jnp.sum(jnp.square(points - points[last]), axis=-1)
+    dist = jnp.minimum(dist, d)
+    nxt = jnp.argmax(dist).astype(jnp.int32)
+    return out.at[j].set(nxt), dist, nxt
+
+  out, _, _ = jax.lax.fori_loop(1, num_samples, body, (out, dist, start))
+  num_valid = jnp.sum(mask, dtype=jnp.int32)
+  valid = jnp.arange(num_samples) < num_valid
+  out = jnp.where(valid, out, out[0])
+  out = jnp.where(num_valid > 0, out, 0)
+  return out, valid
