@@ -1,0 +1,122 @@
+"""The training inputs: dataset checks against the config, PointNet++ index precomputation, device placement."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dense6d_jax.train._model import Model
+from dense6d_jax.train.config import TrainConfig
+
+# field -> (trailing shape, dtype kind) the heads need; N is the config's num_points.
+SPLIT_FIELDS = {"points": (("N", 3), "f"), "classes": (("N", 3), "f"), "mask": (("N",), "b"),
+                "action": ((6,), "f"), "pivot": ((3,), "f")}
+
+
+class DataError(ValueError):
+  """The dataset does not fit the config or lacks a field the trainer needs."""
+
+
+def check_split(name: str, split: Mapping[str, Any], num_points: int) -> None:
+  """Raises DataError naming the first missing or malformed field of `split` (dict of arrays)."""
+  if not isinstance(split, Mapping):
+    raise DataError(f"dataset split {name!r} is not a dict of arrays (got {type(split).__name__})")
+  m = None
+  for field, (trail, kind) in SPLIT_FIELDS.items():
+    if field not in split:
+      raise DataError(f"dataset split {name!r} lacks field {field!r}")
+    a = np.asarray(split[field])
+    want = tuple(num_points if d == "N" else d for d in trail)
+    if a.ndim != 1 + len(want) or a.shape[1:] != want:
+      raise DataError(f"dataset field '{name}.{field}' has shape {a.shape}, expected (M, "
+                      f"{', '.join(map(str, want))})")
+    if a.dtype.kind != kind and not (kind == "f" and a.dtype.kind in "fi"):
+      raise DataError(f"dataset field '{name}.{field}' has dtype {a.dtype}, expected kind {kind!r}")
+    if kind == "f" and not np.all(np.isfinite(a)):
+      raise DataError(f"dataset field '{name}.{field}' holds non-finite values")
+    if m is None:
+      m = a.shape[0]
+    elif a.shape[0] != m:
+      raise DataError(f"dataset field '{name}.{field}' has {a.shape[0]} samples, '{name}.points' has {m}")
+  if m == 0:
+    raise DataError(f"dataset split {name!r} is empty")
+
+
+def check_dataset(ds, config: TrainConfig) -> None:
+  """Checks a loaded `dataset.Dataset` against `config`; DataError naming the field otherwise."""
+  meta = getattr(ds, "meta", {}) or {}
+  if "num_points" in meta and int(meta["num_points"]) != config.num_points:
+    raise DataError(f"dataset {getattr(ds, 'path', '')}: meta field 'num_points' is {meta['num_points']}, "
+                    f"the config has num_points={config.num_points}")
+  env_meta = meta.get("env_config")
+  if isinstance(env_meta, Mapping):
+    for k, v in config.env.items():
+      if k in env_meta and _norm(env_meta[k]) != _norm(v):
+        raise DataError(f"dataset {getattr(ds, 'path', '')}: meta field 'env_config.{k}' is {env_meta[k]!r}, "
+                        f"the config has env.{k}={v!r}")
+  for name in ("train", "test"):
+    check_split(name, getattr(ds, name), config.num_points)
+  if len(ds.train["action"]) < config.batch_size:
+    raise DataError(f"dataset field 'train.action' has {len(ds.train['action'])} samples, fewer than "
+                    f"batch_size={config.batch_size}")
+
+
+def _norm(v):
+  if isinstance(v, (list, tuple)):
+    return tuple(_norm(x) for x in v)
+  if isinstance(v, (np.generic,)):
+    return v.item()
+  return v
+
+
+def check_eval_params(eval_params, num_eval: int):
+  """The first `num_eval` held-out configurations (leading dim), or DataError if there are fewer."""
+  leaves = jax.tree.leaves(eval_params)
+  if not leaves:
+    raise DataError("dataset field 'eval_params' is empty")
+  have = leaves[0].shape[0] if np.ndim(leaves[0]) else 0
+  if have < num_eval:
+    raise DataError(f"dataset field 'eval_params' holds {have} configurations, the config asks for "
+                    f"num_eval={num_eval}")
+  return jax.tree.map(lambda x: x[:num_eval], eval_params)
+
+
+def precompute_indices(model: Model, points: np.ndarray, mask: np.ndarray, chunk: int = 256):
+  """PointNet++ sampling/grouping indices for every cloud `points (M,N,3)`, `mask (M,N)`.
+
+  Computed once (the clouds do not change during training: no augmentation), under `vmap` in chunks of
+  `chunk` clouds (the last chunk padded, so one compilation). Returns a pytree of NumPy arrays with
+  leading dim M.
+  """
+  m = points.shape[0]
+  fn = jax.jit(jax.vmap(model.precompute_indices))
+  outs = []
+  for start in range(0, m, chunk):
+    p, k = points[start:start + chunk], mask[start:start + chunk]
+    n = p.shape[0]
+    if n < chunk and m > chunk:
+      p = np.concatenate([p, np.repeat(p[:1], chunk - n, 0)])
+      k = np.concatenate([k, np.repeat(k[:1], chunk - n, 0)])
+    outs.append(jax.tree.map(lambda x: np.asarray(x)[:n], fn(jnp.asarray(p), jnp.asarray(k))))
+  return jax.tree.map(lambda *xs: np.concatenate(xs), *outs)
+
+
+def device_split(model: Model, split: Mapping[str, Any], sharding=None, with_indices: bool = True) -> dict:
+  """The head fields of a split (+ precomputed indices) as device arrays (replicated over `sharding`)."""
+  data = {k: np.asarray(split[k], np.float32 if SPLIT_FIELDS[k][1] == "f" else bool) for k in SPLIT_FIELDS}
+  if with_indices:
+    data["indices"] = precompute_indices(model, data["points"], data["mask"])
+  if sharding is None:
+    return jax.tree.map(jnp.asarray, data)
+  return jax.device_put(data, sharding)
+
+
+def timed(fn, *args):
+  t0 = time.perf_counter()
+  out = jax.block_until_ready(fn(*args))
+  return out, time.perf_counter() - t0

@@ -1,0 +1,260 @@
+"""Training configuration: one frozen dataclass, named presets, `key=value` overrides.
+
+The config is the single source of truth for a run: the entry points (`experiments/train.py`,
+`experiments/table1.py`) take `--preset` and `--set key=value` (or `--config.key=value`) overrides of its
+fields; no field is duplicated as a flag. The config is stored beside every checkpoint, so a work
+directory can rebuild its network and head (`dense6d_jax.train.load_policy`).
+
+Presets:
+  * ``paper``: the seed paper / ToolFlowNet protocol (REFERENCE.md §2): Adam lr 1e-4, batch 16, 500 epochs,
+    100 demos, N = 2000 points, evaluation on 25 held-out configurations every 25 epochs, ToolFlowNet's
+    PointNet++ sizes, the full pour-water env.
+  * ``quick``: a few hundred particles, 512 points, a handful of demos and epochs, a small backbone: the
+    README's main-job command, end to end in <= 15 minutes on a 2-core CPU.
+  * ``test``: tiny everything, for unit tests (seconds).
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import hashlib
+import json
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+HEAD_NAMES = ("flow", "sfp_single", "rp_dense", "sfp_dense", "lwp_dense")
+
+# Fields that may differ when a run is resumed on an existing work directory: they change how long or how
+# often things happen, not what one training step computes.
+RESUMABLE_FIELDS = frozenset({"epochs", "eval_every", "ckpt_every", "max_to_keep", "log_every", "preset"})
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+  """Everything a training run depends on.
+
+  Attributes:
+    head: action head name (`dense6d_jax.heads.get`): flow, sfp_single, rp_dense, sfp_dense, lwp_dense.
+    preset: name of the preset this config was built from (informational).
+    seed: first training seed (network init, shuffling, dropout, evaluation noise).
+    num_seeds: seeds `seed, seed+1, ...` trained together in one job (`jax.vmap` over seeds).
+    lr: Adam learning rate (constant, as ToolFlowNet).
+    batch_size: minibatch size (per seed; sharded over the local devices, so it must divide by them).
+    epochs: passes over the training split; an epoch is floor(M / batch_size) minibatches of a fresh
+      permutation (the remainder is dropped so every step has the same shape).
+    num_demos: demonstrations to collect when the dataset is absent.
+    num_points: points N per observation (point 0 is the pivot, BUILD_NOTES "Observation").
+    data_seed: seed of demo collection and the held-out configurations (shared by all training seeds).
+    dataset: path of the demo dataset; "" -> `data/demos_<hash of the data fields>`.
+    collect: collect the demos when the dataset is absent (else: error naming the path).
+    env: overrides for `envs.make("pour_water", **env)` (e.g. fewer particles).
+    backbone: `pointnet2.PRESETS` name ("default" = ToolFlowNet's sizes).
+    backbone_overrides: field overrides applied to that backbone config.
+    eval_every: evaluate (rollouts + split losses) every this many epochs, and at the end; 0 = only at the end.
+    num_eval: held-out configurations rolled out (the dataset's `.eval_params[:num_eval]`).
+    eval_steps: policy steps per evaluation episode.
+    eval_batch_size: samples per chunk when computing the split losses.
+    ckpt_every: save a checkpoint every this many epochs (and at the end).
+    max_to_keep: checkpoints kept in the work directory.
+    log_every: print a progress line every this many epochs.
+  """
+
+  head: str = "rp_dense"
+  preset: str = "paper"
+  seed: int = 0
+  num_seeds: int = 1
+  # Optimisation.
+  lr: float = 1e-4
+  batch_size: int = 16
+  epochs: int = 500
+  # Data.
+  num_demos: int = 100
+  num_points: int = 2000
+  data_seed: int = 0
+  dataset: str = ""
+  collect: bool = True
+  env: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+  # Model.
+  backbone: str = "default"
+  backbone_overrides: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+  # Evaluation.
+  eval_every: int = 25
+  num_eval: int = 25
+  eval_steps: int = 100
+  eval_batch_size: int = 64
+  # Checkpoints and logging.
+  ckpt_every: int = 25
+  max_to_keep: int = 2
+  log_every: int = 1
+
+  def __post_init__(self):
+    validate(self)
+
+  def to_dict(self) -> dict[str, Any]:
+    """A JSON-serialisable dict (the form stored beside checkpoints)."""
+    d = dataclasses.asdict(self)
+    d["env"] = dict(self.env)
+    d["backbone_overrides"] = dict(self.backbone_overrides)
+    return d
+
+  @classmethod
+  def from_dict(cls, d: Mapping[str, Any]) -> "TrainConfig":
+    """Inverse of `to_dict`; unknown keys -> ValueError naming them."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - names)
+    if unknown:
+      raise ValueError(f"unknown config field(s) {unknown}; valid fields: {sorted(names)}")
+    d = dict(d)
+    for k in ("env", "backbone_overrides"):  # JSON turns tuples into lists; the env wants tuples back
+      if k in d:
+        d[k] = {n: tuple(v) if isinstance(v, list) else v for n, v in d[k].items()}
+    return cls(**d)
+
+  @property
+  def seeds(self) -> tuple[int, ...]:
+    return tuple(range(self.seed, self.seed + self.num_seeds))
+
+  def dataset_path(self) -> str:
+    """The dataset location: `dataset` if set, else a path keyed by the fields that shape the data."""
+    if self.dataset:
+      return self.dataset
+    key = json.dumps({"num_demos": self.num_demos, "num_points": self.num_points,
+                      "data_seed": self.data_seed, "env": dict(sorted(self.env.items())),
+                      "num_eval": self.num_eval}, sort_keys=True, default=str)
+    return f"data/demos_{hashlib.sha1(key.encode()).hexdigest()[:10]}"
+
+
+def validate(c: TrainConfig) -> None:
+  """Raises ValueError naming the first bad field."""
+  if c.head not in HEAD_NAMES:
+    raise ValueError(f"unknown head {c.head!r}; valid heads: {', '.join(HEAD_NAMES)}")
+  positive = ("num_seeds", "batch_size", "num_demos", "num_points", "num_eval", "eval_steps",
+              "eval_batch_size", "ckpt_every", "max_to_keep", "log_every")
+  for name in positive:
+    v = getattr(c, name)
+    if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+      raise ValueError(f"config field {name!r} must be a positive integer, got {v!r}")
+  for name in ("epochs", "eval_every", "seed", "data_seed"):
+    v = getattr(c, name)
+    if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+      raise ValueError(f"config field {name!r} must be a non-negative integer, got {v!r}")
+  if not (isinstance(c.lr, (int, float)) and c.lr > 0):
+    raise ValueError(f"config field 'lr' must be a positive number, got {c.lr!r}")
+  if c.num_points < 2:
+    raise ValueError(f"config field 'num_points' must be >= 2 (point 0 is the pivot), got {c.num_points}")
+  for name in ("env", "backbone_overrides"):
+    if not isinstance(getattr(c, name), Mapping):
+      raise ValueError(f"config field {name!r} must be a mapping, got {getattr(c, name)!r}")
+
+
+# ---------------------------------------------------------------------------------------------- presets
+
+def _paper() -> TrainConfig:
+  return TrainConfig(preset="paper")
+
+
+def _quick() -> TrainConfig:
+  return TrainConfig(
+      preset="quick", lr=1e-3, batch_size=16, epochs=10, num_demos=8, num_points=256,
+      env={"dim_range": (4, 5)}, backbone="small", eval_every=0, num_eval=25, eval_steps=100,
+      ckpt_every=5, log_every=1)
+
+
+def _test() -> TrainConfig:
+  return TrainConfig(
+      preset="test", lr=1e-3, batch_size=4, epochs=2, num_demos=2, num_points=64,
+      env={"dim_range": (4, 4)}, backbone="tiny", eval_every=0, num_eval=2, eval_steps=3,
+      eval_batch_size=8, ckpt_every=1, log_every=1)
+
+
+PRESETS = {"paper": _paper, "quick": _quick, "test": _test}
+
+
+def get_preset(name: str) -> TrainConfig:
+  """The named preset; unknown -> ValueError listing the presets."""
+  if name not in PRESETS:
+    raise ValueError(f"unknown preset {name!r}; valid presets: {', '.join(PRESETS)}")
+  return PRESETS[name]()
+
+
+# -------------------------------------------------------------------------------------------- overrides
+
+def _parse_value(text: str) -> Any:
+  try:
+    return ast.literal_eval(text)
+  except (ValueError, SyntaxError):
+    return text  # a bare string such as a path or a head name
+
+
+def _coerce(name: str, value: Any, default: Any) -> Any:
+  """Coerces `value` to the type of the field's default, or raises ValueError naming the field."""
+  if isinstance(default, bool):
+    if isinstance(value, bool):
+      return value
+    if isinstance(value, str) and value.lower() in ("true", "false"):
+      return value.lower() == "true"
+    raise ValueError(f"config field {name!r} expects true/false, got {value!r}")
+  if isinstance(default, int):
+    if isinstance(value, int) and not isinstance(value, bool):
+      return value
+    raise ValueError(f"config field {name!r} expects an integer, got {value!r}")
+  if isinstance(default, float):
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+      return float(value)
+    raise ValueError(f"config field {name!r} expects a number, got {value!r}")
+  if isinstance(default, str):
+    return value if isinstance(value, str) else str(value)
+  return value
+
+
+def apply_overrides(config: TrainConfig, overrides: Sequence[str] | Mapping[str, Any]) -> TrainConfig:
+  """Returns `config` with `key=value` overrides applied.
+
+  `overrides` is a sequence of "key=value" strings (values parsed as Python literals, else taken as
+  strings) or a mapping. Keys are config fields; `env.<name>` and `backbone_overrides.<name>` set one
+  entry of those mappings. Unknown fields -> ValueError listing the valid ones.
+  """
+  if isinstance(overrides, Mapping):
+    items = list(overrides.items())
+  else:
+    items = []
+    for text in overrides:
+      if "=" not in text:
+        raise ValueError(f"override {text!r} is not of the form key=value")
+      key, value = text.split("=", 1)
+      items.append((key.strip().removeprefix("config."), _parse_value(value.strip())))
+  fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+  changes: dict[str, Any] = {}
+  for key, value in items:
+    top, _, sub = key.partition(".")
+    if top not in fields:
+      raise ValueError(f"unknown config field {top!r}; valid fields: {', '.join(sorted(fields))}")
+    current = changes.get(top, getattr(config, top))
+    if top in ("env", "backbone_overrides"):
+      if sub:
+        new = dict(current)
+        new[sub] = value
+        changes[top] = new
+      elif isinstance(value, Mapping):
+        changes[top] = dict(value)
+      else:
+        raise ValueError(f"config field {top!r} expects a mapping or {top}.<name>=value, got {value!r}")
+    else:
+      if sub:
+        raise ValueError(f"config field {top!r} has no sub-fields (got {key!r})")
+      changes[top] = _coerce(top, value, getattr(TrainConfig(), top))
+  return dataclasses.replace(config, **changes)
+
+
+def diff(a: TrainConfig, b: TrainConfig, ignore: frozenset[str] = RESUMABLE_FIELDS) -> dict[str, tuple]:
+  """Fields (not in `ignore`) whose values differ: {name: (a's value, b's value)}."""
+  da, db = a.to_dict(), b.to_dict()
+  out = {}
+  for k in da:
+    if k in ignore:
+      continue
+    va, vb = json.loads(json.dumps(da[k], default=str)), json.loads(json.dumps(db[k], default=str))
+    if va != vb:
+      out[k] = (da[k], db[k])
+  return out

@@ -1,0 +1,110 @@
+"""Batched evaluation: policy-in-the-loop rollouts on held-out configurations, and split losses.
+
+A policy is `policy_fn(variables, env_state, key) -> action (6,)` (BUILD_NOTES "Action": world-frame delta
+about the pouring box's floor centre). `rollout` runs one episode as a `lax.scan`; `evaluate_rollouts`
+vmaps it over the held-out configurations (and, with stacked variables, over seeds) so the whole
+evaluation is one jitted call.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dense6d_jax.train._model import Model
+
+PolicyFn = Callable[[Any, Any, jax.Array], jax.Array]
+
+
+def rollout(env, policy_fn: PolicyFn, variables, task_params, key: jax.Array, num_steps: int):
+  """One episode from `env.reset_from_params(task_params)` with the policy in the loop.
+
+  Returns `(final_metrics, performance)`: the env's metrics dict after the last step and the
+  per-step performance `(num_steps,)` (fraction of water in the target box).
+  """
+  state = env.reset_from_params(task_params)
+
+  def body(state, k):
+    action = policy_fn(variables, state, k)
+    state = env.step(state, action)
+    return state, state.metrics["performance"]
+
+  final, performance = jax.lax.scan(body, state, jax.random.split(key, num_steps))
+  return final.metrics, performance
+
+
+def evaluate_rollouts(env, policy_fn: PolicyFn, variables, eval_params, key: jax.Array, num_steps: int,
+                      *, stacked_seeds: bool = False):
+  """Rolls out every configuration of `eval_params` (leading dim C) in one vmapped call.
+
+  With `stacked_seeds`, `variables` has a leading seed axis S and the result has leading dims (S, C),
+  else (C,). Each (seed, configuration) pair gets its own key. Wrap in `jax.jit` (as `make_evaluator`).
+  Returns `(final_metrics, performance)` as `rollout`, batched.
+  """
+  num_configs = jax.tree.leaves(eval_params)[0].shape[0]
+  over_configs = jax.vmap(
+      lambda v, p, k: rollout(env, policy_fn, v, p, k, num_steps), in_axes=(None, 0, 0))
+  if not stacked_seeds:
+    return over_configs(variables, eval_params, jax.random.split(key, num_configs))
+  num_seeds = jax.tree.leaves(variables)[0].shape[0]
+  keys = jax.random.split(key, (num_seeds, num_configs))
+  return jax.vmap(over_configs, in_axes=(0, None, 0))(variables, eval_params, keys)
+
+
+def make_policy_fn(env, model: Model, num_points: int) -> PolicyFn:
+  """observation -> network -> head.action, for one env state (the policy of the paper's evaluation)."""
+  from dense6d_jax.data import observation
+
+  def policy_fn(variables, env_state, key):
+    k_obs, k_act = jax.random.split(key)
+    obs = observation.observe(env, env_state, k_obs, num_points=num_points)
+    return model.act(variables, obs.points, obs.classes, obs.mask, k_act)
+
+  return policy_fn
+
+
+def summarize_rollouts(final_metrics: dict) -> dict:
+  """Success rate and mean final performance over the last axis (configurations), as float arrays."""
+  success = np.asarray(final_metrics["success"], np.float64)
+  performance = np.asarray(final_metrics["performance"], np.float64)
+  return {"success": success.mean(-1), "performance": performance.mean(-1)}
+
+
+def make_split_loss(model: Model, chunk: int) -> Callable:
+  """`split_loss(variables, data) -> (mean loss, mean metrics)` over a whole split, eval mode (no dropout).
+
+  The loss is `head.loss` of each sample alone (a batch of one), averaged over samples; the split is
+  scanned in chunks of `chunk` samples, the last chunk padded and its padding given weight 0.
+  `variables` may be stacked over seeds (vmap at the caller).
+  """
+
+  def per_sample(variables, sample):
+    batch = jax.tree.map(lambda x: x[None], sample)
+    out, _ = model.apply(variables, batch, train=False)
+    return model.head.loss(out, batch)
+
+  def split_loss(variables, data):
+    m = jax.tree.leaves(data)[0].shape[0]
+    num_chunks = -(-m // chunk)
+    pad = num_chunks * chunk - m
+    padded = jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[:1], pad, 0)]) if pad else x, data)
+    weight = (jnp.arange(num_chunks * chunk) < m).astype(jnp.float32).reshape(num_chunks, chunk)
+    chunks = jax.tree.map(lambda x: x.reshape(num_chunks, chunk, *x.shape[1:]), padded)
+
+    def body(total, xs):
+      c, w = xs
+      loss, metrics = jax.vmap(per_sample, in_axes=(None, 0))(variables, c)
+      vals = dict(metrics, loss=loss)
+      return jax.tree.map(lambda t, v: t + jnp.sum(w * v), total, vals), None
+
+    zeros = jax.tree.map(lambda x: jnp.zeros((), jnp.float32),
+                         jax.eval_shape(lambda c: jax.vmap(per_sample, in_axes=(None, 0))(variables, c),
+                                        jax.tree.map(lambda x: x[0], chunks)))
+    zeros = dict(zeros[1], loss=zeros[0])
+    total, _ = jax.lax.scan(body, zeros, (chunks, weight))
+    return jax.tree.map(lambda t: t / m, total)
+
+  return split_loss

@@ -1,0 +1,258 @@
+"""`train_and_evaluate(config, workdir)`: the whole job, in big_vision-style sections.
+
+mesh -> input (load or collect the demos, precompute PointNet++ indices, place on device) -> model and
+optimiser -> checkpoint (auto-resume) -> compile (timed apart) -> loop over epochs (progress line,
+metrics.jsonl, checkpoint every `ckpt_every`, evaluation every `eval_every`) -> final evaluation
+(summary.json).
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import platform
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import numpy as np
+
+from dense6d_jax.train import _inputs
+from dense6d_jax.train import checkpoint as ckpt_lib
+from dense6d_jax.train import evaluate as eval_lib
+from dense6d_jax.train import step as step_lib
+from dense6d_jax.train._model import Model, build_model
+from dense6d_jax.train.config import TrainConfig
+
+METRICS_FILE = "metrics.jsonl"
+SUMMARY_FILE = "summary.json"
+
+
+class TrainingDiverged(RuntimeError):
+  """A loss or gradient went non-finite; the last good checkpoint is kept."""
+
+
+# ------------------------------------------------------------------------------------------ small helpers
+
+class MetricsLog:
+  """Metrics as JSON lines in `WORKDIR/metrics.jsonl`, one object per train epoch or evaluation."""
+
+  def __init__(self, workdir: Path):
+    self.path = Path(workdir) / METRICS_FILE
+
+  def truncate_after(self, epoch: int) -> None:
+    """Drops records of epochs after `epoch` (written by a run killed before its next checkpoint)."""
+    if not self.path.is_file():
+      return
+    keep = [line for line in self.path.read_text().splitlines()
+            if line.strip() and json.loads(line).get("epoch", 0) <= epoch]
+    ckpt_lib.write_text_atomic(self.path, "".join(line + "\n" for line in keep))
+
+  def append(self, record: dict) -> None:
+    with open(self.path, "a") as f:
+      f.write(json.dumps(record, default=_jsonable) + "\n")
+      f.flush()
+
+  def read(self) -> list[dict]:
+    if not self.path.is_file():
+      return []
+    return [json.loads(line) for line in self.path.read_text().splitlines() if line.strip()]
+
+
+def _jsonable(x):
+  if isinstance(x, (np.ndarray, np.generic, jax.Array)):
+    return np.asarray(x).tolist()
+  return str(x)
+
+
+def hardware() -> dict:
+  """What ran this: devices, jax version, host CPU."""
+  cpu = platform.processor() or platform.machine()
+  try:
+    with open("/proc/cpuinfo") as f:
+      for line in f:
+        if line.startswith("model name"):
+          cpu = line.split(":", 1)[1].strip()
+          break
+  except OSError:
+    pass
+  devs = jax.devices()
+  return {"backend": jax.default_backend(), "devices": [d.device_kind for d in devs],
+          "num_devices": len(devs), "cpu": cpu, "cpu_count": os.cpu_count(), "jax": jax.__version__}
+
+
+def _fmt_time(s: float) -> str:
+  return str(datetime.timedelta(seconds=int(round(s))))
+
+
+# -------------------------------------------------------------------------------------------------- input
+
+def get_dataset(config: TrainConfig, log: Callable[[str], None] = print):
+  """Loads the dataset at `config.dataset_path()`, collecting it first if absent and `config.collect`."""
+  from dense6d_jax.data import dataset as dataset_lib
+  path = Path(config.dataset_path())
+  if not path.exists():
+    if not config.collect:
+      raise _inputs.DataError(f"dataset {path} does not exist (and collect=False)")
+    log(f"dataset {path} is absent: collecting {config.num_demos} demos ...")
+    t0 = time.perf_counter()
+    collect_dataset(config, path)
+    log(f"collected the dataset in {time.perf_counter() - t0:.1f}s")
+  return dataset_lib.load(path)
+
+
+def collect_dataset(config: TrainConfig, path: Path) -> None:
+  """Collects `config.num_demos` demos (+ test demos and the held-out configurations) into `path`."""
+  from dense6d_jax.data import dataset as dataset_lib
+  collect = getattr(dataset_lib, "collect", None)
+  if collect is None:
+    raise _inputs.DataError(f"dataset {path} does not exist and dense6d_jax.data.dataset has no collector")
+  collect(path, env_overrides=dict(config.env), num_demos=config.num_demos, num_points=config.num_points,
+          num_eval=config.num_eval, seed=config.data_seed)
+
+
+# ------------------------------------------------------------------------------------------------- evals
+
+class Evaluator:
+  """Rollouts on the held-out configurations (one jitted call, vmapped over seeds and configurations)
+  and the split losses (eval mode), for a stacked TrainState."""
+
+  def __init__(self, env, model: Model, config: TrainConfig, eval_params, splits: dict[str, dict]):
+    self.config, self.eval_params, self.splits = config, eval_params, splits
+    policy_fn = eval_lib.make_policy_fn(env, model, config.num_points)
+    self._rollouts = jax.jit(lambda v, p, k: eval_lib.evaluate_rollouts(
+        env, policy_fn, v, p, k, config.eval_steps, stacked_seeds=True))
+    self._split_loss = jax.jit(jax.vmap(eval_lib.make_split_loss(model, config.eval_batch_size),
+                                        in_axes=(0, None)))
+    # A fixed key: every evaluation of a run (and experiments.evaluate) sees the same noise.
+    self.key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 0xE7A1)
+    self.compiled = False
+
+  def __call__(self, state: step_lib.TrainState) -> dict:
+    variables = {"params": state.params, **state.model_state}
+    t0 = time.perf_counter()
+    out: dict[str, Any] = {}
+    for name, data in self.splits.items():
+      losses = jax.device_get(self._split_loss(variables, data))
+      out[f"{name}_loss"] = np.asarray(losses["loss"]).tolist()
+    final, _ = self._rollouts(variables, self.eval_params, self.key)
+    final = jax.device_get(final)
+    summ = eval_lib.summarize_rollouts(final)
+    out["success"] = summ["success"].tolist()
+    out["performance"] = summ["performance"].tolist()
+    out["eval_s"] = time.perf_counter() - t0
+    out["first_eval_includes_compile"] = not self.compiled
+    self.compiled = True
+    return out
+
+
+# --------------------------------------------------------------------------------------------- main loop
+
+def train_and_evaluate(config: TrainConfig, workdir: str | os.PathLike,
+                       log: Callable[[str], None] = print) -> dict:
+  """Trains `config` in `workdir` (resuming from its latest checkpoint) and evaluates; returns the summary.
+
+  Raises:
+    ValueError (unknown head, bad config), DataError / DatasetError (missing or malformed dataset),
+    WorkdirError (workdir of another config), TrainingDiverged (non-finite loss).
+  """
+  workdir = Path(workdir)
+  model = build_model(config)
+  ckpt_lib.claim_workdir(workdir, config)
+  log(f"workdir {workdir} | head {config.head} | preset {config.preset} | seeds {list(config.seeds)}")
+
+  # ---- mesh: the batch is split over all local devices ('data' axis); params and data are replicated.
+  mesh = step_lib.make_mesh()
+  repl = step_lib.replicated(mesh)
+  if config.batch_size % mesh.size:
+    raise ValueError(f"batch_size={config.batch_size} is not divisible by the {mesh.size} local devices")
+
+  # ---- input
+  ds = get_dataset(config, log)
+  _inputs.check_dataset(ds, config)
+  from dense6d_jax import envs
+  env = envs.make("pour_water", **dict(config.env))
+  eval_params = _inputs.check_eval_params(ds.eval_params, config.num_eval)
+  t0 = time.perf_counter()
+  train_data = _inputs.device_split(model, ds.train, repl)
+  test_data = _inputs.device_split(model, ds.test, repl)
+  num_samples = int(train_data["action"].shape[0])
+  log(f"data: {num_samples} train / {int(test_data['action'].shape[0])} test samples, N={config.num_points}; "
+      f"PointNet++ indices precomputed in {time.perf_counter() - t0:.1f}s")
+
+  # ---- model, optimiser, checkpoint (auto-resume)
+  tx = step_lib.make_optimizer(config.lr)
+  state = step_lib.init_state(model, tx, config.seeds, config.num_points)
+  ckpt = ckpt_lib.Checkpointer(workdir, config.max_to_keep)
+  metrics = MetricsLog(workdir)
+  start = ckpt.latest_epoch() or 0
+  if start:
+    state, _ = ckpt.restore(start, state)
+    log(f"resumed from the checkpoint of epoch {start}")
+  metrics.truncate_after(start)
+  state = jax.device_put(state, repl)
+
+  # ---- compile (timed apart)
+  epoch_fn = step_lib.make_train_epoch(model, tx, num_samples=num_samples, batch_size=config.batch_size,
+                                       mesh=mesh)
+  t0 = time.perf_counter()
+  compiled = jax.jit(epoch_fn, donate_argnums=0).lower(state, train_data).compile()
+  compile_s = time.perf_counter() - t0
+  steps_per_epoch = num_samples // config.batch_size
+  log(f"compiled the epoch ({steps_per_epoch} updates x {config.num_seeds} seed(s)) in {compile_s:.1f}s")
+  metrics.append({"kind": "compile", "epoch": start, "compile_s": compile_s})
+
+  evaluator = Evaluator(env, model, config, eval_params, {"train": train_data, "test": test_data})
+  last_good = start
+  epoch_times: list[float] = []
+  result: dict | None = None
+  for epoch in range(start + 1, config.epochs + 1):
+    t0 = time.perf_counter()
+    state, m = compiled(state, train_data)
+    m = jax.device_get(m)
+    dt = time.perf_counter() - t0
+    epoch_times.append(dt)
+    bad = np.asarray(jax.device_get(state.bad_step))
+    if np.any(bad >= 0):
+      s = int(np.argmax(bad >= 0))
+      raise TrainingDiverged(
+          f"non-finite loss or gradient at update step {int(bad[s])} (epoch {epoch}, seed {config.seeds[s]}); "
+          f"stopped; the last good checkpoint is " + (f"epoch {last_good}" if last_good else "none (no "
+                                                      "checkpoint had been written yet)") + f" in {workdir}")
+    loss = np.asarray(m["loss"])
+    ups = steps_per_epoch * config.num_seeds / dt
+    eta = np.mean(epoch_times[-5:]) * (config.epochs - epoch)
+    metrics.append({"kind": "train", "epoch": epoch, "step": int(np.asarray(state.step).max()),
+                    "epoch_s": dt, "updates_per_s": ups,
+                    **{k: np.asarray(v).tolist() for k, v in m.items()}})
+    if epoch % config.log_every == 0 or epoch == config.epochs:
+      log(f"epoch {epoch}/{config.epochs} | loss {loss.mean():.5f} | {ups:.1f} updates/s | "
+          f"epoch {dt:.1f}s | ETA {_fmt_time(eta)}")
+    if epoch % config.ckpt_every == 0 or epoch == config.epochs:
+      ckpt.save(epoch, state, config)
+      last_good = epoch
+    if (config.eval_every and epoch % config.eval_every == 0) or epoch == config.epochs:
+      ev = evaluator(state)
+      metrics.append({"kind": "eval", "epoch": epoch, **ev})
+      log(_eval_line(epoch, ev))
+      result = ev
+  ckpt.close()
+
+  final_epoch = max(start, config.epochs)
+  if result is None:  # nothing left to train: the run had finished; evaluate the final checkpoint again
+    result = evaluator(state)
+  summary = {"head": config.head, "preset": config.preset, "epoch": final_epoch,
+             "seeds": list(config.seeds), **result, "compile_s": compile_s,
+             "train_s": float(np.sum(epoch_times)), "hardware": hardware(),
+             "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+  ckpt_lib.write_text_atomic(workdir / SUMMARY_FILE, json.dumps(summary, indent=2, default=_jsonable) + "\n")
+  log(f"final (epoch {final_epoch}): " + _eval_line(final_epoch, result).split(": ", 1)[1])
+  return summary
+
+
+def _eval_line(epoch: int, ev: dict) -> str:
+  f = lambda xs: " ".join(f"{x:.4g}" for x in xs)
+  return (f"eval epoch {epoch}: success {f(ev['success'])} | performance {f(ev['performance'])} | "
+          f"train loss {f(ev['train_loss'])} | test loss {f(ev['test_loss'])} | {ev['eval_s']:.1f}s")

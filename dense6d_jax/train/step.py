@@ -1,0 +1,150 @@
+"""Training state and the jitted epoch: `lax.scan` over minibatches, `vmap` over seeds, data on device.
+
+Shapes: S seeds, M training samples, B batch size, N points. The dataset pytree `data` holds
+`points (M,N,3)`, `classes (M,N,3)`, `mask (M,N)`, `action (M,6)`, `pivot (M,3)` and the PointNet++
+sampling/grouping `indices` (leaves with leading dim M), all resident on the device(s) for the whole run.
+Every leaf of a `TrainState` carries a leading seed axis S.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from dense6d_jax.train._model import Model
+
+DATA_AXIS = "data"
+
+
+@struct.dataclass
+class TrainState:
+  """One seed's optimisation state (stacked over seeds: every leaf gets a leading axis S).
+
+  Attributes:
+    params: network parameters.
+    model_state: the network's other variable collections (e.g. batch statistics); {} if none.
+    opt_state: optax state.
+    rng: raw uint32 PRNG key `(2,)`: shuffling and dropout draw from it.
+    step: number of updates applied, int32.
+    bad_step: first update whose loss or gradient was non-finite (that update was skipped), else -1.
+  """
+
+  params: Any
+  model_state: Any
+  opt_state: Any
+  rng: jax.Array
+  step: jax.Array
+  bad_step: jax.Array
+
+
+def make_optimizer(lr: float) -> optax.GradientTransformation:
+  """Adam with a constant learning rate (ToolFlowNet's optimiser)."""
+  return optax.adam(lr)
+
+
+def init_state(model: Model, tx: optax.GradientTransformation, seeds, num_points: int) -> TrainState:
+  """Stacked initial states, one per seed in `seeds` (leading axis len(seeds))."""
+
+  def init_one(seed):
+    key = jax.random.PRNGKey(seed)
+    k_init, k_rng = jax.random.split(key)
+    variables = model.init(k_init, num_points)
+    params = variables.pop("params")
+    return TrainState(params=params, model_state=variables, opt_state=tx.init(params), rng=k_rng,
+                      step=jnp.zeros((), jnp.int32), bad_step=jnp.full((), -1, jnp.int32))
+
+  return jax.jit(jax.vmap(init_one))(jnp.asarray(seeds, jnp.uint32))
+
+
+def _all_finite(tree) -> jax.Array:
+  leaves = jax.tree.leaves(tree)
+  return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+
+
+def make_update(model: Model, tx: optax.GradientTransformation) -> Callable:
+  """`update(state, batch) -> (state, loss, metrics)` for one seed and one minibatch `(B, ...)`.
+
+  A step whose loss or gradients are non-finite is not applied; its step number goes to `bad_step`.
+  """
+
+  def update(state: TrainState, batch: dict):
+    rng, k_drop = jax.random.split(state.rng)
+
+    def loss_fn(params):
+      out, new_model_state = model.apply({"params": params, **state.model_state}, batch, train=True,
+                                         rng=k_drop)
+      loss, metrics = model.head.loss(out, batch)
+      return loss, (metrics, new_model_state)
+
+    (loss, (metrics, new_model_state)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    ok = jnp.isfinite(loss) & _all_finite(grads)
+    keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(ok, n, o), new, old)
+    new_state = TrainState(
+        params=keep(params, state.params), model_state=keep(new_model_state, state.model_state),
+        opt_state=keep(opt_state, state.opt_state), rng=rng, step=state.step + ok.astype(jnp.int32),
+        bad_step=jnp.where((~ok) & (state.bad_step < 0), state.step, state.bad_step))
+    return new_state, loss, metrics
+
+  return update
+
+
+def batch_sharding(mesh: Mesh | None):
+  """Sharding of a stacked minibatch `(S, B, ...)`: B split over the mesh's 'data' axis."""
+  return None if mesh is None else NamedSharding(mesh, P(None, DATA_AXIS))
+
+
+def replicated(mesh: Mesh | None):
+  return None if mesh is None else NamedSharding(mesh, P())
+
+
+def make_mesh(devices=None) -> Mesh:
+  """A 1-D data-parallel mesh over `devices` (default: all local devices)."""
+  import numpy as np
+  devices = jax.local_devices() if devices is None else devices
+  return Mesh(np.asarray(devices), (DATA_AXIS,))
+
+
+def make_train_epoch(model: Model, tx: optax.GradientTransformation, *, num_samples: int,
+                     batch_size: int, mesh: Mesh | None = None) -> Callable:
+  """`epoch(states, data) -> (states, metrics)`: one pass over a fresh permutation per seed.
+
+  floor(num_samples / batch_size) minibatches are scanned; the remainder of the permutation is dropped
+  (fixed shapes). Each seed shuffles with its own key. `metrics` are means over the epoch's steps,
+  leaves of shape (S,). Not jitted here: the caller jits (and AOT-compiles to time compilation apart).
+  """
+  num_batches = num_samples // batch_size
+  if num_batches < 1:
+    raise ValueError(f"the training split has {num_samples} samples, fewer than batch_size={batch_size}")
+  if mesh is not None and batch_size % mesh.size:
+    raise ValueError(f"batch_size={batch_size} is not divisible by the {mesh.size} devices of the mesh")
+  update = jax.vmap(make_update(model, tx))
+  sharding = batch_sharding(mesh)
+
+  def epoch(states: TrainState, data: dict):
+    keys = jax.vmap(jax.random.split)(states.rng)  # S x 2 x 2
+    states = states.replace(rng=keys[:, 0])
+
+    def permute(key):
+      return jax.random.permutation(key, num_samples)[: num_batches * batch_size].reshape(
+          num_batches, batch_size)
+
+    perms = jax.vmap(permute)(keys[:, 1]).transpose(1, 0, 2)  # num_batches x S x B
+
+    def body(states, idx):  # idx: S x B
+      batch = jax.tree.map(lambda x: x[idx], data)  # S x B x ...
+      if sharding is not None:
+        batch = jax.lax.with_sharding_constraint(batch, jax.tree.map(lambda _: sharding, batch))
+      states, loss, metrics = update(states, batch)
+      return states, dict(metrics, loss=loss)
+
+    states, metrics = jax.lax.scan(body, states, perms)
+    return states, jax.tree.map(lambda x: jnp.mean(x, axis=0), metrics)
+
+  return epoch
