@@ -1,0 +1,243 @@
+"""Demo collection: the scripted demonstrator, batched over seeds, recorded as a dataset.
+
+One jitted function runs a batch of whole episodes (``vmap`` over seeds, ``lax.scan`` over the policy steps);
+each step records the observation (from a per-step key), the demonstrator's action, the pivot and whether the
+simulator rejected the move. Python loops only over batches, keeping successful episodes in seed order until
+the count is reached, so the result does not depend on the batch size.
+
+Seeds: episode ``s`` uses ``key = jax.random.key(s)``; ``k_params, k_obs = jax.random.split(key)``,
+``params = env.sample_params(k_params)``, and step ``t`` observes with ``jax.random.fold_in(k_obs, t)``.
+Training, test and evaluation seeds come from disjoint ranges ``[start, start + seed_range)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dense6d_jax.data import dataset, observation
+
+
+@dataclasses.dataclass(frozen=True)
+class CollectConfig:
+  """What to collect. ``env`` holds overrides passed to ``envs.make(env_name, **env)``."""
+
+  num_demos: int = 100  # successful training demos
+  num_test_demos: int = 10  # successful held-out demos ("testing loss")
+  num_eval: int = 25  # held-out evaluation configurations
+  num_steps: int = 100  # policy steps per episode
+  num_points: int = observation.DEFAULT_NUM_POINTS
+  points_per_wall: int = observation.DEFAULT_POINTS_PER_WALL
+  batch_size: int = 100  # episodes per jitted rollout call
+  train_seed_start: int = 0
+  test_seed_start: int = 1_000_000
+  eval_seed_start: int = 2_000_000
+  seed_range: int = 1_000_000  # seeds per split; the three ranges must not overlap
+  max_attempts: int = 0  # per split; 0 = 20 x the number wanted (+ one batch)
+  keep_failed: bool = False  # keep unsuccessful episodes too (for tiny smoke-test configs only)
+  eval_demonstrator: bool = True  # also run the demonstrator on the eval configs, record its score
+  env_name: str = "pour_water"
+  env: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+
+  def validate(self) -> None:
+    for f in ("num_demos", "num_test_demos", "num_eval", "num_steps", "num_points", "points_per_wall",
+              "batch_size", "seed_range"):
+      if getattr(self, f) < 1:
+        raise ValueError(f"CollectConfig.{f} must be >= 1, got {getattr(self, f)}")
+    if self.max_attempts < 0:
+      raise ValueError(f"CollectConfig.max_attempts must be >= 0, got {self.max_attempts}")
+    starts = sorted((getattr(self, f), f) for f in ("train_seed_start", "test_seed_start", "eval_seed_start"))
+    for (a, fa), (b, fb) in zip(starts, starts[1:]):
+      if a + self.seed_range > b:
+        raise ValueError(f"CollectConfig seed ranges overlap: {fa}={a} + seed_range={self.seed_range} > "
+                         f"{fb}={b}")
+    if starts[0][0] < 0 or starts[-1][0] + self.seed_range > 2**31:
+      raise ValueError("CollectConfig seed ranges must lie in [0, 2**31)")
+    if self.num_eval > self.seed_range:
+      raise ValueError(f"CollectConfig.num_eval={self.num_eval} exceeds seed_range={self.seed_range}")
+
+
+PRESETS: dict[str, CollectConfig] = {
+    # The seed paper: 100 training demos, N = 2000, 25 held-out configs; 10 test demos.
+    "paper": CollectConfig(),
+}
+
+
+def _episode_fn(env, demonstrator, cfg: CollectConfig) -> Callable[[jax.Array], dict[str, jax.Array]]:
+  """Single-episode rollout ``seed () int32 -> record`` (per-step arrays with leading dim T)."""
+  n, t_steps = cfg.num_points, cfg.num_steps
+
+  def episode(seed):
+    k_params, k_obs = jax.random.split(jax.random.key(seed))
+    state = env.reset_from_params(env.sample_params(k_params))
+    demo_state = demonstrator.init(state)
+
+    def body(carry, t):
+      state, demo_state = carry
+      obs = observation.observe(env, state, jax.random.fold_in(k_obs, t), n, cfg.points_per_wall)
+      action, demo_state = demonstrator.act(state, demo_state)
+      nxt = env.step(state, action)
+      ids = jnp.where(obs.mask, jnp.argmax(obs.classes, -1), dataset.PAD_CLASS).astype(jnp.uint8)
+      rec = {"points": obs.points, "class_id": ids, "action": jnp.asarray(action, jnp.float32),
+             "pivot": obs.points[0], "rejected": jnp.asarray(nxt.metrics["rejected"], bool)}
+      return (nxt, demo_state), rec
+
+    (final, _), rec = jax.lax.scan(body, (state, demo_state), jnp.arange(t_steps))
+    rec["success"] = jnp.asarray(final.metrics["success"], bool)
+    rec["performance"] = jnp.asarray(final.metrics["performance"], jnp.float32)
+    return rec
+
+  return episode
+
+
+class _Progress:
+  """One line per batch: kept/wanted, attempts, success rate, episodes/s and ETA (run time only)."""
+
+  def __init__(self, name: str, wanted: int, log: Callable[[str], None]):
+    self.name, self.wanted, self.log = name, wanted, log
+    self.t0 = time.perf_counter()
+
+  def update(self, kept: int, attempted: int) -> None:
+    dt = time.perf_counter() - self.t0
+    rate = attempted / dt if dt > 0 else float("nan")
+    keep_rate = kept / dt if dt > 0 else 0.0
+    eta = (self.wanted - min(kept, self.wanted)) / keep_rate if keep_rate > 0 else float("inf")
+    self.log(f"[{self.name}] kept {min(kept, self.wanted)}/{self.wanted} | attempted {attempted} "
+             f"({kept / max(attempted, 1):.0%} success) | {rate:.2f} episodes/s | elapsed {dt:.1f}s | "
+             f"ETA {eta:.1f}s")
+
+
+def _run_split(name: str, rollout, cfg: CollectConfig, start: int, wanted: int,
+               log: Callable[[str], None]) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+  """Run batches of seeds ``start, start+1, ...`` until ``wanted`` episodes are kept."""
+  max_attempts = cfg.max_attempts or 20 * wanted + cfg.batch_size
+  max_attempts = min(max_attempts, cfg.seed_range)
+  kept: list[dict[str, np.ndarray]] = []
+  num_kept = attempted = 0
+  prog = _Progress(name, wanted, log)
+  while num_kept < wanted:
+    if attempted >= max_attempts:
+      raise RuntimeError(f"[{name}] only {num_kept} of {wanted} episodes succeeded in {attempted} attempts "
+                         f"(max_attempts={max_attempts}); the demonstrator fails on this config "
+                         "(keep_failed=True keeps failed episodes for smoke tests)")
+    seeds = np.arange(start + attempted, start + attempted + cfg.batch_size, dtype=np.int32)
+    rec = jax.device_get(rollout(jnp.asarray(seeds)))
+    attempted += cfg.batch_size
+    take = np.ones(cfg.batch_size, bool) if cfg.keep_failed else np.asarray(rec["success"], bool)
+    take = take & (np.cumsum(take) <= wanted - num_kept)
+    if take.any():
+      rec = {k: v[take] for k, v in rec.items()}
+      rec["seed"] = seeds[take]
+      kept.append(rec)
+      num_kept += int(take.sum())
+    prog.update(num_kept, attempted)
+  rec = {k: np.concatenate([r[k] for r in kept]) for k in kept[0]}
+  e, t, n = rec["points"].shape[:3]
+  split = {
+      "points": rec["points"].reshape(e * t, n, 3),
+      "class_id": rec["class_id"].reshape(e * t, n),
+      "action": rec["action"].reshape(e * t, 6),
+      "pivot": rec["pivot"].reshape(e * t, 3),
+      "episode": np.repeat(np.arange(e, dtype=np.int32), t),
+      "step": np.tile(np.arange(t, dtype=np.int32), e),
+      "rejected": rec["rejected"].reshape(e * t),
+      "episode_seed": rec["seed"].astype(np.int64),
+      "episode_success": rec["success"],
+      "episode_performance": rec["performance"],
+  }
+  stats = {"attempted": attempted, "kept": e, "seeds_used": [start, start + attempted],
+           "run_s": round(time.perf_counter() - prog.t0, 3),
+           "episodes_per_s": round(attempted / max(time.perf_counter() - prog.t0, 1e-9), 3)}
+  return split, stats
+
+
+def collect(cfg: CollectConfig, out: str | Path, *, overwrite: bool = False,
+            log: Callable[[str], None] = print, env=None, demonstrator=None) -> Path:
+  """Collect the demo dataset described by ``cfg`` and write it to ``out`` (see ``dataset``).
+
+  Args:
+    cfg: what to collect.
+    out: dataset directory to write (atomically).
+    overwrite: replace an existing dataset at ``out``.
+    log: progress sink (one line per batch).
+    env, demonstrator: default ``envs.make(cfg.env_name, **cfg.env)`` and
+      ``envs.pour_water.demonstrator``; injectable for tests of the collection machinery.
+
+  Returns:
+    The dataset path.
+  """
+  cfg.validate()
+  out = Path(out)
+  if out.exists() and not overwrite:
+    raise FileExistsError(f"{out} exists; pass overwrite=True (--overwrite) to replace it")
+  if env is None:
+    from dense6d_jax import envs  # pylint: disable=g-import-not-at-top
+    env = envs.make(cfg.env_name, **dict(cfg.env))
+  if demonstrator is None:
+    from dense6d_jax.envs.pour_water import demonstrator  # pylint: disable=g-import-not-at-top
+  rollout = jax.jit(jax.vmap(_episode_fn(env, demonstrator, cfg)))
+  t0 = time.perf_counter()
+  rollout = rollout.lower(jax.ShapeDtypeStruct((cfg.batch_size,), jnp.int32)).compile()
+  compile_s = time.perf_counter() - t0
+  log(f"compiled the batch-{cfg.batch_size} rollout ({cfg.num_steps} steps, N={cfg.num_points}) in "
+      f"{compile_s:.1f}s on {jax.devices()[0].device_kind}")
+
+  train, train_stats = _run_split("train", rollout, cfg, cfg.train_seed_start, cfg.num_demos, log)
+  test, test_stats = _run_split("test", rollout, cfg, cfg.test_seed_start, cfg.num_test_demos, log)
+
+  eval_seeds = np.arange(cfg.eval_seed_start, cfg.eval_seed_start + cfg.num_eval, dtype=np.int32)
+  keys = jax.vmap(lambda s: jax.random.split(jax.random.key(s))[0])(jnp.asarray(eval_seeds))
+  eval_params = dataset.flatten_params(jax.device_get(jax.vmap(env.sample_params)(keys)))
+  eval_stats: dict[str, Any] = {}
+  if cfg.eval_demonstrator:
+    success, perf = [], []
+    for i in range(0, cfg.num_eval, cfg.batch_size):
+      chunk = eval_seeds[i:i + cfg.batch_size]
+      padded = np.resize(chunk, cfg.batch_size)  # static batch: pad by repeating
+      rec = jax.device_get(rollout(jnp.asarray(padded)))
+      success.append(rec["success"][:len(chunk)])
+      perf.append(rec["performance"][:len(chunk)])
+    eval_stats = {"demonstrator_success": float(np.mean(np.concatenate(success))),
+                  "demonstrator_performance": float(np.mean(np.concatenate(perf)))}
+    log(f"[eval] demonstrator on the {cfg.num_eval} eval configs: success {eval_stats['demonstrator_success']:.2f}, "
+        f"performance {eval_stats['demonstrator_performance']:.3f}")
+
+  env_config = env.config
+  full_env = dataclasses.asdict(env_config) if dataclasses.is_dataclass(env_config) else str(env_config)
+  meta = {
+      "num_points": cfg.num_points, "num_steps": cfg.num_steps, "points_per_wall": cfg.points_per_wall,
+      "env_name": cfg.env_name, "env_config": dict(cfg.env), "env_config_full": full_env,
+      "collect_config": {k: v for k, v in dataclasses.asdict(cfg).items() if k != "env"},
+      "seeds": {"train": train["episode_seed"].tolist(), "test": test["episode_seed"].tolist(),
+                "eval": eval_seeds.tolist()},
+      "seed_ranges": {s: [getattr(cfg, f"{s}_seed_start"), getattr(cfg, f"{s}_seed_start") + cfg.seed_range]
+                      for s in ("train", "test", "eval")},
+      "stats": {"train": train_stats, "test": test_stats, "eval": eval_stats, "compile_s": round(compile_s, 3),
+                "device": jax.devices()[0].device_kind, "jax_version": jax.__version__},
+      "keep_failed": cfg.keep_failed,
+  }
+  path = dataset.save(out, train, test, eval_params, _jsonable(meta), overwrite=overwrite)
+  log(f"wrote {path}: {len(train['action'])} train pairs, {len(test['action'])} test pairs, "
+      f"{cfg.num_eval} eval configs")
+  return path
+
+
+def _jsonable(x):
+  """Config values (tuples, NumPy scalars) as plain JSON types."""
+  if isinstance(x, Mapping):
+    return {str(k): _jsonable(v) for k, v in x.items()}
+  if isinstance(x, (list, tuple)):
+    return [_jsonable(v) for v in x]
+  if isinstance(x, np.generic):
+    return x.item()
+  if isinstance(x, np.ndarray):
+    return x.tolist()
+  if x is None or isinstance(x, (bool, int, float, str)):
+    return x
+  return str(x)

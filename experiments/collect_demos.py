@@ -1,0 +1,68 @@
+r"""Collect the scripted demonstrator's demos into a dataset directory.
+
+  python -m experiments.collect_demos --num_demos=100 --out=data/demos
+  python -m experiments.collect_demos --preset=paper --set=batch_size=50,num_test_demos=5 --out=DIR
+  python -m experiments.collect_demos --env=dim_x=4,dim_z=4 --num_demos=2 --out=/tmp/tiny
+
+Flags only pick a preset of ``dense6d_jax.data.collect.CollectConfig`` and override its fields: ``--set`` for
+any field, ``--env`` for the env overrides (``envs.make(env_name, **env)``); ``--num_demos`` is a shortcut
+for ``--set=num_demos=...``. Values are Python literals (``4``, ``0.5``, ``True``) or bare strings.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+
+from absl import app, flags
+
+from dense6d_jax.data import collect
+
+_PRESET = flags.DEFINE_enum("preset", "paper", sorted(collect.PRESETS), "CollectConfig preset.")
+_OUT = flags.DEFINE_string("out", None, "Output dataset directory.", required=True)
+_NUM_DEMOS = flags.DEFINE_integer("num_demos", None, "Successful training demos (overrides the preset).")
+_SET = flags.DEFINE_string("set", "", "CollectConfig overrides, key=value,...")
+_ENV = flags.DEFINE_string("env", "", "Env config overrides, key=value,... (merged over the preset's).")
+_OVERWRITE = flags.DEFINE_bool("overwrite", False, "Replace an existing dataset at --out.")
+
+
+def parse_overrides(text: str) -> dict:
+  """``"a=1,b=x"`` -> ``{"a": 1, "b": "x"}``; values are Python literals or bare strings."""
+  out = {}
+  for item in filter(None, (s.strip() for s in text.split(","))):
+    key, sep, value = item.partition("=")
+    if not sep or not key.strip():
+      raise ValueError(f"override {item!r} is not of the form key=value")
+    try:
+      out[key.strip()] = ast.literal_eval(value.strip())
+    except (ValueError, SyntaxError):
+      out[key.strip()] = value.strip()
+  return out
+
+
+def build_config(preset: str, num_demos: int | None, set_text: str, env_text: str) -> collect.CollectConfig:
+  """The preset with the overrides applied; unknown field or wrong type -> ValueError naming it."""
+  cfg = collect.PRESETS[preset]
+  fields = {f.name: f for f in dataclasses.fields(cfg)}
+  updates = parse_overrides(set_text)
+  if num_demos is not None:
+    updates["num_demos"] = num_demos
+  for k, v in updates.items():
+    if k not in fields or k == "env":
+      raise ValueError(f"unknown CollectConfig field {k!r} (use --env for env overrides); fields: "
+                       f"{sorted(f for f in fields if f != 'env')}")
+    default = getattr(cfg, k)
+    if isinstance(default, bool) != isinstance(v, bool) or not isinstance(v, type(default)):
+      raise ValueError(f"CollectConfig field {k!r} expects {type(default).__name__}, got {v!r}")
+  env = {**dict(cfg.env), **parse_overrides(env_text)}
+  return dataclasses.replace(cfg, env=env, **updates)
+
+
+def main(argv):
+  del argv
+  cfg = build_config(_PRESET.value, _NUM_DEMOS.value, _SET.value, _ENV.value)
+  collect.collect(cfg, _OUT.value, overwrite=_OVERWRITE.value)
+
+
+if __name__ == "__main__":
+  app.run(main)

@@ -1,0 +1,202 @@
+"""Demo collection: the machinery on a toy rigid env (fast), then the real pour-water env end to end."""
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import struct
+
+from dense6d_jax import geometry
+from dense6d_jax.data import collect, dataset, observation
+from experiments import collect_demos
+
+
+# ----------------------------------------------------------------------------------------------------------
+# A toy env: a rigid two-wall "tool", one target wall, the ground, and particles; success iff params.dim even.
+
+@struct.dataclass
+class _Params:
+  dim: jax.Array
+  size: jax.Array
+
+
+@struct.dataclass
+class _State:
+  pivot: jax.Array
+  rot: jax.Array
+  params: _Params
+  metrics: dict
+
+
+@struct.dataclass
+class _Walls:
+  center: jax.Array
+  rot: jax.Array
+  half_size: jax.Array
+  owner: jax.Array
+  valid: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class _ToyConfig:
+  num_particles: int = 6
+
+
+class _ToyEnv:
+  config = _ToyConfig()
+
+  def sample_params(self, key):
+    k1, k2 = jax.random.split(key)
+    return _Params(dim=jax.random.randint(k1, (), 0, 4), size=0.1 + 0.1 * jax.random.uniform(k2))
+
+  def _metrics(self, p, rejected=False):
+    return {"success": p.dim % 2 == 0, "performance": p.dim.astype(jnp.float32) / 4,
+            "rejected": jnp.asarray(rejected)}
+
+  def reset_from_params(self, p):
+    return _State(pivot=jnp.array([0.0, 0.0, 0.1]), rot=jnp.eye(3), params=p, metrics=self._metrics(p))
+
+  def step(self, s, a):
+    r = geometry.axis_angle_to_matrix(a[3:])
+    return s.replace(pivot=s.pivot + a[:3], rot=r @ s.rot, metrics=self._metrics(s.params))
+
+  def tool_pose(self, s):
+    return s.pivot, s.rot
+
+  def walls(self, s):
+    local_c = jnp.array([[0.0, 0, 0.01], [s.params.size, 0, 0.05]])
+    tool_c = s.pivot + local_c @ s.rot.T
+    center = jnp.concatenate([tool_c, jnp.array([[0.5, 0, 0.1], [0, 0, -0.01]])])
+    rot = jnp.stack([s.rot, s.rot, jnp.eye(3), jnp.eye(3)])
+    half = jnp.stack([jnp.array([s.params.size, 0.1, 0.01]), jnp.array([0.01, 0.1, 0.05]),
+                      jnp.array([0.01, 0.1, 0.1]), jnp.array([1.0, 1.0, 0.01])])
+    return _Walls(center, rot, half, jnp.array([0, 0, 1, 2]), jnp.ones(4, bool))
+
+  def water(self, s):
+    n = self.config.num_particles
+    pos = jnp.linspace(0.0, 0.05, 3 * n).reshape(n, 3) + s.pivot
+    return pos, jnp.arange(n) < s.params.dim + 2
+
+
+class _Demo:
+  ACTION = jnp.array([0.01, 0.0, 0.02, 0.0, 0.05, 0.0])
+
+  @staticmethod
+  def init(state):
+    return jnp.zeros((), jnp.int32)
+
+  @staticmethod
+  def act(state, demo_state):
+    return _Demo.ACTION * (1 + demo_state % 2), demo_state + 1
+
+
+def _cfg(**kw):
+  base = dict(num_demos=3, num_test_demos=2, num_eval=3, num_steps=4, num_points=16, points_per_wall=4,
+              batch_size=2, train_seed_start=0, test_seed_start=1000, eval_seed_start=2000, seed_range=1000)
+  base.update(kw)
+  return collect.CollectConfig(**base)
+
+
+def _successful_seeds(start, count):
+  """Independent reference: the first `count` seeds >= start whose sampled params succeed."""
+  out, s = [], start
+  env = _ToyEnv()
+  while len(out) < count:
+    p = env.sample_params(jax.random.split(jax.random.key(s))[0])
+    if int(p.dim) % 2 == 0:
+      out.append(s)
+    s += 1
+  return out
+
+
+def test_collect_toy(tmp_path):
+  lines = []
+  cfg = _cfg()
+  path = collect.collect(cfg, tmp_path / "ds", env=_ToyEnv(), demonstrator=_Demo, log=lines.append)
+  ds = dataset.load(path)
+  assert any("episodes/s" in l and "ETA" in l for l in lines)
+  assert any(l.startswith("compiled") for l in lines)
+  # only successful episodes, in seed order, from disjoint ranges
+  assert ds.meta["seeds"]["train"] == _successful_seeds(0, 3)
+  assert ds.meta["seeds"]["test"] == _successful_seeds(1000, 2)
+  assert ds.meta["seeds"]["eval"] == [2000, 2001, 2002]
+  s_train, s_test, s_eval = (set(ds.meta["seeds"][k]) for k in ("train", "test", "eval"))
+  assert not (s_train & s_test or s_train & s_eval or s_test & s_eval)
+  assert ds.train["episode_success"].all() and ds.test["episode_success"].all()
+  assert ds.train["points"].shape == (3 * 4, 16, 3) and ds.test["points"].shape == (2 * 4, 16, 3)
+  # eval params == the env's params for the eval seeds (independent recomputation)
+  env = _ToyEnv()
+  ref = jax.vmap(lambda s: env.sample_params(jax.random.split(jax.random.key(s))[0]))(jnp.arange(2000, 2003))
+  back = dataset.unflatten_params(env, ds.eval_params_arrays)
+  np.testing.assert_array_equal(back.dim, ref.dim)
+  np.testing.assert_array_equal(back.size, ref.size)
+  assert ds.meta["stats"]["eval"]["demonstrator_success"] == pytest.approx(np.mean(np.asarray(ref.dim) % 2 == 0))
+
+  # every recorded pair == a step-by-step replay with the documented keys (a Python loop reference)
+  observe = jax.jit(lambda s, k: observation.observe(env, s, k, 16, 4))
+  for e, seed in enumerate(ds.meta["seeds"]["train"]):
+    k_params, k_obs = jax.random.split(jax.random.key(seed))
+    state = env.reset_from_params(env.sample_params(k_params))
+    demo_state = _Demo.init(state)
+    for t in range(cfg.num_steps):
+      i = e * cfg.num_steps + t
+      assert ds.train["episode"][i] == e and ds.train["step"][i] == t
+      obs = observe(state, jax.random.fold_in(k_obs, t))
+      np.testing.assert_allclose(ds.train["points"][i], obs.points, atol=1e-6)
+      np.testing.assert_array_equal(ds.train["classes"][i], obs.classes)
+      np.testing.assert_array_equal(ds.train["mask"][i], obs.mask)
+      np.testing.assert_allclose(ds.train["pivot"][i], state.pivot, atol=1e-6)
+      action, demo_state = _Demo.act(state, demo_state)
+      np.testing.assert_allclose(ds.train["action"][i], action)
+      state = env.step(state, action)
+
+
+def test_batch_size_does_not_change_the_data(tmp_path):
+  a = collect.collect(_cfg(batch_size=2, eval_demonstrator=False), tmp_path / "a", env=_ToyEnv(),
+                      demonstrator=_Demo, log=lambda _: None)
+  b = collect.collect(_cfg(batch_size=5, eval_demonstrator=False), tmp_path / "b", env=_ToyEnv(),
+                      demonstrator=_Demo, log=lambda _: None)
+  da, db = dataset.load(a), dataset.load(b)
+  for k in da.train:
+    np.testing.assert_allclose(da.train[k], db.train[k], atol=1e-6)
+
+
+def test_keep_failed_and_attempt_cap(tmp_path):
+  path = collect.collect(_cfg(keep_failed=True, eval_demonstrator=False), tmp_path / "k", env=_ToyEnv(),
+                         demonstrator=_Demo, log=lambda _: None)
+  ds = dataset.load(path)
+  assert ds.meta["seeds"]["train"] == [0, 1, 2] and ds.meta["keep_failed"] is True
+  with pytest.raises(RuntimeError, match="only 0 of 3 episodes succeeded"):
+    collect.collect(_cfg(max_attempts=2), tmp_path / "never", env=_NeverEnv(), demonstrator=_Demo,
+                    log=lambda _: None)
+  assert not (tmp_path / "never").exists()
+
+
+class _NeverEnv(_ToyEnv):
+  def _metrics(self, p, rejected=False):
+    return {**super()._metrics(p, rejected), "success": jnp.asarray(False)}
+
+
+@pytest.mark.parametrize("kw,match", [
+    (dict(test_seed_start=500), "seed ranges overlap"),
+    (dict(num_demos=0), "num_demos"),
+    (dict(eval_seed_start=2**31), r"2\*\*31"),
+])
+def test_bad_config(tmp_path, kw, match):
+  with pytest.raises(ValueError, match=match):
+    collect.collect(_cfg(**kw), tmp_path / "x", env=_ToyEnv(), demonstrator=_Demo)
+
+
+def test_cli_config():
+  cfg = collect_demos.build_config("paper", 7, "batch_size=5,keep_failed=True", "dim_x=4,name=abc")
+  assert (cfg.num_demos, cfg.batch_size, cfg.keep_failed) == (7, 5, True)
+  assert cfg.env == {"dim_x": 4, "name": "abc"}
+  with pytest.raises(ValueError, match="unknown CollectConfig field 'bogus'"):
+    collect_demos.build_config("paper", None, "bogus=1", "")
+  with pytest.raises(ValueError, match="'batch_size' expects int"):
+    collect_demos.build_config("paper", None, "batch_size=2.5", "")
+  with pytest.raises(ValueError, match="key=value"):
+    collect_demos.build_config("paper", None, "batch_size", "")
