@@ -1,0 +1,102 @@
+"""Scripted pouring demonstrator (REFERENCE §1's state machine, per policy step), 3-DoF actions.
+
+Phases: 0 transport (rise and move so the lip ends above the target, the box clear of the target's rim
+at every tilt angle up to ``THETA_MAX``; x held back until the box is above the target rim), 1 tilt
+about +y at ``TILT_RATE``, 2 hold, 3 tilt back to <= 5 degrees and rest. Velocity commands are
+rate-limited (``ACCEL``) so the water does not slosh out. Pure and jittable; vmap over envs.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+THETA_MAX = math.radians(115.0)
+TILT_RATE = math.radians(3.0)      # per policy step (SoftGym: 0.5 deg per simulator step = 4)
+BACK_RATE = math.radians(6.0)
+SPEED = 0.04                       # m per policy step (0.005 m per simulator step)
+ACCEL = 0.008                      # max change of the translation command per policy step
+CLEARANCE = 0.03                   # m above the target rim
+HOLD_STEPS = 8
+LIP_ANGLE = math.radians(100.0)    # the lip is placed over the target centre at this tilt
+LIP_OFFSET = 0.25                  # ... shifted back by this fraction of the target length
+
+
+@struct.dataclass
+class DemoState:
+  phase: jax.Array      # () int32
+  counter: jax.Array    # () int32 steps in the current phase
+  velocity: jax.Array   # (3,) last translation command (m per policy step)
+
+
+def init(state) -> DemoState:
+  del state
+  return DemoState(phase=jnp.int32(0), counter=jnp.int32(0), velocity=jnp.zeros(3, jnp.float32))
+
+
+def _tilt(rot):
+  return jnp.arctan2(rot[0, 2], rot[2, 2])
+
+
+def pour_pose(params):
+  """Pivot (x, z) where the tilt happens, from the task parameters (m)."""
+  lx, height, b = params.box_size[0], params.box_size[2], params.box_wall
+  th = jnp.linspace(0.0, THETA_MAX, 24)
+  cx = jnp.array([-1.0, 1.0, -1.0, 1.0]) * (lx / 2 + b)
+  cz = jnp.array([-b / 2, -b / 2, height + b / 2, height + b / 2])
+  z_rel = -cx[None] * jnp.sin(th)[:, None] + cz[None] * jnp.cos(th)[:, None]
+  z_low = jnp.min(z_rel)
+  rim = params.target_size[2] + params.target_wall
+  z_pour = rim + CLEARANCE - z_low
+  qx, qz = lx / 2 + b, height + b / 2
+  lip_x = qx * jnp.cos(LIP_ANGLE) + qz * jnp.sin(LIP_ANGLE)
+  x_pour = params.target_x - LIP_OFFSET * params.target_size[0] - lip_x
+  return x_pour, z_pour
+
+
+def act(env_state, demo_state: DemoState):
+  """(action (6,) float32, demo_state). Reads the pouring box pose from the env state's MJX data."""
+  params = env_state.params
+  data = env_state.data
+  pivot = data.mocap_pos[0]
+  w, x, y, z = data.mocap_quat[0]
+  # rotation about y only (3-DoF): tilt angle from the quaternion
+  theta = 2.0 * jnp.arctan2(y, w)
+  x_pour, z_pour = pour_pose(params)
+
+  # phase 0: transport
+  want = jnp.stack([x_pour - pivot[0], 0.0, z_pour - pivot[2]])
+  lx, b = params.box_size[0], params.box_wall
+  edge = pivot[0] + lx / 2 + b
+  target_left = params.target_x - params.target_size[0] / 2 - params.target_wall
+  rim = params.target_size[2] + params.target_wall
+  low = pivot[2] - b / 2
+  # until the bottom clears the rim, keep the box's +x edge short of the target
+  x_room = jnp.where(low > rim + 0.5 * CLEARANCE, jnp.inf, target_left - 0.03 - edge)
+  want = want.at[0].set(jnp.minimum(want[0], jnp.maximum(x_room, 0.0)))
+  # speed profile: slow down near the goal (v <= sqrt(2 a d)), rate-limited change
+  dist = jnp.abs(want)
+  vmax = jnp.minimum(SPEED, jnp.sqrt(2.0 * ACCEL * dist))
+  v_cmd = jnp.clip(want, -vmax, vmax)
+  v_cmd = demo_state.velocity + jnp.clip(v_cmd - demo_state.velocity, -ACCEL, ACCEL)
+  arrived = (jnp.abs(pivot[0] - x_pour) < 2e-3) & (jnp.abs(pivot[2] - z_pour) < 2e-3)
+
+  phase = demo_state.phase
+  zero3 = jnp.zeros(3, jnp.float32)
+  ry = jnp.where(phase == 1, jnp.minimum(TILT_RATE, THETA_MAX - theta),
+                 jnp.where(phase == 3, -jnp.minimum(BACK_RATE, jnp.maximum(theta - math.radians(2.0), 0.0)),
+                           0.0))
+  trans = jnp.where(phase == 0, v_cmd, zero3)
+  action = jnp.concatenate([trans, jnp.stack([0.0, ry, 0.0])]).astype(jnp.float32)
+
+  next_phase = jnp.select(
+      [(phase == 0) & arrived, (phase == 1) & (theta >= THETA_MAX - 1e-3),
+       (phase == 2) & (demo_state.counter >= HOLD_STEPS)],
+      [1, 2, 3], phase).astype(jnp.int32)
+  counter = jnp.where(next_phase == phase, demo_state.counter + 1, 0).astype(jnp.int32)
+  new = DemoState(phase=next_phase, counter=counter,
+                  velocity=jnp.where(phase == 0, v_cmd, zero3).astype(jnp.float32))
+  return action, new

@@ -1,0 +1,368 @@
+"""PourWater: a kinematic pouring box (MJX mocap body) pours PBF water into a static target box.
+
+z is up, the target sits at +x. One policy step = ``action_repeat`` simulator steps of ``dt`` seconds,
+each split into ``substeps`` PBF substeps. Pure single-environment functions; batch with ``jax.vmap``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from dense6d_jax import sim
+from dense6d_jax.envs.pour_water import _geometry, _scene
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+  """PourWater settings (static). Lengths in metres, times in seconds, angles in radians."""
+  dof: int = 3                       # 3: (t_x, t_z, r_y) only; 6: full 6D delta
+  num_particles: int = 4000          # particle cap P (>= largest count the dim range can sample)
+  water_dim_range: tuple[int, int] = (4, 10)   # SoftGym dim_x, dim_z (ours: x, y), inclusive
+  max_fill: float = 0.7              # pouring box is made tall enough that the water fills <= this
+  dt: float = 0.01                   # simulator step
+  substeps: int = 2
+  iterations: int = 4
+  action_repeat: int = 8
+  episode_length: int = 100
+  settle_steps: int = 100            # simulator steps of settling inside reset
+  translation_bound: float = 0.01    # per simulator step (SoftGym)
+  rotation_bound: float = 0.015      # per simulator step (SoftGym)
+  success_threshold: float = 0.75
+  rest_distance: float = 0.01815
+  kernel_ratio: float = 0.6
+  relaxation: float = 0.1
+  scorr_k: float = 0.001
+  xsph_c: float = 0.05
+  row_capacity: int = 36
+  max_neighbours: int = 48
+
+  def max_water(self) -> int:
+    hi = self.water_dim_range[1]
+    return hi * hi * 4 * hi
+
+  def pbf(self) -> sim.PBFParams:
+    return sim.PBFParams(
+        rest_distance=self.rest_distance, kernel_ratio=self.kernel_ratio, iterations=self.iterations,
+        relaxation=self.relaxation, scorr_k=self.scorr_k, xsph_c=self.xsph_c,
+        row_capacity=self.row_capacity, max_neighbours=self.max_neighbours)
+
+  def validate(self) -> "Config":
+    lo, hi = self.water_dim_range
+    checks = {
+        "dof": self.dof in (3, 6),
+        "water_dim_range": 2 <= lo <= hi <= 16,
+        "max_fill": 0.1 <= self.max_fill <= 0.95,
+        "dt": 0 < self.dt <= 0.05,
+        "substeps": self.substeps >= 1,
+        "iterations": self.iterations >= 1,
+        "action_repeat": self.action_repeat >= 1,
+        "episode_length": self.episode_length >= 1,
+        "settle_steps": self.settle_steps >= 0,
+        "translation_bound": self.translation_bound > 0,
+        "rotation_bound": self.rotation_bound > 0,
+        "success_threshold": 0 <= self.success_threshold <= 1,
+        "rest_distance": 0.002 <= self.rest_distance <= 0.1,
+    }
+    for name, ok in checks.items():
+      if not ok:
+        raise ValueError(f"pour_water config: {name}={getattr(self, name)!r} is out of range")
+    if self.num_particles < self.max_water():
+      raise ValueError(
+          f"pour_water config: num_particles={self.num_particles} is below the largest water block "
+          f"water_dim_range={self.water_dim_range} can sample ({self.max_water()} particles)")
+    self.pbf().validate()
+    return self
+
+
+def default_config() -> Config:
+  return Config()
+
+
+@struct.dataclass
+class TaskParams:
+  """One sampled task configuration (all arrays; a leading batch dim when batched). Metres.
+
+  water_dims: (3,) int32 water block in particles (x, y, layers; SoftGym's dim_x, dim_z, dim_y).
+  num_water: () int32 valid particles = prod(water_dims).
+  box_size: (3,) pouring box interior length x, width y, wall height above the floor.
+  box_wall: () pouring box wall/floor thickness.
+  target_size: (3,) target box interior length, width, height. target_wall: () its thickness.
+  target_x: () x of the target floor centre (pouring box starts at x = 0).
+  init_pos: (3,) initial pivot (pouring box floor centre). init_rotvec: (3,) initial orientation.
+  """
+  water_dims: jax.Array
+  num_water: jax.Array
+  box_size: jax.Array
+  box_wall: jax.Array
+  target_size: jax.Array
+  target_wall: jax.Array
+  target_x: jax.Array
+  init_pos: jax.Array
+  init_rotvec: jax.Array
+
+
+@struct.dataclass
+class State:
+  """Env state. data: mjx.Data of the rigid scene; fluid: sim.Fluid; walls: colliders at the current
+  poses; step: () int32 policy steps taken; metrics: dict of scalars of the last policy step."""
+  data: Any
+  fluid: sim.Fluid
+  walls: sim.Walls
+  params: TaskParams
+  step: jax.Array
+  metrics: dict
+
+
+class PourWater:
+  """The pour-water environment. Construct through ``dense6d_jax.envs.make("pour_water", ...)``."""
+
+  def __init__(self, config: Config | None = None):
+    self.config = (config or default_config()).validate()
+    self._pbf = self.config.pbf()
+    mj_model = mujoco.MjModel.from_xml_string(_scene.mjcf())
+    tool_body = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, "tool")
+    assert mj_model.body_mocapid[tool_body] == 0, "tool must be mocap body 0"
+    order = [mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_GEOM, n) for n in
+             ["ground"] + [f"target_{k}" for k in ("floor", "wall_mx", "wall_px", "wall_my", "wall_py")]
+             + [f"tool_{k}" for k in ("floor", "wall_mx", "wall_px", "wall_my", "wall_py")]]
+    assert order == list(range(_scene.NUM_GEOMS)), order
+    self._tool_body = tool_body
+    self.mj_model = mj_model
+    self._mjx_model = mjx.put_model(mj_model)
+    owner = np.array([sim.OWNER_GROUND] + [sim.OWNER_TARGET] * 5 + [sim.OWNER_TOOL] * 5, np.int32)
+    self._owner = owner
+    c = self.config
+    self._bound = np.array([c.translation_bound] * 3 + [c.rotation_bound] * 3, np.float32) * c.action_repeat
+    self._dof_mask = (np.ones(6, np.float32) if c.dof == 6
+                      else np.array([1, 0, 1, 0, 1, 0], np.float32))
+
+  # ------------------------------------------------------------------ task sampling
+  def sample_params(self, key: jax.Array) -> TaskParams:
+    """SoftGym's PourWater variation (REFERENCE §1), z up, target toward +x."""
+    c = self.config
+    s = c.rest_distance
+    lo, hi = c.water_dim_range
+    k = jax.random.split(key, 8)
+    nx = jax.random.randint(k[0], (), lo, hi + 1)
+    ny = jax.random.randint(k[1], (), lo, hi + 1)
+    m = jnp.minimum(nx, ny)
+    large = jax.random.uniform(k[2]) >= 0.5
+    nz = jnp.where(large, 4 * m, (3.5 * m).astype(jnp.int32))
+    n = nx * ny * nz
+    v = n.astype(jnp.float32)
+    u = jax.random.uniform(k[3])
+    per_cell = v / ((nx + 1) * (ny + 1)).astype(jnp.float32)
+    height = jnp.where(large, per_cell * s / 3 + (m + u) * 0.001, per_cell * s / 2 + (u - 0.5) * 0.001)
+    lx = nx * s + 0.1
+    ly = ny * s + 0.1
+    wall = jnp.float32(0.02)
+    # Our PBF water keeps its rest density (FleX's settled denser): make the box tall enough.
+    layers = self._layers(lx, ly, wall, n)
+    water_h = layers * s + self._pbf.margin
+    height = jnp.maximum(height, water_h / c.max_fill)
+    t_height = height + jax.random.uniform(k[4]) * 0.1
+    t_wall = jax.random.uniform(k[5], (), minval=0.008, maxval=0.01)
+    dist = jax.random.uniform(k[6], (), minval=0.05, maxval=0.09) * m + (nx + 4) * s / 2
+    f32 = lambda a: jnp.asarray(a, jnp.float32)
+    return TaskParams(
+        water_dims=jnp.stack([nx, ny, nz]).astype(jnp.int32), num_water=n.astype(jnp.int32),
+        box_size=f32(jnp.stack([lx, ly, height])), box_wall=f32(wall),
+        target_size=f32(jnp.stack([nx * s + 0.07, ny * s + 0.07, t_height])), target_wall=f32(t_wall),
+        target_x=f32(dist), init_pos=f32(jnp.stack([0.0, 0.0, wall / 2])), init_rotvec=jnp.zeros(3, jnp.float32))
+
+  def _lattice_extent(self, lx, ly, wall):
+    s, m = self.config.rest_distance, self._pbf.margin * 1.2
+    nxl = jnp.floor((lx - 2 * m) / s).astype(jnp.int32) + 1
+    nyl = jnp.floor((ly - 2 * m) / s).astype(jnp.int32) + 1
+    return nxl, nyl, m
+
+  def _layers(self, lx, ly, wall, n):
+    nxl, nyl, _ = self._lattice_extent(lx, ly, wall)
+    return jnp.ceil(n / (nxl * nyl)).astype(jnp.float32)
+
+  # ------------------------------------------------------------------ rigid scene
+  def _model(self, params: TaskParams):
+    pos, size = _scene.geom_layout(params)
+    return self._mjx_model.replace(geom_pos=pos, geom_size=size)
+
+  def _walls(self, data, params: TaskParams) -> sim.Walls:
+    _, size = _scene.geom_layout(params)
+    return sim.Walls(center=data.geom_xpos, rot=data.geom_xmat.reshape(-1, 3, 3), half_size=size,
+                     owner=jnp.asarray(self._owner), valid=jnp.ones(_scene.NUM_GEOMS, bool))
+
+  def _allowed(self, pivot, rot, params: TaskParams):
+    """SoftGym's rejection: no overlap with the target box, nothing below the ground, inside the domain."""
+    hc, he = _geometry.hull(params.box_size, params.box_wall)
+    center = pivot + rot @ hc
+    signs = jnp.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], jnp.float32)
+    corners = center + (signs * he) @ rot.T
+    above = jnp.all(corners[:, 2] >= -1e-4)
+    lo = jnp.asarray(self._pbf.domain_lo) + 0.05
+    hi = jnp.asarray(self._pbf.domain_hi) - 0.05
+    in_domain = jnp.all((corners[:, :2] >= lo[:2]) & (corners[:, :2] <= hi[:2])) & jnp.all(corners[:, 2] <= hi[2])
+    tgt_e = jnp.stack([params.target_size[0] / 2 + params.target_wall,
+                       params.target_size[1] / 2 + params.target_wall,
+                       (params.target_size[2] + params.target_wall) / 2])
+    tgt_c = jnp.stack([params.target_x, 0.0, tgt_e[2]])
+    hit = _geometry.boxes_overlap(center, rot, he, tgt_c, jnp.eye(3), tgt_e)
+    return above & in_domain & ~hit
+
+  # ------------------------------------------------------------------ reset
+  def reset(self, key: jax.Array) -> State:
+    return self.reset_from_params(self.sample_params(key))
+
+  def reset_from_params(self, params: TaskParams) -> State:
+    """Water as a lattice on the pouring box floor, then ``settle_steps`` simulator steps at rest."""
+    c = self.config
+    s = c.rest_distance
+    model = self._model(params)
+    data = mjx.make_data(model)
+    data = data.replace(mocap_pos=params.init_pos[None],
+                        mocap_quat=_geometry.quat_from_rotvec(params.init_rotvec)[None])
+    data = mjx.kinematics(model, data)
+    nxl, nyl, m = self._lattice_extent(params.box_size[0], params.box_size[1], params.box_wall)
+    i = jnp.arange(c.num_particles, dtype=jnp.int32)
+    ix, iy, iz = i % nxl, (i // nxl) % nyl, i // (nxl * nyl)
+    local = jnp.stack([-params.box_size[0] / 2 + m + ix * s, -params.box_size[1] / 2 + m + iy * s,
+                       params.box_wall / 2 + m + iz * s], -1)
+    rot = data.xmat[self._tool_body].reshape(3, 3)
+    valid = i < params.num_water
+    pos = jnp.where(valid[:, None], local @ rot.T + data.xpos[self._tool_body], jnp.array([0.0, 0.0, -0.5]))
+    fluid = sim.Fluid(pos=pos.astype(jnp.float32), vel=jnp.zeros_like(pos, jnp.float32), valid=valid,
+                      overflow=jnp.int32(0))
+    walls = self._walls(data, params)
+    state = State(data=data, fluid=fluid, walls=walls, params=params, step=jnp.int32(0), metrics={})
+    zero = jnp.zeros(6, jnp.float32)
+    if c.settle_steps:
+      def body(st, _):
+        return self._sim_step(st, zero, model)[0], None
+      state, _ = jax.lax.scan(body, state, None, length=c.settle_steps)
+    state = state.replace(fluid=state.fluid.replace(overflow=jnp.int32(0)))
+    metrics = self._metrics(state, rejected=jnp.bool_(False), nan_action=jnp.bool_(False))
+    return state.replace(metrics=metrics)
+
+  # ------------------------------------------------------------------ step
+  def _sim_step(self, state: State, inc: jax.Array, model):
+    """One simulator step: move the mocap body by ``inc`` (6,) about the pivot unless rejected,
+    kinematics, then ``substeps`` PBF substeps with walls interpolated between the two poses."""
+    c = self.config
+    data = state.data
+    pivot, quat = data.mocap_pos[0], data.mocap_quat[0]
+    new_pivot = pivot + inc[:3]
+    new_quat = _geometry.quat_mul(_geometry.quat_from_rotvec(inc[3:]), quat)
+    new_quat = new_quat / jnp.linalg.norm(new_quat)
+    ok = self._allowed(new_pivot, _geometry.quat_to_mat(new_quat), state.params)
+    pivot = jnp.where(ok, new_pivot, pivot)
+    quat = jnp.where(ok, new_quat, quat)
+    data = mjx.kinematics(model, data.replace(mocap_pos=pivot[None], mocap_quat=quat[None]))
+    walls0 = state.walls
+    walls1 = self._walls(data, state.params)
+    sub_dt = c.dt / c.substeps
+
+    def lerp(a):  # wall pose a fraction a into the step (rotations blended linearly: tiny steps)
+      return walls1.replace(center=walls0.center + a * (walls1.center - walls0.center),
+                            rot=walls0.rot + a * (walls1.rot - walls0.rot))
+
+    def substep(k, fluid):
+      return sim.substep(fluid, lerp(k / c.substeps), lerp((k + 1) / c.substeps), sub_dt, self._pbf)
+
+    fluid = jax.lax.fori_loop(0, c.substeps, substep, state.fluid)
+    return state.replace(data=data, fluid=fluid, walls=walls1), ~ok
+
+  def _check_action(self, action):
+    action = jnp.asarray(action)
+    if action.shape != (6,):
+      raise ValueError(f"pour_water.step: action must have shape (6,) (t_x, t_y, t_z, r_x, r_y, r_z), "
+                       f"got {action.shape}; vmap over a batch")
+    if not jnp.issubdtype(action.dtype, jnp.floating):
+      raise ValueError(f"pour_water.step: action must be a float array (float32), got dtype {action.dtype}")
+    return action.astype(jnp.float32)
+
+  def step(self, state: State, action: jax.Array) -> State:
+    """One policy step. ``action`` (6,) float: world-frame delta about the pouring box floor centre
+    (t in m, axis-angle r in rad), clipped to ``bound * action_repeat`` and split into
+    ``action_repeat`` equal simulator-step increments. Non-finite components are replaced by 0 (no
+    motion) and flagged in ``metrics['nan_action']``."""
+    c = self.config
+    a = self._check_action(action)
+    finite = jnp.isfinite(a)
+    a = jnp.where(finite, a, 0.0) * self._dof_mask
+    a = jnp.clip(a, -self._bound, self._bound)
+    inc = a / c.action_repeat
+    model = self._model(state.params)
+    st = state.replace(fluid=state.fluid.replace(overflow=jnp.int32(0)))
+
+    def body(st, _):
+      return self._sim_step(st, inc, model)
+
+    st, rejected = jax.lax.scan(body, st, None, length=c.action_repeat)
+    st = st.replace(step=state.step + 1)
+    metrics = self._metrics(st, rejected=jnp.any(rejected), nan_action=~jnp.all(finite))
+    return st.replace(metrics=metrics)
+
+  # ------------------------------------------------------------------ observations of the state
+  def tool_pose(self, state: State):
+    """Pouring box floor centre (3,) and rotation (3, 3), world frame."""
+    return state.data.xpos[self._tool_body], state.data.xmat[self._tool_body].reshape(3, 3)
+
+  def walls(self, state: State) -> sim.Walls:
+    """Every collider as an oriented box (W = 11: ground, target x5, pouring box x5), world frame."""
+    return state.walls
+
+  def water(self, state: State):
+    """Particle positions (P, 3) world frame and validity (P,) bool."""
+    return state.fluid.pos, state.fluid.valid
+
+  def water_in_boxes(self, state: State):
+    """(in_target (P,), in_tool (P,)) bool, SoftGym's tests: inside the box's outer hull up to its rim
+    (target: axis-aligned; pouring box: in its own frame)."""
+    p = state.params
+    pos = state.fluid.pos
+    e = jnp.stack([p.target_size[0] / 2 + p.target_wall, p.target_size[1] / 2 + p.target_wall])
+    in_target = ((jnp.abs(pos[:, 0] - p.target_x) <= e[0]) & (jnp.abs(pos[:, 1]) <= e[1])
+                 & (pos[:, 2] >= 0.0) & (pos[:, 2] <= p.target_size[2] + p.target_wall))
+    pivot, rot = self.tool_pose(state)
+    hc, he = _geometry.hull(p.box_size, p.box_wall)
+    loc = (pos - pivot) @ rot - hc
+    in_tool = jnp.all(jnp.abs(loc) <= he, axis=-1)
+    return in_target, in_tool
+
+  def _metrics(self, state: State, rejected, nan_action):
+    valid = state.fluid.valid
+    n = jnp.maximum(jnp.sum(valid), 1).astype(jnp.float32)
+    in_target, in_tool = self.water_in_boxes(state)
+    perf = jnp.sum(valid & in_target & ~in_tool) / n
+    spilled = jnp.sum(valid & ~in_target & ~in_tool) / n
+    bad = ~jnp.all(jnp.isfinite(state.fluid.pos) | ~valid[:, None])
+    return {
+        "performance": perf.astype(jnp.float32),
+        "spilled": spilled.astype(jnp.float32),
+        "in_tool": (jnp.sum(valid & in_tool) / n).astype(jnp.float32),
+        "success": (perf > self.config.success_threshold).astype(jnp.float32),
+        "overflow": state.fluid.overflow.astype(jnp.int32),
+        "rejected": jnp.asarray(rejected, jnp.float32),
+        "nan_action": jnp.asarray(nan_action, jnp.float32),
+        "nan": bad.astype(jnp.float32),
+    }
+
+  # ------------------------------------------------------------------ rollout
+  def rollout(self, state: State, policy_fn: Callable, policy_state: Any, num_steps: int):
+    """``num_steps`` policy steps under ``lax.scan``. ``policy_fn(env_state, policy_state) ->
+    (action (6,), policy_state)``. Returns (final_state, metrics dict of (num_steps,) arrays)."""
+    def body(carry, _):
+      st, ps = carry
+      action, ps = policy_fn(st, ps)
+      st = self.step(st, action)
+      return (st, ps), st.metrics
+
+    (state, _), metrics = jax.lax.scan(body, (state, policy_state), None, length=num_steps)
+    return state, metrics

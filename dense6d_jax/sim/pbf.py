@@ -1,0 +1,175 @@
+"""Position-based fluid (Macklin & Mueller 2013) for one particle set, pure JAX.
+
+One substep: predict (gravity), neighbour search on the predicted positions, ``iterations`` density
+constraint projections (with the s_corr tensile term) each followed by the swept wall projection,
+velocity from the position change, XSPH viscosity. Densities are normalised by the rest density of a
+cubic lattice at spacing ``rest_distance`` (so the lattice the env starts from is exactly at rest),
+and the constraint resists compression only (a free surface does not pull particles together).
+Everything works on one environment; batch with ``jax.vmap``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from dense6d_jax.sim import _grid
+from dense6d_jax.sim.walls import Walls, collide
+
+
+@dataclasses.dataclass(frozen=True)
+class PBFParams:
+  """Solver settings (static, hashable). Units: metres, seconds.
+
+  Defaults are FleX's as SoftGym uses them (REFERENCE §1): rest distance 0.01815 m, 2 substeps of a
+  1/100 s step, 4 iterations; kernel and relaxation from the measured prototype (REFERENCE §5).
+  """
+  rest_distance: float = 0.01815     # s: lattice spacing at rest density
+  kernel_ratio: float = 0.6          # s / h
+  iterations: int = 4
+  relaxation: float = 0.1            # eps = relaxation / h^2 (CFM of the constraint)
+  scorr_k: float = 0.001             # s_corr = -scorr_k h^2 (W(r)/W(dq))^n
+  scorr_n: int = 4
+  scorr_dq: float = 0.2              # dq = scorr_dq * h
+  xsph_c: float = 0.05
+  gravity: float = -9.8              # along z
+  margin_ratio: float = 0.5          # collision radius = margin_ratio * rest_distance
+  row_capacity: int = 36             # slots per 3-cell stencil row (12 per cell)
+  max_neighbours: int = 48
+  domain_lo: tuple[float, float, float] = (-1.0, -1.0, -0.05)
+  domain_hi: tuple[float, float, float] = (2.5, 1.0, 2.0)
+
+  @property
+  def h(self) -> float:
+    return self.rest_distance / self.kernel_ratio
+
+  @property
+  def margin(self) -> float:
+    return self.margin_ratio * self.rest_distance
+
+  @property
+  def grid(self) -> tuple[int, int, int]:
+    return _grid.grid_shape(self.domain_lo, self.domain_hi, self.h)
+
+  def validate(self) -> None:
+    checks = {
+        "rest_distance": self.rest_distance > 0,
+        "kernel_ratio": 0 < self.kernel_ratio < 1,
+        "iterations": self.iterations >= 1,
+        "relaxation": self.relaxation > 0,
+        "scorr_k": self.scorr_k >= 0,
+        "scorr_n": self.scorr_n >= 1,
+        "scorr_dq": 0 < self.scorr_dq < 1,
+        "xsph_c": 0 <= self.xsph_c <= 1,
+        "margin_ratio": self.margin_ratio >= 0,
+        "row_capacity": self.row_capacity >= 1,
+        "max_neighbours": self.max_neighbours >= 1,
+        "domain_hi": all(h > l for h, l in zip(self.domain_hi, self.domain_lo)),
+    }
+    for name, ok in checks.items():
+      if not ok:
+        raise ValueError(f"PBF setting {name}={getattr(self, name)!r} is out of range")
+    self.grid  # raises on int32 overflow
+
+
+def _poly6(r2, h):
+  return 315.0 / (64.0 * math.pi * h**9) * jnp.maximum(h * h - r2, 0.0) ** 3
+
+
+def rest_density(params: PBFParams) -> float:
+  """Poly6 density (unit masses) of an infinite cubic lattice at spacing s, float64 NumPy."""
+  s, h = params.rest_distance, params.h
+  n = int(math.ceil(h / s))
+  k = np.arange(-n, n + 1)
+  g = np.stack(np.meshgrid(k, k, k, indexing="ij"), -1).reshape(-1, 3) * s
+  r2 = np.sum(g * g, -1)
+  w = 315.0 / (64.0 * math.pi * h**9) * np.maximum(h * h - r2, 0.0) ** 3
+  return float(np.sum(w))
+
+
+@struct.dataclass
+class Fluid:
+  """Particle state of one environment.
+
+  pos, vel: (P, 3) float32, world frame, m and m/s. valid: (P,) bool (padding particles are frozen and
+  invisible to the others). overflow: () int32 neighbour candidates lost since it was last zeroed.
+  """
+  pos: jax.Array
+  vel: jax.Array
+  valid: jax.Array
+  overflow: jax.Array
+
+
+def density(pos, valid, params: PBFParams):
+  """Normalised density rho/rho0 of each particle, (P,) (brute-force-checkable diagnostic)."""
+  nbr, mask, _ = _grid.find_neighbours(
+      pos, valid, h=params.h, domain_lo=params.domain_lo, shape=params.grid,
+      row_capacity=params.row_capacity, max_neighbours=params.max_neighbours)
+  h = params.h
+  r2 = sum((pos[:, a, None] - pos[:, a][nbr]) ** 2 for a in range(3))
+  w = jnp.where(mask, _poly6(r2, h), 0.0)
+  return (jnp.sum(w, 1) + _poly6(0.0, h)) / rest_density(params)
+
+
+def substep(fluid: Fluid, walls0: Walls, walls1: Walls, dt: float, params: PBFParams) -> Fluid:
+  """Advance one PBF substep of length ``dt`` (s); walls move from pose ``walls0`` to ``walls1``."""
+  h = params.h
+  rho0 = rest_density(params)
+  w_self = 315.0 / (64.0 * math.pi * h**9) * h**6 / rho0
+  c_poly = 315.0 / (64.0 * math.pi * h**9) / rho0
+  c_spiky = -45.0 / (math.pi * h**6) / rho0
+  eps = params.relaxation / (h * h)
+  dq2 = (params.scorr_dq * h) ** 2
+  w_dq = c_poly * (h * h - dq2) ** 3
+  scorr_k = params.scorr_k * h * h
+
+  valid = fluid.valid
+  x = fluid.pos
+  v = jnp.where(valid[:, None], fluid.vel + jnp.array([0.0, 0.0, params.gravity], x.dtype) * dt, 0.0)
+  p = x + v * dt
+  lo = jnp.asarray(params.domain_lo, x.dtype)
+  hi = jnp.asarray(params.domain_hi, x.dtype)
+  p = jnp.where(valid[:, None], jnp.clip(collide(x, p, walls0, walls1, params.margin, valid), lo, hi), x)
+
+  nbr, mask, lost = _grid.find_neighbours(
+      p, valid, h=h, domain_lo=params.domain_lo, shape=params.grid,
+      row_capacity=params.row_capacity, max_neighbours=params.max_neighbours)
+
+  def pair_terms(px, py, pz):
+    dx = px[:, None] - px[nbr]
+    dy = py[:, None] - py[nbr]
+    dz = pz[:, None] - pz[nbr]
+    r2 = dx * dx + dy * dy + dz * dz
+    near = mask & (r2 < h * h)
+    r = jnp.sqrt(jnp.maximum(r2, 1e-20))
+    w = jnp.where(near, c_poly * (h * h - r2) ** 3, 0.0)
+    g = jnp.where(near, c_spiky * (h - r) ** 2 / r, 0.0)  # grad_i W_ij = g * (p_i - p_j)
+    return dx, dy, dz, r2, w, g
+
+  def iteration(_, p):
+    px, py, pz = p[:, 0], p[:, 1], p[:, 2]
+    dx, dy, dz, r2, w, g = pair_terms(px, py, pz)
+    rho = jnp.sum(w, 1) + w_self
+    c = jnp.maximum(rho - 1.0, 0.0)
+    gix, giy, giz = jnp.sum(g * dx, 1), jnp.sum(g * dy, 1), jnp.sum(g * dz, 1)
+    denom = gix * gix + giy * giy + giz * giz + jnp.sum(g * g * r2, 1) + eps
+    lam = jnp.where(valid, -c / denom, 0.0)
+    scorr = -scorr_k * (w / w_dq) ** params.scorr_n
+    coef = (lam[:, None] + lam[nbr] + scorr) * g
+    dp = jnp.stack([jnp.sum(coef * dx, 1), jnp.sum(coef * dy, 1), jnp.sum(coef * dz, 1)], -1)
+    q = p + jnp.where(valid[:, None], dp, 0.0)
+    q = jnp.clip(collide(x, q, walls0, walls1, params.margin, valid), lo, hi)
+    return jnp.where(valid[:, None], q, x)
+
+  p = jax.lax.fori_loop(0, params.iterations, iteration, p)
+  v = (p - x) / dt
+  # XSPH viscosity on the new velocities.
+  _, _, _, _, w, _ = pair_terms(p[:, 0], p[:, 1], p[:, 2])
+  dv = jnp.stack([jnp.sum(w * (v[:, a][nbr] - v[:, a][:, None]), 1) for a in range(3)], -1)
+  v = jnp.where(valid[:, None], v + params.xsph_c * dv, 0.0)
+  return Fluid(pos=p, vel=v, valid=valid, overflow=fluid.overflow + lost)
