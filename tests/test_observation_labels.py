@@ -69,3 +69,36 @@ def test_labels_vmap():
                              jnp.asarray(classes[b], jnp.float32), jnp.asarray(mask[b]),
                              jnp.asarray(pivot[b], jnp.float32))
     np.testing.assert_allclose(f[b], one, atol=1e-7)
+
+
+def test_flow_label_equals_simulated_displacement():
+  """Observe, take one policy step in the real simulator, recompute the same box-local surface points:
+  each tool point's displacement equals its flow label (and the pivot's equals t), to float32 tolerance."""
+  from dense6d_jax import envs  # the simulator (issue #2)
+  env = envs.make("pour_water", dof=6, water_dim_range=(4, 4), num_particles=256, settle_steps=2)
+  n, m = 257, 16  # 10 walls x 16 + up to 256 water candidates; pivot + 256 sampled
+
+  @jax.jit
+  def one_step(key, action):
+    state = env.reset(key)
+    obs = observation.observe(env, state, jax.random.key(3), n, m)
+    index, sub_mask = observation.subsample(jax.random.key(3), observation.candidates(env, state, m).valid, n - 1)
+    nxt = env.step(state, action)
+    after = observation.candidates(env, nxt, m).points[index]
+    pivot_after, _ = env.tool_pose(nxt)
+    return obs, sub_mask, after, pivot_after, nxt.metrics["rejected"]
+
+  # within the per-policy-step bounds (0.08 m, 0.12 rad), upward so the move is not rejected
+  actions = [np.array([0.03, -0.02, 0.05, 0.05, -0.1, 0.08]), np.array([-0.05, 0.04, 0.07, -0.11, 0.0, 0.02])]
+  for i, a in enumerate(actions):
+    a = jnp.asarray(a, jnp.float32)
+    obs, sub_mask, after, pivot_after, rejected = one_step(jax.random.key(i), a)
+    assert float(rejected) == 0.0
+    pivot = obs.points[0]
+    flow = np.asarray(labels.flow_labels(a, obs.points, obs.classes, obs.mask, pivot))
+    tool = np.asarray(labels.tool_mask(obs.classes, obs.mask))[1:]
+    assert tool.sum() > 20 and np.asarray(obs.classes)[1:, 2].sum() > 20  # tool and water both observed
+    disp = np.asarray(after) - np.asarray(obs.points[1:])
+    np.testing.assert_allclose(disp[tool], flow[1:][tool], atol=2e-5)
+    np.testing.assert_allclose(np.asarray(pivot_after) - np.asarray(pivot), np.asarray(a[:3]), atol=2e-6)
+    assert np.all(np.asarray(sub_mask) == np.asarray(obs.mask[1:]))
