@@ -1,0 +1,1 @@
+"""Neural networks: `pointnet2` (PointNet++ segmentation backbone)."""

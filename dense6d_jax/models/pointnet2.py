@@ -1,0 +1,400 @@
+"""PointNet++ segmentation backbone (Flax linen) with ToolFlowNet's sizes.
+
+Architecture (Qi et al. 2017, as in PyG's `pointnet2_segmentation.py`, which ToolFlowNet copies):
+
+  SA1   FPS ratio 0.5,  ball r 0.2, K 64, MLP [F+3 -> 64, 64, 128], max over the ball
+  SA2   FPS ratio 0.25, ball r 0.4, K 64, MLP [128+3 -> 128, 128, 256], max
+  SA3   global: MLP [256+3 -> 256, 512, 1024] on (features, position), max over all points
+  FP3   global feature broadcast (k = 1 from one point) ++ SA2 -> MLP [256, 256]
+  FP2   3-NN inverse-squared-distance interpolation ++ SA1 -> MLP [256, 128]
+  FP1   3-NN interpolation ++ input features -> MLP [128, 128, 128]
+  head  MLP [128, 128, D], dropout 0.5 after each hidden layer, no normalisation
+
+Every MLP's last layer is linear (PyG's `plain_last`); hidden layers are Dense -> norm -> ReLU.
+Grouping concatenates neighbour features with neighbour-minus-centre positions.
+
+Units. Positions enter the network as `points * config.position_scale`, and radii are in those units.
+ToolFlowNet stored clouds multiplied by 250 but divided them back by 250 inside the network before
+PointNet++ ran (`PointNet2_Segm.forward`: `data.pos /= self.scale_pcl_val`), so its radii 0.2 / 0.4
+are metres; the default `position_scale = 1.0` keeps that.
+
+Fixed shapes. N points per cloud with a validity mask. SA1 keeps S1 = ceil(0.5 N) FPS slots, SA2
+keeps S2 = ceil(0.25 S1); of those, the first ceil(ratio x valid count) are real (PyG's ratio applies
+to the real count; an FPS prefix is exactly FPS with fewer samples) and the rest are padding that the
+global max-pool and the interpolations ignore. Masked points never become centres, neighbours or
+interpolation sources, so they cannot change the outputs of valid points; their own outputs are 0.
+
+Precomputed indices. All sampling, grouping and kNN indices depend only on positions and mask.
+`precompute_indices` computes them for one cloud (vmap it over a dataset once); pass the batched
+result as `indices=` to skip FPS / ball query / kNN in every training step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import flax.linen as nn
+import flax.struct
+import jax
+import jax.numpy as jnp
+
+from dense6d_jax import ops
+
+_NORMS = ("layer", "none")
+_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+
+
+# --------------------------------------------------------------------------------------------------
+# Config
+# --------------------------------------------------------------------------------------------------
+
+def _check_widths(name: str, widths) -> None:
+  if not (isinstance(widths, tuple) and widths and all(isinstance(w, int) and w > 0
+                                                       for w in widths)):
+    raise ValueError(f"{name} must be a non-empty tuple of positive ints, got {widths!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class SetAbstractionConfig:
+  """One local set-abstraction level.
+
+  ratio: fraction of the previous level's points kept by FPS (0, 1].
+  radius: ball radius in network units (metres x position_scale).
+  max_neighbors: K, neighbours per ball (first K by index, PointNet++ / torch_cluster semantics).
+  mlp: output widths of the shared MLP applied to each (neighbour feature, relative position).
+  """
+  ratio: float
+  radius: float
+  max_neighbors: int
+  mlp: tuple[int, ...]
+
+  def __post_init__(self):
+    if not 0.0 < self.ratio <= 1.0:
+      raise ValueError(f"SetAbstractionConfig.ratio must be in (0, 1], got {self.ratio}")
+    if not self.radius > 0.0:
+      raise ValueError(f"SetAbstractionConfig.radius must be > 0, got {self.radius}")
+    if not (isinstance(self.max_neighbors, int) and self.max_neighbors >= 1):
+      raise ValueError(f"SetAbstractionConfig.max_neighbors must be an int >= 1, "
+                       f"got {self.max_neighbors!r}")
+    _check_widths("SetAbstractionConfig.mlp", self.mlp)
+
+
+@dataclasses.dataclass(frozen=True)
+class PointNet2Config:
+  """PointNet++ segmentation sizes. The defaults are ToolFlowNet's (REFERENCE.md section 2).
+
+  norm: "layer" (LayerNorm over channels, per point) or "none", on hidden layers of the SA/FP
+    MLPs. ToolFlowNet used PyG's BatchNorm there; LayerNorm needs no batch statistics, so the
+    network stays a pure function (no mutable collections, same in train and eval) and masked
+    points cannot leak into valid ones through batch statistics.
+  position_scale: positions are multiplied by this before the network; radii are in those units.
+  dtype: activation/compute dtype of the MLPs ("float32" or "bfloat16"); parameters, positions,
+    interpolation weights and the output stay float32.
+  """
+  sa1: SetAbstractionConfig = SetAbstractionConfig(0.5, 0.2, 64, (64, 64, 128))
+  sa2: SetAbstractionConfig = SetAbstractionConfig(0.25, 0.4, 64, (128, 128, 256))
+  global_mlp: tuple[int, ...] = (256, 512, 1024)
+  fp3_mlp: tuple[int, ...] = (256, 256)
+  fp2_mlp: tuple[int, ...] = (256, 128)
+  fp2_k: int = 3
+  fp1_mlp: tuple[int, ...] = (128, 128, 128)
+  fp1_k: int = 3
+  head_mlp: tuple[int, ...] = (128, 128)
+  dropout: float = 0.5
+  norm: str = "layer"
+  position_scale: float = 1.0
+  dtype: str = "float32"
+
+  def __post_init__(self):
+    for name in ("global_mlp", "fp3_mlp", "fp2_mlp", "fp1_mlp"):
+      _check_widths(f"PointNet2Config.{name}", getattr(self, name))
+    if not (isinstance(self.head_mlp, tuple) and all(isinstance(w, int) and w > 0
+                                                      for w in self.head_mlp)):
+      raise ValueError(f"PointNet2Config.head_mlp must be a tuple of positive ints, "
+                       f"got {self.head_mlp!r}")
+    for name in ("fp2_k", "fp1_k"):
+      v = getattr(self, name)
+      if not (isinstance(v, int) and v >= 1):
+        raise ValueError(f"PointNet2Config.{name} must be an int >= 1, got {v!r}")
+    if not 0.0 <= self.dropout < 1.0:
+      raise ValueError(f"PointNet2Config.dropout must be in [0, 1), got {self.dropout}")
+    if self.norm not in _NORMS:
+      raise ValueError(f"PointNet2Config.norm must be one of {_NORMS}, got {self.norm!r}")
+    if not self.position_scale > 0.0:
+      raise ValueError(f"PointNet2Config.position_scale must be > 0, got {self.position_scale}")
+    if self.dtype not in _DTYPES:
+      raise ValueError(f"PointNet2Config.dtype must be one of {tuple(_DTYPES)}, got {self.dtype!r}")
+
+  def replace(self, **changes) -> "PointNet2Config":
+    """A copy with fields changed; unknown names raise ValueError naming them."""
+    unknown = sorted(set(changes) - {f.name for f in dataclasses.fields(self)})
+    if unknown:
+      raise ValueError(f"unknown PointNet2Config field(s) {unknown}; valid: "
+                       f"{[f.name for f in dataclasses.fields(self)]}")
+    return dataclasses.replace(self, **changes)
+
+  def sizes(self, num_points: int) -> tuple[int, int]:
+    """Static sample counts (S1, S2) for clouds of `num_points` slots."""
+    s1 = _num_samples(self.sa1.ratio, num_points)
+    return s1, _num_samples(self.sa2.ratio, s1)
+
+
+def default_config() -> PointNet2Config:
+  """ToolFlowNet's PointNet++ sizes (radii in metres, LayerNorm, float32)."""
+  return PointNet2Config()
+
+
+PRESETS: dict[str, PointNet2Config] = {
+    "default": PointNet2Config(),
+    # CPU tests and quick training: same structure, ~16x fewer channels, K = 16.
+    "small": PointNet2Config(
+        sa1=SetAbstractionConfig(0.5, 0.2, 16, (16, 16, 32)),
+        sa2=SetAbstractionConfig(0.25, 0.4, 16, (32, 32, 64)),
+        global_mlp=(64, 128, 256),
+        fp3_mlp=(64, 64),
+        fp2_mlp=(64, 32),
+        fp1_mlp=(32, 32, 32),
+        head_mlp=(32, 32),
+    ),
+}
+
+
+def _num_samples(ratio: float, n):
+  """ceil(ratio * n) (torch_cluster's fps count), for a Python int or a traced int array."""
+  if isinstance(n, int):
+    return max(1, math.ceil(ratio * n - 1e-4))
+  return jnp.ceil(ratio * n.astype(jnp.float32) - 1e-4).astype(jnp.int32)
+
+
+# --------------------------------------------------------------------------------------------------
+# Sampling / grouping indices
+# --------------------------------------------------------------------------------------------------
+
+@flax.struct.dataclass
+class PointNet2Indices:
+  """Every data-dependent index of the network for one cloud (add a leading batch dim for a batch).
+
+  sa1_centers (S1,) int32 into the N input points; sa1_valid (S1,) bool (padding slots repeat slot 0)
+  sa1_neighbors (S1, K1) int32 into the N input points (ball query, padding repeats the first)
+  sa2_centers (S2,) int32 into the S1 SA1 centres; sa2_valid (S2,) bool
+  sa2_neighbors (S2, K2) int32 into the S1 SA1 centres
+  fp2_neighbors (S1, fp2_k) int32: nearest valid SA2 centres of each SA1 centre
+  fp1_neighbors (N, fp1_k) int32: nearest valid SA1 centres of each input point
+  (A kNN slot is real iff its position < the number of valid sources; interpolation weights are
+  recomputed from positions, which is cheap.)
+  """
+  sa1_centers: jax.Array
+  sa1_valid: jax.Array
+  sa1_neighbors: jax.Array
+  sa2_centers: jax.Array
+  sa2_valid: jax.Array
+  sa2_neighbors: jax.Array
+  fp2_neighbors: jax.Array
+  fp1_neighbors: jax.Array
+
+
+def _sample(pos, mask, ratio):
+  s = _num_samples(ratio, pos.shape[0])
+  idx, valid = ops.farthest_point_sample(pos, s, mask)
+  valid = valid & (jnp.arange(s) < _num_samples(ratio, jnp.sum(mask, dtype=jnp.int32)))
+  return jnp.where(valid, idx, idx[0]), valid
+
+
+def precompute_indices(points: jax.Array, mask: jax.Array | None,
+                       config: PointNet2Config) -> PointNet2Indices:
+  """All sampling/grouping/kNN indices of the network for ONE cloud.
+
+  Args:
+    points: (N, 3) float, world frame, metres.
+    mask: (N,) bool, True for real points (None: all real).
+    config: the network's config (ratios, radii, K, k, position_scale are used).
+
+  Returns:
+    PointNet2Indices for this cloud. For a dataset: `jax.vmap(lambda p, m: precompute_indices(p, m,
+    cfg))(points, mask)`; the network accepts the batched pytree as `indices=`.
+  """
+  if jnp.ndim(points) != 2 or jnp.shape(points)[-1] != 3:
+    raise ValueError(f"points must have shape (N, 3) (one cloud; vmap for a batch), "
+                     f"got {jnp.shape(points)}")
+  n = points.shape[0]
+  if mask is None:
+    mask = jnp.ones((n,), bool)
+  elif jnp.shape(mask) != (n,):
+    raise ValueError(f"mask must have shape ({n},), got {jnp.shape(mask)}")
+  mask = jnp.asarray(mask, bool)
+  s1, s2 = config.sizes(n)
+  if s1 < config.fp1_k or s2 < config.fp2_k:
+    raise ValueError(f"N = {n} points give S1 = {s1}, S2 = {s2} samples, fewer than the kNN sizes "
+                     f"fp1_k = {config.fp1_k}, fp2_k = {config.fp2_k}; use more points")
+  pos = jax.lax.stop_gradient(jnp.asarray(points, jnp.float32)) * config.position_scale
+  c1, v1 = _sample(pos, mask, config.sa1.ratio)
+  p1 = ops.gather(pos, c1)
+  nb1, _ = ops.ball_query(pos, p1, config.sa1.radius, config.sa1.max_neighbors, mask)
+  c2, v2 = _sample(p1, v1, config.sa2.ratio)
+  p2 = ops.gather(p1, c2)
+  nb2, _ = ops.ball_query(p1, p2, config.sa2.radius, config.sa2.max_neighbors, v1)
+  fp2, _ = ops.knn_indices(p2, p1, config.fp2_k, v2)
+  fp1, _ = ops.knn_indices(p1, pos, config.fp1_k, v1)
+  return PointNet2Indices(sa1_centers=c1, sa1_valid=v1, sa1_neighbors=nb1, sa2_centers=c2,
+                          sa2_valid=v2, sa2_neighbors=nb2, fp2_neighbors=fp2, fp1_neighbors=fp1)
+
+
+# --------------------------------------------------------------------------------------------------
+# Network
+# --------------------------------------------------------------------------------------------------
+
+_bgather = jax.vmap(ops.gather)  # (B, N, C), (B, ...) -> (B, ..., C)
+
+
+def _knn_weights(src_pos, dst_pos, idx, src_valid):
+  """(B, M, 3), (B, N, 3), (B, N, k), (B, M) -> normalised weights (B, N, k) float32."""
+  k = idx.shape[-1]
+  valid = jnp.arange(k) < jnp.sum(src_valid, axis=-1, dtype=jnp.int32)[:, None, None]
+  valid = jnp.broadcast_to(valid, idx.shape)
+  return jax.vmap(ops.interpolation_weights)(src_pos, dst_pos, idx, valid)
+
+
+def _interpolate(feats, idx, weights):
+  """(B, M, C) features, (B, N, k) indices and weights -> (B, N, C)."""
+  return jnp.einsum("bnk,bnkc->bnc", weights.astype(feats.dtype), _bgather(feats, idx))
+
+
+class _SplitDense(nn.Module):
+  """Dense(concat(a_i, b_i)) computed as Dense_a(a) + Dense_b(b), so each part can be projected at
+  the resolution where it is cheapest (per point before a gather, or once per cloud before a
+  broadcast). Mathematically identical to one Dense on the concatenation."""
+  features: int
+  dtype: Any
+
+  @nn.compact
+  def __call__(self, a, b):
+    ya = nn.Dense(self.features, use_bias=False, dtype=self.dtype, name="a")(a)
+    yb = nn.Dense(self.features, dtype=self.dtype, name="b")(b)
+    return ya, yb
+
+
+class _MLP(nn.Module):
+  """Dense -> [norm] -> ReLU [-> dropout] per hidden layer; last layer linear unless `act_last`.
+
+  If `first_done`, the input is already the first layer's pre-activation (from a _SplitDense)."""
+  widths: tuple[int, ...]
+  norm: str
+  dtype: Any
+  dropout: float = 0.0
+  act_last: bool = False
+  first_done: bool = False
+
+  @nn.compact
+  def __call__(self, x, train: bool = False):
+    for i, w in enumerate(self.widths):
+      if not (i == 0 and self.first_done):
+        x = nn.Dense(w, dtype=self.dtype, name=f"dense_{i}")(x)
+      if i == len(self.widths) - 1 and not self.act_last:
+        break
+      if self.norm == "layer":
+        x = nn.LayerNorm(dtype=self.dtype, name=f"norm_{i}")(x)
+      x = nn.relu(x)
+      if self.dropout > 0.0:
+        x = nn.Dropout(self.dropout, deterministic=not train)(x)
+    return x
+
+
+class _SetAbstraction(nn.Module):
+  """Local SA: per centre, shared MLP over (neighbour feature, neighbour - centre position), max."""
+  cfg: SetAbstractionConfig
+  norm: str
+  dtype: Any
+
+  @nn.compact
+  def __call__(self, feats, pos, centers, neighbors):
+    """feats (B, M, C), pos (B, M, 3), centers (B, S), neighbors (B, S, K) -> (B, S, mlp[-1])."""
+    center_pos = _bgather(pos, centers)                                  # (B, S, 3)
+    rel = _bgather(pos, neighbors) - center_pos[:, :, None, :]            # (B, S, K, 3)
+    width = self.cfg.mlp[0]
+    if feats.shape[-1] >= width:
+      # Project the features per point first, then gather: saves a (B S K, C) x (C, width) matmul.
+      ya, yb = _SplitDense(width, self.dtype, name="dense_0")(feats, rel)
+      h = _bgather(ya, neighbors) + yb
+    else:
+      # Few input channels (SA1: one-hot classes): gather the raw inputs, which need no gradient.
+      ya, yb = _SplitDense(width, self.dtype, name="dense_0")(_bgather(feats, neighbors), rel)
+      h = ya + yb
+    h = _MLP(self.cfg.mlp, self.norm, self.dtype, first_done=True, name="mlp")(h)
+    return jnp.max(h, axis=2), center_pos
+
+
+class PointNet2Seg(nn.Module):
+  """PointNet++ segmentation network: per-point D outputs.
+
+  Attributes:
+    config: PointNet2Config (see `PRESETS`).
+    out_dim: D, output channels per point.
+
+  Call: `net.apply(variables, points, features, mask, indices=None, train=False,
+  rngs={"dropout": key})`
+    points (B, N, 3) float32 world frame, metres; features (B, N, F) (one-hot classes, F = 3);
+    mask (B, N) bool; indices: None (computed inside, FPS included) or a PointNet2Indices with a
+    leading batch dim from `precompute_indices`; train: enables dropout (needs the "dropout" rng).
+  Returns (B, N, D) float32, in the same units the loss trains it in; rows of masked points are 0.
+  """
+  config: PointNet2Config
+  out_dim: int
+
+  @nn.compact
+  def __call__(self, points, features, mask, indices: PointNet2Indices | None = None,
+               train: bool = False):
+    cfg = self.config
+    if jnp.ndim(points) != 3 or jnp.shape(points)[-1] != 3:
+      raise ValueError(f"points must have shape (B, N, 3), got {jnp.shape(points)}")
+    b, n, _ = points.shape
+    if jnp.ndim(features) != 3 or jnp.shape(features)[:2] != (b, n):
+      raise ValueError(f"features must have shape ({b}, {n}, F), got {jnp.shape(features)}")
+    if jnp.shape(mask) != (b, n):
+      raise ValueError(f"mask must have shape ({b}, {n}), got {jnp.shape(mask)}")
+    if not (isinstance(self.out_dim, int) and self.out_dim >= 1):
+      raise ValueError(f"out_dim must be an int >= 1, got {self.out_dim!r}")
+    dtype = _DTYPES[cfg.dtype]
+    mask = jnp.asarray(mask, bool)
+    if indices is None:
+      indices = jax.vmap(lambda p, m: precompute_indices(p, m, cfg))(points, mask)
+    else:
+      s1, s2 = cfg.sizes(n)
+      want = {"sa1_centers": (b, s1), "sa1_neighbors": (b, s1, cfg.sa1.max_neighbors),
+              "sa2_centers": (b, s2), "sa2_neighbors": (b, s2, cfg.sa2.max_neighbors),
+              "fp2_neighbors": (b, s1, cfg.fp2_k), "fp1_neighbors": (b, n, cfg.fp1_k)}
+      for name, shape in want.items():
+        if getattr(indices, name).shape != shape:
+          raise ValueError(f"indices.{name} has shape {getattr(indices, name).shape}, expected "
+                           f"{shape} for B = {b}, N = {n} and this config")
+    pos = jax.lax.stop_gradient(jnp.asarray(points, jnp.float32)) * cfg.position_scale
+    x0 = jnp.asarray(features, dtype)
+
+    # ---- encoder -----------------------------------------------------------------------------
+    x1, p1 = _SetAbstraction(cfg.sa1, cfg.norm, dtype, name="sa1")(
+        x0, pos, indices.sa1_centers, indices.sa1_neighbors)              # (B, S1, C1), (B, S1, 3)
+    x2, p2 = _SetAbstraction(cfg.sa2, cfg.norm, dtype, name="sa2")(
+        x1, p1, indices.sa2_centers, indices.sa2_neighbors)               # (B, S2, C2), (B, S2, 3)
+    h = _MLP(cfg.global_mlp, cfg.norm, dtype, name="sa3")(
+        jnp.concatenate([x2, p2.astype(dtype)], axis=-1))                  # (B, S2, C3)
+    v2 = indices.sa2_valid
+    g = jnp.max(jnp.where(v2[..., None], h, -jnp.inf), axis=1)            # (B, C3)
+    g = jnp.where(jnp.any(v2, axis=1)[:, None], g, 0.0)
+
+    # ---- decoder -----------------------------------------------------------------------------
+    # FP3: k = 1 from the single global point = broadcast; project g once per cloud.
+    ya, yb = _SplitDense(cfg.fp3_mlp[0], dtype, name="fp3_dense_0")(g, x2)
+    y2 = _MLP(cfg.fp3_mlp, cfg.norm, dtype, first_done=True, name="fp3")(ya[:, None, :] + yb)
+    w2 = _knn_weights(p2, p1, indices.fp2_neighbors, v2)
+    y1 = _MLP(cfg.fp2_mlp, cfg.norm, dtype, name="fp2")(
+        jnp.concatenate([_interpolate(y2, indices.fp2_neighbors, w2), x1], axis=-1))
+    w1 = _knn_weights(p1, pos, indices.fp1_neighbors, indices.sa1_valid)
+    y0 = _MLP(cfg.fp1_mlp, cfg.norm, dtype, name="fp1")(
+        jnp.concatenate([_interpolate(y1, indices.fp1_neighbors, w1), x0], axis=-1))
+
+    # ---- head (no normalisation, dropout after each hidden layer, as ToolFlowNet's) -----------
+    y = _MLP(cfg.head_mlp, "none", dtype, dropout=cfg.dropout, act_last=True, name="head")(
+        y0, train=train)
+    out = nn.Dense(self.out_dim, dtype=jnp.float32, name="out")(y)
+    return jnp.where(mask[..., None], out, 0.0)

@@ -1,0 +1,211 @@
+"""PointNet++ backbone: a NumPy float64 forward pass as reference, mask invariance, precomputed
+indices, no retracing."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dense6d_jax.models import pointnet2
+from test_ops import _ball_ref, _fps_ref, _knn_ref  # brute-force float64 point-op references
+
+CFG = pointnet2.PRESETS["small"]
+B, N, F = 2, 64, 3
+
+
+def _batch(seed, n_valid=(N, 40)):
+  rng = np.random.default_rng(seed)
+  pts = rng.uniform(-0.25, 0.25, size=(B, N, 3)).astype(np.float32)
+  feats = np.eye(3, dtype=np.float32)[rng.integers(0, 3, size=(B, N))]
+  mask = np.zeros((B, N), bool)
+  for b, nv in enumerate(n_valid):
+    mask[b, rng.permutation(N)[:nv]] = True
+  return pts, feats, mask
+
+
+_precompute = jax.jit(jax.vmap(lambda p, m: pointnet2.precompute_indices(p, m, CFG)))
+TRACES = []  # one entry per trace of `apply`
+
+
+@pytest.fixture(scope="module")
+def model():
+  net = pointnet2.PointNet2Seg(config=CFG, out_dim=6)
+  pts, feats, mask = _batch(0)
+  variables = jax.jit(net.init)({"params": jax.random.key(0)}, pts, feats, mask,
+                                indices=_precompute(pts, mask))
+
+  @jax.jit
+  def apply(variables, pts, feats, mask, indices=None):
+    TRACES.append(indices is None)
+    return net.apply(variables, pts, feats, mask, indices=indices)
+
+  return net, variables, apply
+
+
+# ----------------------------------------------------------------------------- float64 reference
+
+def _dense(p, x):
+  y = x @ np.asarray(p["kernel"], np.float64)
+  return y + np.asarray(p["bias"], np.float64) if "bias" in p else y
+
+
+def _ln(p, x, eps=1e-6):
+  mu = x.mean(-1, keepdims=True)
+  var = ((x - mu) ** 2).mean(-1, keepdims=True)
+  return (x - mu) / np.sqrt(var + eps) * np.asarray(p["scale"]) + np.asarray(p["bias"])
+
+
+def _mlp(p, x, widths, first=None, norm=True, act_last=False):
+  for i in range(len(widths)):
+    x = first if (i == 0 and first is not None) else _dense(p[f"dense_{i}"], x)
+    if i == len(widths) - 1 and not act_last:
+      break
+    x = np.maximum(_ln(p[f"norm_{i}"], x) if norm else x, 0.0)
+  return x
+
+
+def _ceil(r, n):
+  return int(np.ceil(r * n - 1e-4))
+
+
+def _reference_forward(params, pts, feats, mask, cfg):
+  """One cloud, float64, straight from the PointNet++ definition (concatenations, no tricks)."""
+  pos = np.asarray(pts, np.float64) * cfg.position_scale
+  x0 = np.asarray(feats, np.float64)
+  n = len(pos)
+  s1 = _ceil(cfg.sa1.ratio, n)
+  c1, v1 = _fps_ref(pos, s1, mask)
+  v1 &= np.arange(s1) < _ceil(cfg.sa1.ratio, mask.sum())
+  p1 = pos[c1]
+  nb1, _ = _ball_ref(pos, p1, cfg.sa1.radius, cfg.sa1.max_neighbors, mask)
+  s2 = _ceil(cfg.sa2.ratio, s1)
+  c2, v2 = _fps_ref(p1, s2, v1)
+  v2 &= np.arange(s2) < _ceil(cfg.sa2.ratio, v1.sum())
+  p2 = p1[c2]
+  nb2, _ = _ball_ref(p1, p2, cfg.sa2.radius, cfg.sa2.max_neighbors, v1)
+
+  def sa(p, feats_src, pos_src, centers_pos, nb, widths):
+    grouped = np.concatenate([feats_src[nb], pos_src[nb] - centers_pos[:, None]], -1)
+    w = np.concatenate([np.asarray(p["dense_0"]["a"]["kernel"]), np.asarray(p["dense_0"]["b"]["kernel"])])
+    first = grouped @ w + np.asarray(p["dense_0"]["b"]["bias"])
+    return _mlp(p["mlp"], None, widths, first=first).max(1)
+
+  x1 = sa(params["sa1"], x0, pos, p1, nb1, cfg.sa1.mlp)
+  x2 = sa(params["sa2"], x1, p1, p2, nb2, cfg.sa2.mlp)
+  h = _mlp(params["sa3"], np.concatenate([x2, p2], -1), cfg.global_mlp)
+  g = h[v2].max(0)
+  cat = np.concatenate([np.broadcast_to(g, (s2, g.size)), x2], -1)
+  w = np.concatenate([np.asarray(params["fp3_dense_0"]["a"]["kernel"]),
+                      np.asarray(params["fp3_dense_0"]["b"]["kernel"])])
+  y2 = _mlp(params["fp3"], None, cfg.fp3_mlp, first=cat @ w + np.asarray(params["fp3_dense_0"]["b"]["bias"]))
+  _, i2 = _knn_ref(p2, y2, p1, cfg.fp2_k, v2)
+  y1 = _mlp(params["fp2"], np.concatenate([_knn_ref(p2, y2, p1, cfg.fp2_k, v2)[1], x1], -1), cfg.fp2_mlp)
+  y0 = _mlp(params["fp1"], np.concatenate([_knn_ref(p1, y1, pos, cfg.fp1_k, v1)[1], x0], -1), cfg.fp1_mlp)
+  y = _mlp(params["head"], y0, cfg.head_mlp, norm=False, act_last=True)
+  return np.where(mask[:, None], _dense(params["out"], y), 0.0)
+
+
+def test_matches_float64_reference(model):
+  net, variables, apply = model
+  pts, feats, mask = _batch(1)  # cloud 0 full, cloud 1 with 40 of 64 points valid
+  out = np.asarray(apply(variables, pts, feats, mask))
+  assert out.shape == (B, N, 6) and np.isfinite(out).all()
+  for b in range(B):
+    want = _reference_forward(variables["params"], pts[b], feats[b], mask[b], CFG)
+    np.testing.assert_allclose(out[b], want, rtol=2e-4, atol=2e-5)
+
+
+def test_masked_points_do_not_change_valid_outputs(model):
+  net, variables, apply = model
+  pts, feats, mask = _batch(2)
+  rng = np.random.default_rng(3)
+  pts2 = np.where(mask[..., None], pts, rng.uniform(-0.3, 0.3, size=pts.shape)).astype(np.float32)
+  feats2 = np.where(mask[..., None], feats, rng.normal(size=feats.shape)).astype(np.float32)
+  out1 = np.asarray(apply(variables, pts, feats, mask))
+  out2 = np.asarray(apply(variables, pts2, feats2, mask))
+  np.testing.assert_array_equal(out1[mask], out2[mask])
+  assert not out1[~mask].any()
+
+
+def test_precomputed_indices_equal_computed_inside(model):
+  net, variables, apply = model
+  pts, feats, mask = _batch(4)
+  inside = apply(variables, pts, feats, mask)
+  given = apply(variables, pts, feats, mask, indices=_precompute(pts, mask))
+  np.testing.assert_array_equal(np.asarray(inside), np.asarray(given))
+
+
+def test_indices_semantics_few_valid_points():
+  # 7 valid points of 64: SA1 keeps ceil(0.5 * 7) = 4 real centres of 32 slots, SA2 ceil(0.25 * 4) = 1.
+  pts, _, masks = _batch(5)
+  mask = np.zeros(N, bool)
+  mask[[3, 9, 20, 21, 40, 41, 63]] = True
+  masks[0] = mask
+  idx = jax.tree.map(lambda x: x[0], _precompute(pts, masks))
+  v1, c1 = np.asarray(idx.sa1_valid), np.asarray(idx.sa1_centers)
+  assert v1.sum() == 4 and v1[:4].all() and mask[c1].all()
+  assert (c1[4:] == c1[0]).all()
+  want_c1, _ = _fps_ref(pts[0].astype(np.float64), 32, mask)
+  np.testing.assert_array_equal(c1[:4], want_c1[:4])
+  assert np.asarray(idx.sa2_valid).sum() == 1
+  assert mask[np.asarray(idx.sa1_neighbors)].all()
+  assert v1[np.asarray(idx.sa2_neighbors)].all()
+  # kNN from the 4 real SA1 centres: the 3 nearest are real centres.
+  assert v1[np.asarray(idx.fp1_neighbors)].all()
+
+
+def test_gradients_finite_and_mask_free(model):
+  net, variables, apply = model
+  pts, feats, mask = _batch(6)
+  idx = _precompute(pts, mask)
+
+  def loss(params):
+    out = net.apply({"params": params}, pts, feats, mask, indices=idx, train=True,
+                    rngs={"dropout": jax.random.key(0)})
+    return jnp.sum(out ** 2)
+
+  grads = jax.jit(jax.grad(loss))(variables["params"])
+  leaves = jax.tree.leaves(grads)
+  assert all(np.isfinite(np.asarray(g)).all() for g in leaves)
+  assert sum(float(jnp.abs(g).sum()) for g in leaves) > 0.0
+
+
+def test_no_retrace_with_same_shapes(model):
+  net, variables, apply = model
+  for seed in (8, 9, 10):
+    pts, feats, mask = _batch(seed, n_valid=(seed * 5, N))
+    jax.block_until_ready(apply(variables, pts, feats, mask))
+    jax.block_until_ready(apply(variables, pts, feats, mask, indices=_precompute(pts, mask)))
+  assert TRACES.count(True) == 1 and TRACES.count(False) == 1, TRACES
+
+
+def test_bad_inputs_and_config_errors(model):
+  net, variables, apply = model
+  pts, feats, mask = _batch(0)
+  shape_only = lambda *a, **k: jax.eval_shape(lambda: net.apply(variables, *a, **k))
+  with pytest.raises(ValueError, match="features must have shape"):
+    shape_only(pts, feats[:, :10], mask)
+  with pytest.raises(ValueError, match="mask must have shape"):
+    shape_only(pts, feats, mask[:, :10])
+  with pytest.raises(ValueError, match="points must have shape"):
+    jax.eval_shape(lambda: pointnet2.precompute_indices(pts, None, CFG))
+  idx = _precompute(pts, mask)
+  with pytest.raises(ValueError, match="indices.sa1_neighbors"):
+    shape_only(pts, feats, mask, indices=idx.replace(sa1_neighbors=idx.sa1_neighbors[..., :3]))
+  with pytest.raises(ValueError, match="unknown PointNet2Config field"):
+    CFG.replace(widths=3)
+  with pytest.raises(ValueError, match="norm must be one of"):
+    CFG.replace(norm="batch")
+  with pytest.raises(ValueError, match="ratio"):
+    pointnet2.SetAbstractionConfig(1.5, 0.2, 8, (8,))
+
+
+def test_presets():
+  assert pointnet2.default_config() == pointnet2.PRESETS["default"]
+  d = pointnet2.default_config()
+  assert (d.sa1.ratio, d.sa1.radius, d.sa1.max_neighbors, d.sa1.mlp) == (0.5, 0.2, 64, (64, 64, 128))
+  assert (d.sa2.ratio, d.sa2.radius, d.sa2.max_neighbors, d.sa2.mlp) == (0.25, 0.4, 64, (128, 128, 256))
+  assert (d.global_mlp, d.fp3_mlp, d.fp2_mlp, d.fp1_mlp) == ((256, 512, 1024), (256, 256), (256, 128), (128, 128, 128))
+  assert d.sizes(2000) == (1000, 250)
