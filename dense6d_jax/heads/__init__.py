@@ -1,0 +1,58 @@
+"""Action heads: pure functions from a backbone's per-point output to a loss and an action.
+
+  >>> from dense6d_jax import heads
+  >>> head = heads.get("rp_dense")                 # or get("flow", consistency_weight=0.2)
+  >>> head.out_dim                                 # channels the backbone must produce
+  6
+  >>> loss, metrics = head.loss(outputs, batch)    # outputs (B, N, out_dim); batch: points,
+  ...                                              # classes, mask, action, pivot (BUILD_NOTES)
+  >>> a = head.action(out_n, points, classes, mask, key)   # (6,) = (t [m], r [rad]) about point 0
+
+Heads are frozen dataclasses (hashable: pass them to `jax.jit` as static arguments). Every head
+has `trans_scale` [m per unit] and `rot_scale` [rad per unit]: the network regresses quantities
+divided by these, and `head.normalizer` is the single object that encodes labels and decodes
+outputs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+from dense6d_jax.heads._common import Normalizer
+from dense6d_jax.heads.dense import DenseHead, LWPHead
+from dense6d_jax.heads.flow import FlowHead
+
+__all__ = ["get", "names", "Normalizer", "FlowHead", "DenseHead", "LWPHead"]
+
+_REGISTRY = {
+    "flow": FlowHead,
+    "sfp_single": functools.partial(DenseHead, name="sfp_single", train_on="pivot", select="pivot"),
+    "rp_dense": functools.partial(DenseHead, name="rp_dense", train_on="dense", select="random"),
+    "sfp_dense": functools.partial(DenseHead, name="sfp_dense", train_on="dense", select="pivot"),
+    "lwp_dense": LWPHead,
+}
+# Fields that define a registered variant; overriding them would make the name lie.
+_FIXED = {"name", "train_on", "select", "out_dim"}
+
+
+def names() -> tuple[str, ...]:
+  """Registered head names."""
+  return tuple(_REGISTRY)
+
+
+def get(name: str, **overrides):
+  """The head called `name`, with optional config overrides (e.g. trans_scale=0.01).
+
+  Raises:
+    ValueError: unknown name (the message lists `names()`), or an unknown / fixed override.
+  """
+  if name not in _REGISTRY:
+    raise ValueError(f"unknown head {name!r}; valid heads: {', '.join(names())}")
+  ctor = _REGISTRY[name]
+  cls = ctor.func if isinstance(ctor, functools.partial) else ctor
+  allowed = {f.name for f in dataclasses.fields(cls) if f.init} - _FIXED
+  bad = sorted(set(overrides) - allowed)
+  if bad:
+    raise ValueError(f"head {name!r}: unknown option(s) {bad}; valid options: {sorted(allowed)}")
+  return ctor(**overrides)
