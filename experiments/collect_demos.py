@@ -26,10 +26,26 @@ _ENV = flags.DEFINE_string("env", "", "Env config overrides, key=value,... (merg
 _OVERWRITE = flags.DEFINE_bool("overwrite", False, "Replace an existing dataset at --out.")
 
 
+def _split_top_level(text: str) -> list[str]:
+  """Split on commas outside brackets, so ``a=(4,4),b=1`` gives two items."""
+  items, depth, cur = [], 0, []
+  for ch in text:
+    depth += ch in "([{"
+    depth -= ch in ")]}"
+    if ch == "," and depth == 0:
+      items.append("".join(cur))
+      cur = []
+    else:
+      cur.append(ch)
+  items.append("".join(cur))
+  return [s.strip() for s in items if s.strip()]
+
+
 def parse_overrides(text: str) -> dict:
-  """``"a=1,b=x"`` -> ``{"a": 1, "b": "x"}``; values are Python literals or bare strings."""
+  """``"a=1,b=x,c=(4,4)"`` -> ``{"a": 1, "b": "x", "c": (4, 4)}``; values are Python literals or bare
+  strings."""
   out = {}
-  for item in filter(None, (s.strip() for s in text.split(","))):
+  for item in _split_top_level(text):
     key, sep, value = item.partition("=")
     if not sep or not key.strip():
       raise ValueError(f"override {item!r} is not of the form key=value")

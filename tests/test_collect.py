@@ -191,12 +191,54 @@ def test_bad_config(tmp_path, kw, match):
 
 
 def test_cli_config():
-  cfg = collect_demos.build_config("paper", 7, "batch_size=5,keep_failed=True", "dim_x=4,name=abc")
+  cfg = collect_demos.build_config("paper", 7, "batch_size=5,keep_failed=True", "dim_x=4,name=abc,r=(4, 6)")
   assert (cfg.num_demos, cfg.batch_size, cfg.keep_failed) == (7, 5, True)
-  assert cfg.env == {"dim_x": 4, "name": "abc"}
+  assert cfg.env == {"dim_x": 4, "name": "abc", "r": (4, 6)}
   with pytest.raises(ValueError, match="unknown CollectConfig field 'bogus'"):
     collect_demos.build_config("paper", None, "bogus=1", "")
   with pytest.raises(ValueError, match="'batch_size' expects int"):
     collect_demos.build_config("paper", None, "batch_size=2.5", "")
   with pytest.raises(ValueError, match="key=value"):
     collect_demos.build_config("paper", None, "batch_size", "")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The real pour-water env, end to end through the CLI's config path.
+
+def test_collect_real_env_end_to_end(tmp_path):
+  """2 demos on the smallest water block, through the CLI's config parsing. The demonstrator needs the full
+  100-step episode to pour, which costs minutes on a 2-core CPU, so this smoke test keeps failed episodes
+  (keep_failed=True) and runs 10 policy steps; success filtering is tested on the toy env above."""
+  cfg = collect_demos.build_config(
+      "paper", 2, "num_test_demos=1,num_eval=2,num_steps=10,batch_size=2,num_points=128,points_per_wall=16,"
+      "keep_failed=True,eval_demonstrator=False",
+      "water_dim_range=(4,4),num_particles=256,settle_steps=0")
+  lines = []
+  path = collect.collect(cfg, tmp_path / "demos", log=lines.append)
+  ds = dataset.load(path)
+  assert ds.train["points"].shape == (20, 128, 3) and ds.test["points"].shape == (10, 128, 3)
+  assert ds.meta["env_config"] == {"water_dim_range": [4, 4], "num_particles": 256, "settle_steps": 0}
+  assert json.loads((path / "meta.json").read_text())["env_config_full"]["num_particles"] == 256
+  counts = ds.train["classes"][ds.train["mask"]].sum(0)
+  assert np.all(counts > 0)  # tool, target and water all observed
+  np.testing.assert_array_equal(ds.train["points"][:, 0], ds.train["pivot"])
+  # actions within the env's per-policy-step bounds and 3-DoF (t_x, t_z, r_y), so recorded == applied
+  c = ds.meta["env_config_full"]
+  bound = np.array([c["translation_bound"]] * 3 + [c["rotation_bound"]] * 3) * c["action_repeat"]
+  assert np.all(np.abs(ds.train["action"]) <= bound + 1e-7)
+  np.testing.assert_array_equal(ds.train["action"][:, [1, 3, 5]], 0.0)
+  # the pivot moves by the action's translation whenever the move was not rejected
+  a, piv, rej = ds.train["action"], ds.train["pivot"], ds.train["rejected"]
+  for i in range(len(a) - 1):
+    if ds.train["episode"][i] == ds.train["episode"][i + 1] and not rej[i]:
+      np.testing.assert_allclose(piv[i + 1] - piv[i], a[i, :3], atol=2e-6)
+  eval_params = ds.eval_params
+  assert np.shape(eval_params.box_size) == (2, 3)
+  states = jax.jit(jax.vmap(ds_env_reset(ds)))(eval_params)
+  assert np.shape(states.step) == (2,)
+  assert any("episodes/s" in l for l in lines)
+
+
+def ds_env_reset(ds):
+  from dense6d_jax import envs
+  return envs.make(ds.meta["env_name"], **ds.meta["env_config"]).reset_from_params

@@ -103,14 +103,14 @@ class _Progress:
     self.name, self.wanted, self.log = name, wanted, log
     self.t0 = time.perf_counter()
 
-  def update(self, kept: int, attempted: int) -> None:
+  def update(self, kept: int, attempted: int, succeeded: int, mean_performance: float) -> None:
     dt = time.perf_counter() - self.t0
     rate = attempted / dt if dt > 0 else float("nan")
     keep_rate = kept / dt if dt > 0 else 0.0
-    eta = (self.wanted - min(kept, self.wanted)) / keep_rate if keep_rate > 0 else float("inf")
-    self.log(f"[{self.name}] kept {min(kept, self.wanted)}/{self.wanted} | attempted {attempted} "
-             f"({kept / max(attempted, 1):.0%} success) | {rate:.2f} episodes/s | elapsed {dt:.1f}s | "
-             f"ETA {eta:.1f}s")
+    eta = f"{(self.wanted - kept) / keep_rate:.1f}s" if keep_rate > 0 else "? (none kept yet)"
+    self.log(f"[{self.name}] kept {kept}/{self.wanted} | attempted {attempted} "
+             f"(success {succeeded / max(attempted, 1):.0%}, mean performance {mean_performance:.2f}) | "
+             f"{rate:.2f} episodes/s | elapsed {dt:.1f}s | ETA {eta}")
 
 
 def _run_split(name: str, rollout, cfg: CollectConfig, start: int, wanted: int,
@@ -120,6 +120,7 @@ def _run_split(name: str, rollout, cfg: CollectConfig, start: int, wanted: int,
   max_attempts = min(max_attempts, cfg.seed_range)
   kept: list[dict[str, np.ndarray]] = []
   num_kept = attempted = 0
+  perf_sum, succeeded = 0.0, 0
   prog = _Progress(name, wanted, log)
   while num_kept < wanted:
     if attempted >= max_attempts:
@@ -129,6 +130,8 @@ def _run_split(name: str, rollout, cfg: CollectConfig, start: int, wanted: int,
     seeds = np.arange(start + attempted, start + attempted + cfg.batch_size, dtype=np.int32)
     rec = jax.device_get(rollout(jnp.asarray(seeds)))
     attempted += cfg.batch_size
+    perf_sum += float(np.sum(rec["performance"]))
+    succeeded += int(np.sum(rec["success"]))
     take = np.ones(cfg.batch_size, bool) if cfg.keep_failed else np.asarray(rec["success"], bool)
     take = take & (np.cumsum(take) <= wanted - num_kept)
     if take.any():
@@ -136,7 +139,7 @@ def _run_split(name: str, rollout, cfg: CollectConfig, start: int, wanted: int,
       rec["seed"] = seeds[take]
       kept.append(rec)
       num_kept += int(take.sum())
-    prog.update(num_kept, attempted)
+    prog.update(num_kept, attempted, succeeded, perf_sum / attempted)
   rec = {k: np.concatenate([r[k] for r in kept]) for k in kept[0]}
   e, t, n = rec["points"].shape[:3]
   split = {
@@ -151,7 +154,8 @@ def _run_split(name: str, rollout, cfg: CollectConfig, start: int, wanted: int,
       "episode_success": rec["success"],
       "episode_performance": rec["performance"],
   }
-  stats = {"attempted": attempted, "kept": e, "seeds_used": [start, start + attempted],
+  stats = {"attempted": attempted, "succeeded": succeeded, "kept": e,
+           "mean_performance": round(perf_sum / attempted, 4), "seeds_used": [start, start + attempted],
            "run_s": round(time.perf_counter() - prog.t0, 3),
            "episodes_per_s": round(attempted / max(time.perf_counter() - prog.t0, 1e-9), 3)}
   return split, stats
