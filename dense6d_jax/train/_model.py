@@ -8,7 +8,7 @@ PointNet++ sampling/grouping `indices` (a pytree with leading dim B) or None.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -64,19 +64,11 @@ class Model:
 
 def _backbone_config(config: TrainConfig):
   from dense6d_jax.models import pointnet2
-  if config.backbone == "default":
-    cfg = pointnet2.default_config()
-  elif config.backbone in getattr(pointnet2, "PRESETS", {}):
-    cfg = pointnet2.PRESETS[config.backbone]
-    cfg = cfg() if callable(cfg) else cfg
-  else:
-    names = ["default", *getattr(pointnet2, "PRESETS", {})]
-    raise ValueError(f"unknown backbone {config.backbone!r}; valid backbones: {', '.join(names)}")
+  if config.backbone not in pointnet2.PRESETS:
+    raise ValueError(f"unknown backbone {config.backbone!r}; valid backbones: {', '.join(pointnet2.PRESETS)}")
+  cfg = pointnet2.PRESETS[config.backbone]
   if config.backbone_overrides:
-    try:
-      cfg = dataclasses.replace(cfg, **dict(config.backbone_overrides))
-    except TypeError as e:
-      raise ValueError(f"bad backbone_overrides {dict(config.backbone_overrides)}: {e}") from None
+    cfg = cfg.replace(**dict(config.backbone_overrides))  # unknown field -> ValueError naming it
   return cfg
 
 
@@ -89,5 +81,3 @@ def build_model(config: TrainConfig) -> Model:
   net = pointnet2.PointNet2Seg(config=bb, out_dim=head.out_dim)
   return Model(net=net, head=head, backbone_config=bb)
 
-
-PolicyFn = Callable[[Any, jax.Array], jax.Array]

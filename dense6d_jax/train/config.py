@@ -27,6 +27,7 @@ HEAD_NAMES = ("flow", "sfp_single", "rp_dense", "sfp_dense", "lwp_dense")
 
 # Fields that may differ when a run is resumed on an existing work directory: they change how long or how
 # often things happen, not what one training step computes.
+_MAPPING_FIELDS = ("env", "backbone_overrides", "collect_overrides")
 RESUMABLE_FIELDS = frozenset({"epochs", "eval_every", "ckpt_every", "max_to_keep", "log_every", "preset"})
 
 
@@ -43,17 +44,20 @@ class TrainConfig:
     batch_size: minibatch size (per seed; sharded over the local devices, so it must divide by them).
     epochs: passes over the training split; an epoch is floor(M / batch_size) minibatches of a fresh
       permutation (the remainder is dropped so every step has the same shape).
-    num_demos: demonstrations to collect when the dataset is absent.
+    num_demos: successful training demonstrations to collect when the dataset is absent.
+    num_test_demos: held-out demonstrations (the "testing loss" split).
     num_points: points N per observation (point 0 is the pivot, BUILD_NOTES "Observation").
-    data_seed: seed of demo collection and the held-out configurations (shared by all training seeds).
+    num_steps: policy steps per episode, for the demos and the evaluation rollouts alike.
     dataset: path of the demo dataset; "" -> `data/demos_<hash of the data fields>`.
     collect: collect the demos when the dataset is absent (else: error naming the path).
-    env: overrides for `envs.make("pour_water", **env)` (e.g. fewer particles).
+    collect_overrides: further `data.collect.CollectConfig` fields (e.g. batch_size, keep_failed).
+    env: overrides for `envs.make("pour_water", **env)` (e.g. fewer particles). The demos and the
+      evaluation use the same env.
     backbone: `pointnet2.PRESETS` name ("default" = ToolFlowNet's sizes).
     backbone_overrides: field overrides applied to that backbone config.
     eval_every: evaluate (rollouts + split losses) every this many epochs, and at the end; 0 = only at the end.
-    num_eval: held-out configurations rolled out (the dataset's `.eval_params[:num_eval]`).
-    eval_steps: policy steps per evaluation episode.
+    num_eval: held-out configurations rolled out (the dataset's `.eval_params[:num_eval]`); 0 = no
+      rollouts (the evaluations report the split losses only).
     eval_batch_size: samples per chunk when computing the split losses.
     ckpt_every: save a checkpoint every this many epochs (and at the end).
     max_to_keep: checkpoints kept in the work directory.
@@ -70,10 +74,12 @@ class TrainConfig:
   epochs: int = 500
   # Data.
   num_demos: int = 100
+  num_test_demos: int = 10
   num_points: int = 2000
-  data_seed: int = 0
+  num_steps: int = 100
   dataset: str = ""
   collect: bool = True
+  collect_overrides: Mapping[str, Any] = dataclasses.field(default_factory=dict)
   env: Mapping[str, Any] = dataclasses.field(default_factory=dict)
   # Model.
   backbone: str = "default"
@@ -81,7 +87,6 @@ class TrainConfig:
   # Evaluation.
   eval_every: int = 25
   num_eval: int = 25
-  eval_steps: int = 100
   eval_batch_size: int = 64
   # Checkpoints and logging.
   ckpt_every: int = 25
@@ -96,6 +101,7 @@ class TrainConfig:
     d = dataclasses.asdict(self)
     d["env"] = dict(self.env)
     d["backbone_overrides"] = dict(self.backbone_overrides)
+    d["collect_overrides"] = dict(self.collect_overrides)
     return d
 
   @classmethod
@@ -106,7 +112,7 @@ class TrainConfig:
     if unknown:
       raise ValueError(f"unknown config field(s) {unknown}; valid fields: {sorted(names)}")
     d = dict(d)
-    for k in ("env", "backbone_overrides"):  # JSON turns tuples into lists; the env wants tuples back
+    for k in _MAPPING_FIELDS:  # JSON turns tuples into lists; the env wants tuples back
       if k in d:
         d[k] = {n: tuple(v) if isinstance(v, list) else v for n, v in d[k].items()}
     return cls(**d)
@@ -119,9 +125,10 @@ class TrainConfig:
     """The dataset location: `dataset` if set, else a path keyed by the fields that shape the data."""
     if self.dataset:
       return self.dataset
-    key = json.dumps({"num_demos": self.num_demos, "num_points": self.num_points,
-                      "data_seed": self.data_seed, "env": dict(sorted(self.env.items())),
-                      "num_eval": self.num_eval}, sort_keys=True, default=str)
+    key = json.dumps({"num_demos": self.num_demos, "num_test_demos": self.num_test_demos,
+                      "num_points": self.num_points, "num_steps": self.num_steps, "num_eval": self.num_eval,
+                      "env": dict(self.env), "collect": dict(self.collect_overrides)},
+                     sort_keys=True, default=str)
     return f"data/demos_{hashlib.sha1(key.encode()).hexdigest()[:10]}"
 
 
@@ -129,13 +136,13 @@ def validate(c: TrainConfig) -> None:
   """Raises ValueError naming the first bad field."""
   if c.head not in HEAD_NAMES:
     raise ValueError(f"unknown head {c.head!r}; valid heads: {', '.join(HEAD_NAMES)}")
-  positive = ("num_seeds", "batch_size", "num_demos", "num_points", "num_eval", "eval_steps",
+  positive = ("num_seeds", "batch_size", "num_demos", "num_test_demos", "num_points", "num_steps",
               "eval_batch_size", "ckpt_every", "max_to_keep", "log_every")
   for name in positive:
     v = getattr(c, name)
     if not isinstance(v, int) or isinstance(v, bool) or v < 1:
       raise ValueError(f"config field {name!r} must be a positive integer, got {v!r}")
-  for name in ("epochs", "eval_every", "seed", "data_seed"):
+  for name in ("epochs", "eval_every", "seed", "num_eval"):
     v = getattr(c, name)
     if not isinstance(v, int) or isinstance(v, bool) or v < 0:
       raise ValueError(f"config field {name!r} must be a non-negative integer, got {v!r}")
@@ -143,7 +150,7 @@ def validate(c: TrainConfig) -> None:
     raise ValueError(f"config field 'lr' must be a positive number, got {c.lr!r}")
   if c.num_points < 2:
     raise ValueError(f"config field 'num_points' must be >= 2 (point 0 is the pivot), got {c.num_points}")
-  for name in ("env", "backbone_overrides"):
+  for name in _MAPPING_FIELDS:
     if not isinstance(getattr(c, name), Mapping):
       raise ValueError(f"config field {name!r} must be a mapping, got {getattr(c, name)!r}")
 
@@ -156,16 +163,17 @@ def _paper() -> TrainConfig:
 
 def _quick() -> TrainConfig:
   return TrainConfig(
-      preset="quick", lr=1e-3, batch_size=16, epochs=10, num_demos=8, num_points=256,
-      env={"dim_range": (4, 5)}, backbone="small", eval_every=0, num_eval=25, eval_steps=100,
-      ckpt_every=5, log_every=1)
+      preset="quick", lr=1e-3, batch_size=16, epochs=10, num_demos=8, num_test_demos=2, num_points=256,
+      env={"water_dim_range": (4, 5), "num_particles": 500}, backbone="small", eval_every=0, num_eval=25,
+      num_steps=100, ckpt_every=5, log_every=1)
 
 
 def _test() -> TrainConfig:
   return TrainConfig(
-      preset="test", lr=1e-3, batch_size=4, epochs=2, num_demos=2, num_points=64,
-      env={"dim_range": (4, 4)}, backbone="tiny", eval_every=0, num_eval=2, eval_steps=3,
-      eval_batch_size=8, ckpt_every=1, log_every=1)
+      preset="test", lr=1e-3, batch_size=4, epochs=2, num_demos=2, num_test_demos=1, num_points=64,
+      env={"water_dim_range": (3, 3), "num_particles": 108, "settle_steps": 10}, backbone="small",
+      collect_overrides={"keep_failed": True}, eval_every=0, num_eval=2, num_steps=3, eval_batch_size=8,
+      ckpt_every=1, log_every=1)
 
 
 PRESETS = {"paper": _paper, "quick": _quick, "test": _test}
@@ -231,7 +239,7 @@ def apply_overrides(config: TrainConfig, overrides: Sequence[str] | Mapping[str,
     if top not in fields:
       raise ValueError(f"unknown config field {top!r}; valid fields: {', '.join(sorted(fields))}")
     current = changes.get(top, getattr(config, top))
-    if top in ("env", "backbone_overrides"):
+    if top in _MAPPING_FIELDS:
       if sub:
         new = dict(current)
         new[sub] = value

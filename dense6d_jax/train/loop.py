@@ -9,6 +9,7 @@ metrics.jsonl, checkpoint every `ckpt_every`, evaluation every `eval_every`) -> 
 from __future__ import annotations
 
 import datetime
+import functools
 import json
 import os
 import platform
@@ -98,19 +99,23 @@ def get_dataset(config: TrainConfig, log: Callable[[str], None] = print):
       raise _inputs.DataError(f"dataset {path} does not exist (and collect=False)")
     log(f"dataset {path} is absent: collecting {config.num_demos} demos ...")
     t0 = time.perf_counter()
-    collect_dataset(config, path)
+    collect_dataset(config, path, log)
     log(f"collected the dataset in {time.perf_counter() - t0:.1f}s")
   return dataset_lib.load(path)
 
 
-def collect_dataset(config: TrainConfig, path: Path) -> None:
+def collect_dataset(config: TrainConfig, path: Path, log: Callable[[str], None] = print) -> None:
   """Collects `config.num_demos` demos (+ test demos and the held-out configurations) into `path`."""
-  from dense6d_jax.data import dataset as dataset_lib
-  collect = getattr(dataset_lib, "collect", None)
-  if collect is None:
-    raise _inputs.DataError(f"dataset {path} does not exist and dense6d_jax.data.dataset has no collector")
-  collect(path, env_overrides=dict(config.env), num_demos=config.num_demos, num_points=config.num_points,
-          num_eval=config.num_eval, seed=config.data_seed)
+  from dense6d_jax.data import collect as collect_lib
+  fields = dict(num_demos=config.num_demos, num_test_demos=config.num_test_demos, num_eval=config.num_eval,
+                num_steps=config.num_steps, num_points=config.num_points, env=dict(config.env),
+                batch_size=max(config.num_demos, config.num_test_demos) if config.num_demos <= 100 else 100)
+  fields.update(config.collect_overrides)
+  try:
+    cfg = collect_lib.CollectConfig(**fields)
+  except TypeError as e:
+    raise ValueError(f"bad collect_overrides {dict(config.collect_overrides)}: {e}") from None
+  collect_lib.collect(cfg, path, log=log)
 
 
 # ------------------------------------------------------------------------------------------------- evals
@@ -123,9 +128,8 @@ class Evaluator:
     self.config, self.eval_params, self.splits = config, eval_params, splits
     policy_fn = eval_lib.make_policy_fn(env, model, config.num_points)
     self._rollouts = jax.jit(lambda v, p, k: eval_lib.evaluate_rollouts(
-        env, policy_fn, v, p, k, config.eval_steps, stacked_seeds=True))
-    self._split_loss = jax.jit(jax.vmap(eval_lib.make_split_loss(model, config.eval_batch_size),
-                                        in_axes=(0, None)))
+        env, policy_fn, v, p, k, config.num_steps, stacked_seeds=True))
+    self._split_loss = _jitted_split_loss(model, config.eval_batch_size)
     # A fixed key: every evaluation of a run (and experiments.evaluate) sees the same noise.
     self.key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 0xE7A1)
     self.compiled = False
@@ -137,15 +141,20 @@ class Evaluator:
     for name, data in self.splits.items():
       losses = jax.device_get(self._split_loss(variables, data))
       out[f"{name}_loss"] = np.asarray(losses["loss"]).tolist()
-    final, _ = self._rollouts(variables, self.eval_params, self.key)
-    final = jax.device_get(final)
-    summ = eval_lib.summarize_rollouts(final)
-    out["success"] = summ["success"].tolist()
-    out["performance"] = summ["performance"].tolist()
+    if self.eval_params is not None:
+      final, _ = self._rollouts(variables, self.eval_params, self.key)
+      summ = eval_lib.summarize_rollouts(jax.device_get(final))
+      out["success"] = summ["success"].tolist()
+      out["performance"] = summ["performance"].tolist()
     out["eval_s"] = time.perf_counter() - t0
     out["first_eval_includes_compile"] = not self.compiled
     self.compiled = True
     return out
+
+
+@functools.lru_cache(maxsize=16)
+def _jitted_split_loss(model: Model, chunk: int):
+  return jax.jit(jax.vmap(eval_lib.make_split_loss(model, chunk), in_axes=(0, None)))
 
 
 # --------------------------------------------------------------------------------------------- main loop
@@ -174,7 +183,7 @@ def train_and_evaluate(config: TrainConfig, workdir: str | os.PathLike,
   _inputs.check_dataset(ds, config)
   from dense6d_jax import envs
   env = envs.make("pour_water", **dict(config.env))
-  eval_params = _inputs.check_eval_params(ds.eval_params, config.num_eval)
+  eval_params = _inputs.check_eval_params(ds.eval_params, config.num_eval) if config.num_eval else None
   t0 = time.perf_counter()
   train_data = _inputs.device_split(model, ds.train, repl)
   test_data = _inputs.device_split(model, ds.test, repl)
@@ -195,10 +204,9 @@ def train_and_evaluate(config: TrainConfig, workdir: str | os.PathLike,
   state = jax.device_put(state, repl)
 
   # ---- compile (timed apart)
-  epoch_fn = step_lib.make_train_epoch(model, tx, num_samples=num_samples, batch_size=config.batch_size,
-                                       mesh=mesh)
+  epoch_fn = step_lib.jitted_train_epoch(model, config.lr, num_samples, config.batch_size, mesh)
   t0 = time.perf_counter()
-  compiled = jax.jit(epoch_fn, donate_argnums=0).lower(state, train_data).compile()
+  compiled = epoch_fn.lower(state, train_data).compile()
   compile_s = time.perf_counter() - t0
   steps_per_epoch = num_samples // config.batch_size
   log(f"compiled the epoch ({steps_per_epoch} updates x {config.num_seeds} seed(s)) in {compile_s:.1f}s")
@@ -254,5 +262,27 @@ def train_and_evaluate(config: TrainConfig, workdir: str | os.PathLike,
 
 def _eval_line(epoch: int, ev: dict) -> str:
   f = lambda xs: " ".join(f"{x:.4g}" for x in xs)
-  return (f"eval epoch {epoch}: success {f(ev['success'])} | performance {f(ev['performance'])} | "
-          f"train loss {f(ev['train_loss'])} | test loss {f(ev['test_loss'])} | {ev['eval_s']:.1f}s")
+  roll = (f"success {f(ev['success'])} | performance {f(ev['performance'])} | " if "success" in ev
+          else "no rollouts (num_eval=0) | ")
+  return (f"eval epoch {epoch}: {roll}train loss {f(ev['train_loss'])} | test loss {f(ev['test_loss'])} | "
+          f"{ev['eval_s']:.1f}s")
+
+
+def evaluate_workdir(workdir: str | os.PathLike, epoch: int | None = None,
+                     log: Callable[[str], None] = print) -> dict:
+  """Evaluates checkpoint `epoch` (default: latest) of `workdir` exactly as training's evaluation does
+  (same dataset, held-out configurations and evaluation key); writes `WORKDIR/eval_<epoch>.json`."""
+  config, model, state, epoch = ckpt_lib.load_state(workdir, epoch)
+  ds = get_dataset(config, log)
+  _inputs.check_dataset(ds, config)
+  from dense6d_jax import envs
+  env = envs.make("pour_water", **dict(config.env))
+  eval_params = _inputs.check_eval_params(ds.eval_params, config.num_eval) if config.num_eval else None
+  splits = {name: _inputs.device_split(model, getattr(ds, name)) for name in ("train", "test")}
+  result = Evaluator(env, model, config, eval_params, splits)(state)
+  out = {"head": config.head, "epoch": epoch, "seeds": list(config.seeds), **result, "hardware": hardware(),
+         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+  ckpt_lib.write_text_atomic(Path(workdir) / f"eval_{epoch}.json",
+                             json.dumps(out, indent=2, default=_jsonable) + "\n")
+  log(_eval_line(epoch, result))
+  return out

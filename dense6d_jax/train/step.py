@@ -8,6 +8,7 @@ Every leaf of a `TrainState` carries a leading seed axis S.
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable
 
 import jax
@@ -42,13 +43,20 @@ class TrainState:
   bad_step: jax.Array
 
 
+@functools.lru_cache(maxsize=16)
 def make_optimizer(lr: float) -> optax.GradientTransformation:
-  """Adam with a constant learning rate (ToolFlowNet's optimiser)."""
+  """Adam with a constant learning rate (ToolFlowNet's optimiser); memoised so equal rates give the same
+  (hashable) object."""
   return optax.adam(lr)
 
 
 def init_state(model: Model, tx: optax.GradientTransformation, seeds, num_points: int) -> TrainState:
   """Stacked initial states, one per seed in `seeds` (leading axis len(seeds))."""
+  return _jitted_init(model, tx, num_points)(jnp.asarray(seeds, jnp.uint32))
+
+
+@functools.lru_cache(maxsize=16)
+def _jitted_init(model: Model, tx: optax.GradientTransformation, num_points: int):
 
   def init_one(seed):
     key = jax.random.PRNGKey(seed)
@@ -58,7 +66,7 @@ def init_state(model: Model, tx: optax.GradientTransformation, seeds, num_points
     return TrainState(params=params, model_state=variables, opt_state=tx.init(params), rng=k_rng,
                       step=jnp.zeros((), jnp.int32), bad_step=jnp.full((), -1, jnp.int32))
 
-  return jax.jit(jax.vmap(init_one))(jnp.asarray(seeds, jnp.uint32))
+  return jax.jit(jax.vmap(init_one))
 
 
 def _all_finite(tree) -> jax.Array:
@@ -148,3 +156,15 @@ def make_train_epoch(model: Model, tx: optax.GradientTransformation, *, num_samp
     return states, jax.tree.map(lambda x: jnp.mean(x, axis=0), metrics)
 
   return epoch
+
+
+@functools.lru_cache(maxsize=16)
+def jitted_train_epoch(model: Model, lr: float, num_samples: int, batch_size: int,
+                       mesh: Mesh | None = None) -> Callable:
+  """`jax.jit(make_train_epoch(...))` with the state donated, memoised on its (hashable) arguments.
+
+  Runs of the same model and shapes in one process (a table of seeds, tests, a resumed run) reuse the
+  jitted function, so XLA compiles it once.
+  """
+  fn = make_train_epoch(model, make_optimizer(lr), num_samples=num_samples, batch_size=batch_size, mesh=mesh)
+  return jax.jit(fn, donate_argnums=0)

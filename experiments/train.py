@@ -1,0 +1,72 @@
+r"""Train a policy by behaviour cloning, evaluate it, and keep everything in a work directory.
+
+  python -m experiments.train --head=rp_dense --preset=quick            # README main job, <= 15 min CPU
+  python -m experiments.train --head=flow --preset=paper --workdir=runs/flow_paper
+  python -m experiments.train --head=sfp_dense --preset=quick --set lr=3e-4 --config.epochs=20
+
+Only `--head`, `--preset` and `--workdir` are flags of their own; every other setting is a field of
+`dense6d_jax.train.TrainConfig`, overridden with `--set key=value` (repeatable) or `--config.key=value`
+(`--set env.water_dim_range=(4,5)` sets one env override). Running the same command again on the same work
+directory resumes from its latest checkpoint; a work directory of another config is refused. Exit status: 0
+on success, 1 on bad input (unknown head, missing or malformed dataset, work directory of another config)
+or a diverged (non-finite) loss, with the reason on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def parse_args(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
+  """(namespace with head/preset/workdir, the list of key=value config overrides)."""
+  p = argparse.ArgumentParser(prog="python -m experiments.train", description=__doc__.split("\n\n")[0],
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--head", default=None, help="action head: flow, sfp_single, rp_dense, sfp_dense, lwp_dense "
+                 "(default: the preset's)")
+  p.add_argument("--preset", default="quick", help="config preset: paper, quick, test (default: quick)")
+  p.add_argument("--workdir", default=None, help="work directory (default: runs/<preset>_<head>_s<seed>)")
+  p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
+  args, rest = p.parse_known_args(argv)
+  overrides = list(args.set)
+  for item in rest:
+    if item.startswith("--config."):
+      overrides.append(item[len("--config."):])
+    else:
+      p.error(f"unrecognised argument {item!r} (config fields are set with --set key=value or "
+              "--config.key=value)")
+  return args, overrides
+
+
+def build_config(args: argparse.Namespace, overrides: list[str]):
+  from dense6d_jax.train import config as config_lib
+  config = config_lib.get_preset(args.preset)
+  if args.head is not None:
+    overrides = [f"head={args.head}", *overrides]
+  return config_lib.apply_overrides(config, overrides)
+
+
+def main(argv: list[str] | None = None) -> int:
+  args, overrides = parse_args(argv)
+  try:
+    config = build_config(args, overrides)  # unknown head / field: ValueError, before jax is imported
+  except ValueError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 1
+  workdir = args.workdir or f"runs/{config.preset}_{config.head}_s{config.seed}"
+  from dense6d_jax.data.dataset import DatasetError
+  from dense6d_jax.train import loop
+  from dense6d_jax.train.checkpoint import WorkdirError
+  try:
+    summary = loop.train_and_evaluate(config, workdir)
+  except (ValueError, DatasetError, WorkdirError, loop.TrainingDiverged, FileNotFoundError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 1
+  if "success" in summary:
+    print(f"success rate {summary['success']} | performance {summary['performance']} "
+          f"({config.num_eval} held-out configs, epoch {summary['epoch']}) | workdir {workdir}")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
