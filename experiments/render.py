@@ -1,0 +1,142 @@
+r"""Render a scripted-demonstrator pour headless on the CPU (matplotlib Agg; no OpenGL needed).
+
+  python -m experiments.render --out=pour.gif                       # full config sampling, seed 0
+  python -m experiments.render --out=docs/pour.gif --still=docs/pour.png --particles=medium --stride=2
+  python -m experiments.render --out=/tmp/p.gif --particles=small --steps=3 --frames_dir=/tmp/frames
+
+Each frame: side view (x-z, the pouring plane) and a 3/4 3D view; walls are the env's colliders
+(``env.walls``, oriented boxes), particles coloured in the pouring box / in the target / spilled (the
+env's own tests, ``env.water_in_boxes``); the title has the policy step and the metrics. ``--out`` ending in
+.mp4 needs imageio-ffmpeg. ``--still`` also writes one frame as PNG (``--still_step``; default the frame
+with the most water outside both boxes, i.e. mid-pour).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import jax
+import numpy as np
+
+from dense6d_jax import envs, viz
+
+# particle presets: env overrides (P = particle slots)
+PARTICLES = {
+    "small": dict(water_dim_range=(4, 4), num_particles=256),    # 224-256 particles
+    "medium": dict(water_dim_range=(6, 6), num_particles=864),   # 756-864
+    "full": {},                                                  # the env default: SoftGym's 4..10 range
+}
+
+
+def choose_still(rec: dict) -> int:
+  """Frame index with the largest fraction of water outside both boxes (mid-pour); the last if none."""
+  airborne = 1.0 - rec["in_tool"] - rec["performance"]
+  return int(np.argmax(airborne)) if np.max(airborne) > 0 else rec["pos"].shape[0] - 1
+
+
+def render(out: str, *, particles: str = "full", seed: int = 0, steps: int | None = None, stride: int = 1,
+           fps: float = 10.0, still: str | None = None, still_step: int | None = None,
+           frames_dir: str | None = None, env_overrides: dict | None = None, log=print) -> dict:
+  """Run the demonstrator on the config sampled from ``seed`` and write the animation (and still).
+
+  Returns a summary dict: frames drawn, final metrics, record / draw seconds, the still frame's step,
+  and ``recording`` (the ``viz.record_pour`` arrays).
+  """
+  if particles not in PARTICLES:
+    raise ValueError(f"unknown particle preset {particles!r}; choose from {sorted(PARTICLES)}")
+  if stride < 1:
+    raise ValueError(f"stride must be >= 1, got {stride}")
+  if not out.lower().endswith((".gif", ".mp4")):
+    raise ValueError(f"--out must end in .gif or .mp4, got {out!r}")
+  if still is not None and not still.lower().endswith(".png"):
+    raise ValueError(f"--still must end in .png, got {still!r}")
+  env = envs.make("pour_water", **{**PARTICLES[particles], **(env_overrides or {})})
+  params = env.sample_params(jax.random.key(seed))
+  t0 = time.perf_counter()
+  rec = viz.record_pour(env, params, steps)
+  t_rec = time.perf_counter() - t0
+  n_valid = int(rec["valid"].sum())
+  log(f"recorded {rec['pos'].shape[0] - 1} policy steps, {n_valid} particles, in {t_rec:.1f} s "
+      f"(incl. compile); final performance {rec['performance'][-1]:.3f}, spilled {rec['spilled'][-1]:.3f}, "
+      f"left in pouring box {rec['in_tool'][-1]:.3f}")
+  limits = viz.frame_limits(rec)
+  title = f"pour_water seed {seed}, {n_valid} particles"
+  idx = list(range(0, rec["pos"].shape[0], stride))
+  if idx[-1] != rec["pos"].shape[0] - 1:
+    idx.append(rec["pos"].shape[0] - 1)
+  t0 = time.perf_counter()
+  images = []
+  for t in idx:
+    img = viz.draw_frame(rec, t, limits, title=title)
+    images.append(img)
+    if frames_dir:
+      viz.write_png(os.path.join(frames_dir, f"frame_{t:03d}.png"), img)
+  viz.write_gif(out, images, fps=fps)
+  t_draw = time.perf_counter() - t0
+  log(f"wrote {out}: {len(images)} frames in {t_draw:.1f} s ({os.path.getsize(out) / 1e6:.2f} MB)")
+  s = None
+  if still:
+    s = choose_still(rec) if still_step is None else int(still_step)
+    viz.write_png(still, viz.draw_frame(rec, s, limits, title=title, dpi=100))
+    log(f"wrote {still} (step {s})")
+  return dict(frames=len(images), performance=float(rec["performance"][-1]),
+              spilled=float(rec["spilled"][-1]), in_tool=float(rec["in_tool"][-1]), record_s=t_rec,
+              draw_s=t_draw, still_step=s, particles=n_valid, recording=rec)
+
+def parse_overrides(text: str) -> dict:
+  """``"a=1,b=(4, 4),c=x"`` -> ``{"a": 1, "b": (4, 4), "c": "x"}``: Python literals, or bare strings."""
+  import ast
+  try:
+    call = ast.parse(f"f({text})", mode="eval").body
+  except SyntaxError as err:
+    raise ValueError(f"overrides {text!r} are not of the form key=value,...") from err
+  if not isinstance(call, ast.Call) or call.args or any(k.arg is None for k in call.keywords):
+    raise ValueError(f"overrides {text!r} are not of the form key=value,...")
+  out = {}
+  for k in call.keywords:
+    try:
+      out[k.arg] = ast.literal_eval(k.value)
+    except ValueError:
+      out[k.arg] = ast.get_source_segment(f"f({text})", k.value)
+  return out
+
+
+
+def define_flags(flag_values=None):
+  """The CLI's flags, defined on ``flag_values`` (default absl's global FLAGS) only when called: the
+  script calls it, so importing this module (tests, other scripts) defines none."""
+  from absl import flags
+  fv = {"flag_values": flags.FLAGS if flag_values is None else flag_values}
+  return {
+      "out": flags.DEFINE_string("out", "pour.gif",
+                                 "Animation path (.gif, or .mp4 with imageio-ffmpeg).", **fv),
+      "particles": flags.DEFINE_enum("particles", "full", sorted(PARTICLES), "Particle preset.", **fv),
+      "seed": flags.DEFINE_integer("seed", 0, "Config sampling seed.", **fv),
+      "steps": flags.DEFINE_integer("steps", None, "Policy steps (default: the episode length).", **fv),
+      "stride": flags.DEFINE_integer("stride", 2, "Draw every stride-th policy step.", **fv),
+      "fps": flags.DEFINE_float("fps", 10.0, "Animation frames per second.", **fv),
+      "still": flags.DEFINE_string("still", None, "Also write one frame to this .png.", **fv),
+      "still_step": flags.DEFINE_integer("still_step", None,
+                                         "Policy step of the still (default: mid-pour).", **fv),
+      "frames_dir": flags.DEFINE_string("frames_dir", None,
+                                        "Also write every drawn frame as PNG here.", **fv),
+      "env": flags.DEFINE_string("env", "", "Env config overrides key=value,...", **fv),
+  }
+
+
+def main(argv, fl) -> None:
+  if len(argv) > 1:
+    raise ValueError(f"unexpected arguments {argv[1:]}")
+  overrides = {}
+  if fl["env"].value:
+    overrides = parse_overrides(fl["env"].value)
+  render(fl["out"].value, particles=fl["particles"].value, seed=fl["seed"].value, steps=fl["steps"].value,
+         stride=fl["stride"].value, fps=fl["fps"].value, still=fl["still"].value,
+         still_step=fl["still_step"].value, frames_dir=fl["frames_dir"].value, env_overrides=overrides)
+
+
+if __name__ == "__main__":
+  from absl import app
+  _FL = define_flags()
+  app.run(lambda argv: main(argv, _FL))

@@ -1,0 +1,54 @@
+"""bench_sim smoke test at a tiny size: the CLI runs and prints a consistent table (no timing asserts)."""
+
+import json
+
+import pytest
+from absl import flags
+
+from experiments import bench_sim
+
+
+def _run_main(argv):
+  fv = flags.FlagValues()
+  fl = bench_sim.define_flags(fv)
+  fv(["bench_sim"] + argv)
+  bench_sim.main(["bench_sim"], fl)
+
+
+def test_main_prints_a_table_and_writes_json(tmp_path, capsys):
+  out = tmp_path / "bench.json"
+  _run_main(["--preset=smoke", "--batches=2", f"--out={out}"])
+  text = capsys.readouterr().out
+  lines = [ln for ln in text.splitlines() if ln.startswith("| ")]
+  assert lines[0].startswith("| batch | particles | substeps x iters | compile s")
+  assert len(lines) == 2  # header + one batch
+  data = json.loads(out.read_text())
+  (row,) = data["rows"]
+  assert row["batch"] == 2 and row["particles"] == 32 and row["dims"] == 2
+  # internal consistency of the reported rates (what each column means)
+  sim_steps = row["policy_steps"] * row["action_repeat"]
+  assert row["env_steps_per_s"] == pytest.approx(row["batch"] * sim_steps / row["run_s"])
+  assert row["particle_substeps_per_s"] == pytest.approx(
+      row["env_steps_per_s"] * row["substeps"] * row["particles"])
+  assert row["vs_loop"] == pytest.approx(row["env_steps_per_s"] / row["loop_env_steps_per_s"])
+  assert row["gflops"] == pytest.approx(row["particle_substeps_per_s"] * data["cost_model"]["flops"] / 1e9)
+  assert row["overflow"] >= 0 and row["nan"] == 0 and row["compile_s"] > 0
+  assert "jax " in text and "device: " in text
+
+
+def test_cost_model_counts_follow_the_capacities():
+  from dense6d_jax import envs
+  base = envs.make("pour_water", water_dim_range=(2, 2), num_particles=32).config
+  wide = envs.make("pour_water", water_dim_range=(2, 2), num_particles=32, max_neighbours=96).config
+  a, b = bench_sim.cost_model(base, 11), bench_sim.cost_model(wide, 11)
+  # only the per-neighbour-slot terms grow: iterations x 45 + XSPH 31 flops per extra slot
+  assert b["flops"] - a["flops"] == pytest.approx(48 * (base.iterations * 45 + 31))
+  assert sum(a["parts_flops"].values()) == a["flops"] and sum(a["parts_bytes"].values()) == a["bytes"]
+  assert bench_sim.cost_model(base, 0)["parts_flops"]["walls"] == 0
+
+
+def test_bad_flags_are_named(tmp_path):
+  with pytest.raises(ValueError, match="must end in .json or .md"):
+    _run_main(["--preset=smoke", f"--out={tmp_path / 'x.txt'}"])
+  with pytest.raises(ValueError, match="batch sizes must be >= 1"):
+    bench_sim.run(bench_sim.PRESETS["smoke"].__class__(batches=(0,), dims=(2,)))

@@ -1,0 +1,105 @@
+"""Pour pictures: geometry helpers against brute-force properties; a tiny end-to-end render."""
+
+import imageio.v2 as imageio
+import numpy as np
+import pytest
+
+from dense6d_jax import viz
+from dense6d_jax.viz import pour
+from experiments import render
+
+# 32-particle config, no settling, 2 policy steps of 2 simulator steps: seconds of simulation.
+_TINY = dict(water_dim_range=(2, 2), num_particles=32, settle_steps=0, action_repeat=2)
+
+
+def _rotation(rng):
+  q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+  q = q * np.sign(np.diag(r))
+  return q * np.linalg.det(q)
+
+
+def test_box_corners_are_the_signed_half_extents_in_the_box_frame():
+  rng = np.random.default_rng(0)
+  for _ in range(5):
+    c, rot, half = rng.normal(size=3), _rotation(rng), rng.uniform(0.01, 0.3, size=3)
+    local = (pour.box_corners(c, rot, half) - c) @ rot  # R^T (corner - c), row-wise
+    expect = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * half
+    np.testing.assert_allclose(local, expect, atol=1e-12)
+
+
+def test_face_indices_are_the_six_faces():
+  # each face: 4 corners sharing one sign along exactly one axis
+  for face in pour._FACES:
+    signs = pour._SIGNS[list(face)]
+    fixed = [a for a in range(3) if len(set(signs[:, a])) == 1]
+    assert len(fixed) == 1
+  sides = set()
+  for face in pour._FACES:
+    signs = pour._SIGNS[list(face)]
+    sides |= {(a, float(signs[0, a])) for a in range(3) if len(set(signs[:, a])) == 1}
+  assert len(sides) == 6
+
+
+def test_hull_contains_every_point_and_its_vertices_are_input_points():
+  rng = np.random.default_rng(1)
+  pts = rng.normal(size=(40, 2))
+  hull = pour._hull_2d(pts)
+  for i in range(len(hull)):  # counter-clockwise: every point on the left of (or on) every edge
+    a, b = hull[i], hull[(i + 1) % len(hull)]
+    cross = (b[0] - a[0]) * (pts[:, 1] - a[1]) - (b[1] - a[1]) * (pts[:, 0] - a[0])
+    assert np.all(cross >= -1e-9)
+  assert all(np.min(np.linalg.norm(pts - v, axis=1)) < 1e-8 for v in hull)
+  # brute force: a point is a hull vertex iff it is outside the hull of the others (check the extremes)
+  for d in rng.normal(size=(8, 2)):
+    extreme = pts[np.argmax(pts @ d)]
+    assert np.min(np.linalg.norm(hull - extreme, axis=1)) < 1e-8
+
+
+@pytest.fixture(scope="module")
+def tiny_render(tmp_path_factory):
+  out = tmp_path_factory.mktemp("render")
+  summary = render.render(str(out / "pour.gif"), particles="small", seed=3, steps=2, stride=1,
+                          still=str(out / "still.png"), still_step=1, frames_dir=str(out / "frames"),
+                          env_overrides=_TINY, log=lambda *_: None)
+  return out, summary
+
+
+def test_tiny_render_writes_a_valid_gif_and_png(tiny_render):
+  out, summary = tiny_render
+  frames = imageio.mimread(str(out / "pour.gif"))
+  assert len(frames) == summary["frames"] == 3  # reset state + 2 policy steps
+  assert len({f.shape[:2] for f in frames}) == 1
+  still = imageio.imread(str(out / "still.png"))
+  assert still.ndim == 3 and still.shape[2] in (3, 4) and still.dtype == np.uint8
+  assert len(list((out / "frames").glob("frame_*.png"))) == 3
+  assert not list(out.glob(".tmp_*"))  # atomic writes leave no temporaries
+  # the particles are drawn: the pouring-box colour is in the picture (all water starts in the box)
+  blue = np.array([0x1F, 0x5F, 0xBF])
+  assert np.any(np.all(np.abs(still[..., :3].astype(int) - blue) <= 8, axis=-1))
+
+
+def test_recorded_regions_agree_with_the_env_metrics(tiny_render):
+  rec = tiny_render[1]["recording"]
+  n = rec["valid"].sum()
+  assert rec["pos"].shape == (3, 32, 3) and rec["wall_center"].shape[:2] == (3, 11)
+  for t in range(3):
+    region = rec["region"][t][rec["valid"]]
+    np.testing.assert_allclose(np.sum(region == 1) / n, rec["performance"][t], atol=1e-6)
+    np.testing.assert_allclose(np.sum(region == 2) / n, rec["spilled"][t], atol=1e-6)
+    np.testing.assert_allclose(np.sum(region == 0) / n, rec["in_tool"][t], atol=1e-6)
+  np.testing.assert_array_equal(rec["step"], [0, 1, 2])
+  with pytest.raises(ValueError, match="frame 3 out of range"):
+    viz.draw_frame(rec, 3)
+
+
+def test_bad_paths_and_presets_are_named(tmp_path):
+  with pytest.raises(ValueError, match="must end in .gif or .mp4"):
+    render.render(str(tmp_path / "x.avi"))
+  with pytest.raises(ValueError, match="unknown particle preset 'huge'"):
+    render.render(str(tmp_path / "x.gif"), particles="huge")
+  with pytest.raises(ValueError, match="--still must end in .png"):
+    render.render(str(tmp_path / "x.gif"), still=str(tmp_path / "s.jpg"))
+  with pytest.raises(ValueError, match="no frames"):
+    viz.write_gif(str(tmp_path / "x.gif"), [])
+  with pytest.raises(ValueError, match="not of the form key=value"):
+    render.parse_overrides("settle_steps")
