@@ -88,19 +88,14 @@ def _reference_forward(params, pts, feats, mask, cfg):
 
   def sa(p, feats_src, pos_src, centers_pos, nb, widths):
     grouped = np.concatenate([feats_src[nb], pos_src[nb] - centers_pos[:, None]], -1)
-    w = np.concatenate([np.asarray(p["dense_0"]["a"]["kernel"]), np.asarray(p["dense_0"]["b"]["kernel"])])
-    first = grouped @ w + np.asarray(p["dense_0"]["b"]["bias"])
-    return _mlp(p["mlp"], None, widths, first=first).max(1)
+    return _mlp(p["mlp"], None, widths, first=_dense(p["dense_0"], grouped)).max(1)
 
   x1 = sa(params["sa1"], x0, pos, p1, nb1, cfg.sa1.mlp)
   x2 = sa(params["sa2"], x1, p1, p2, nb2, cfg.sa2.mlp)
   h = _mlp(params["sa3"], np.concatenate([x2, p2], -1), cfg.global_mlp)
   g = h[v2].max(0)
   cat = np.concatenate([np.broadcast_to(g, (s2, g.size)), x2], -1)
-  w = np.concatenate([np.asarray(params["fp3_dense_0"]["a"]["kernel"]),
-                      np.asarray(params["fp3_dense_0"]["b"]["kernel"])])
-  y2 = _mlp(params["fp3"], None, cfg.fp3_mlp, first=cat @ w + np.asarray(params["fp3_dense_0"]["b"]["bias"]))
-  _, i2 = _knn_ref(p2, y2, p1, cfg.fp2_k, v2)
+  y2 = _mlp(params["fp3"], None, cfg.fp3_mlp, first=_dense(params["fp3_dense_0"], cat))
   y1 = _mlp(params["fp2"], np.concatenate([_knn_ref(p2, y2, p1, cfg.fp2_k, v2)[1], x1], -1), cfg.fp2_mlp)
   y0 = _mlp(params["fp1"], np.concatenate([_knn_ref(p1, y1, pos, cfg.fp1_k, v1)[1], x0], -1), cfg.fp1_mlp)
   y = _mlp(params["head"], y0, cfg.head_mlp, norm=False, act_last=True)
@@ -174,11 +169,16 @@ def test_gradients_finite_and_mask_free(model):
 
 def test_no_retrace_with_same_shapes(model):
   net, variables, apply = model
-  for seed in (8, 9, 10):
+  pts, feats, mask = _batch(8)
+  jax.block_until_ready(apply(variables, pts, feats, mask))
+  jax.block_until_ready(apply(variables, pts, feats, mask, indices=_precompute(pts, mask)))
+  before = len(TRACES)
+  for seed in (9, 10):
     pts, feats, mask = _batch(seed, n_valid=(seed * 5, N))
     jax.block_until_ready(apply(variables, pts, feats, mask))
     jax.block_until_ready(apply(variables, pts, feats, mask, indices=_precompute(pts, mask)))
-  assert TRACES.count(True) == 1 and TRACES.count(False) == 1, TRACES
+  assert len(TRACES) == before, "apply retraced for inputs of the same shapes"
+  assert TRACES.count(True) == 1, TRACES  # computed-inside was traced exactly once in this module
 
 
 def test_bad_inputs_and_config_errors(model):
@@ -200,6 +200,18 @@ def test_bad_inputs_and_config_errors(model):
     CFG.replace(norm="batch")
   with pytest.raises(ValueError, match="ratio"):
     pointnet2.SetAbstractionConfig(1.5, 0.2, 8, (8,))
+
+
+def test_precompute_batched_and_int16_indices(model):
+  net, variables, apply = model
+  pts, feats, mask = _batch(11)
+  per_cloud = _precompute(pts, mask)
+  chunked = jax.jit(pointnet2.precompute_indices_batched, static_argnums=(2, 3))(pts, mask, CFG, 1)
+  jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)),
+               per_cloud, chunked)
+  small = jax.tree.map(lambda x: x if x.dtype == bool else x.astype(jnp.int16), chunked)
+  np.testing.assert_array_equal(np.asarray(apply(variables, pts, feats, mask, indices=per_cloud)),
+                                np.asarray(apply(variables, pts, feats, mask, indices=small)))
 
 
 def test_presets():

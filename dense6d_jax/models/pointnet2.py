@@ -241,6 +241,25 @@ def precompute_indices(points: jax.Array, mask: jax.Array | None,
                           sa2_valid=v2, sa2_neighbors=nb2, fp2_neighbors=fp2, fp1_neighbors=fp1)
 
 
+def precompute_indices_batched(points: jax.Array, mask: jax.Array | None, config: PointNet2Config,
+                               chunk_size: int = 64) -> PointNet2Indices:
+  """`precompute_indices` over a leading dataset axis, `chunk_size` clouds at a time.
+
+  points (M, N, 3), mask (M, N) -> PointNet2Indices with leading dim M. Peak memory is about
+  chunk_size x S1 x N x 8 bytes (one distance matrix and one running count per cloud): 1 GB for
+  chunk 64 at N = 2000. Jit it (the config is static), e.g.
+  `jax.jit(precompute_indices_batched, static_argnums=(2, 3))`.
+  """
+  if jnp.ndim(points) != 3 or jnp.shape(points)[-1] != 3:
+    raise ValueError(f"points must have shape (M, N, 3), got {jnp.shape(points)}")
+  if mask is None:
+    mask = jnp.ones(points.shape[:2], bool)
+  if jnp.shape(mask) != points.shape[:2]:
+    raise ValueError(f"mask must have shape {points.shape[:2]}, got {jnp.shape(mask)}")
+  return jax.lax.map(lambda pm: precompute_indices(pm[0], pm[1], config), (points, mask),
+                     batch_size=chunk_size)
+
+
 # --------------------------------------------------------------------------------------------------
 # Network
 # --------------------------------------------------------------------------------------------------
@@ -262,17 +281,25 @@ def _interpolate(feats, idx, weights):
 
 
 class _SplitDense(nn.Module):
-  """Dense(concat(a_i, b_i)) computed as Dense_a(a) + Dense_b(b), so each part can be projected at
-  the resolution where it is cheapest (per point before a gather, or once per cloud before a
-  broadcast). Mathematically identical to one Dense on the concatenation."""
+  """One Dense layer on concat(a, b) (params "kernel" (Ca + Cb, F) and "bias" (F,), exactly those
+  of `nn.Dense` on the concatenation), applied without materialising the concatenation.
+
+  `split=True` returns (a @ Wa, b @ Wb + bias) so each part can be projected at the resolution
+  where it is cheapest (per point before a gather, once per cloud before a broadcast);
+  `split=False` returns concat(a, b) @ W + bias as one matmul (same leading shapes)."""
   features: int
   dtype: Any
 
   @nn.compact
-  def __call__(self, a, b):
-    ya = nn.Dense(self.features, use_bias=False, dtype=self.dtype, name="a")(a)
-    yb = nn.Dense(self.features, dtype=self.dtype, name="b")(b)
-    return ya, yb
+  def __call__(self, a, b, split: bool):
+    ca = a.shape[-1]
+    w = self.param("kernel", nn.initializers.lecun_normal(), (ca + b.shape[-1], self.features))
+    bias = self.param("bias", nn.initializers.zeros, (self.features,))
+    w, bias = w.astype(self.dtype), bias.astype(self.dtype)
+    a, b = a.astype(self.dtype), b.astype(self.dtype)
+    if split:
+      return a @ w[:ca], b @ w[ca:] + bias
+    return jnp.concatenate([a, b], axis=-1) @ w + bias
 
 
 class _MLP(nn.Module):
@@ -315,12 +342,13 @@ class _SetAbstraction(nn.Module):
     width = self.cfg.mlp[0]
     if feats.shape[-1] >= width:
       # Project the features per point first, then gather: saves a (B S K, C) x (C, width) matmul.
-      ya, yb = _SplitDense(width, self.dtype, name="dense_0")(feats, rel)
+      ya, yb = _SplitDense(width, self.dtype, name="dense_0")(feats, rel, split=True)
       h = _bgather(ya, neighbors) + yb
     else:
-      # Few input channels (SA1: one-hot classes): gather the raw inputs, which need no gradient.
-      ya, yb = _SplitDense(width, self.dtype, name="dense_0")(_bgather(feats, neighbors), rel)
-      h = ya + yb
+      # Few input channels (SA1: one-hot classes): gather the raw inputs (they need no gradient)
+      # and apply the first layer as one (B S K, C + 3) x (C + 3, width) matmul.
+      h = _SplitDense(width, self.dtype, name="dense_0")(_bgather(feats, neighbors), rel,
+                                                         split=False)
     h = _MLP(self.cfg.mlp, self.norm, self.dtype, first_done=True, name="mlp")(h)
     return jnp.max(h, axis=2), center_pos
 
@@ -368,6 +396,8 @@ class PointNet2Seg(nn.Module):
         if getattr(indices, name).shape != shape:
           raise ValueError(f"indices.{name} has shape {getattr(indices, name).shape}, expected "
                            f"{shape} for B = {b}, N = {n} and this config")
+    # int16 storage of precomputed indices is fine (N < 32768): gather with int32.
+    indices = jax.tree.map(lambda x: x if x.dtype == jnp.bool_ else x.astype(jnp.int32), indices)
     pos = jax.lax.stop_gradient(jnp.asarray(points, jnp.float32)) * cfg.position_scale
     x0 = jnp.asarray(features, dtype)
 
@@ -384,7 +414,7 @@ class PointNet2Seg(nn.Module):
 
     # ---- decoder -----------------------------------------------------------------------------
     # FP3: k = 1 from the single global point = broadcast; project g once per cloud.
-    ya, yb = _SplitDense(cfg.fp3_mlp[0], dtype, name="fp3_dense_0")(g, x2)
+    ya, yb = _SplitDense(cfg.fp3_mlp[0], dtype, name="fp3_dense_0")(g, x2, split=True)
     y2 = _MLP(cfg.fp3_mlp, cfg.norm, dtype, first_done=True, name="fp3")(ya[:, None, :] + yb)
     w2 = _knn_weights(p2, p1, indices.fp2_neighbors, v2)
     y1 = _MLP(cfg.fp2_mlp, cfg.norm, dtype, name="fp2")(

@@ -1,0 +1,166 @@
+r"""Benchmark: PointNet++ backbone forward + backward + Adam updates per second.
+
+Measures, for each output width (3 = flow head, 6 = dense-6D heads) and each index mode
+(`precomputed`: sampling/grouping indices computed once per sample, as the training pipeline does;
+`inside`: FPS, ball query and kNN recomputed in every step, as ToolFlowNet does), the compile time
+and the steady-state updates/s of one jitted `lax.scan` over `--scan` updates (distinct batches, so
+nothing is loop-invariant). The loss is a masked per-point MSE against a random target, standing in
+for the heads' losses (their cost is negligible next to the backbone's).
+
+CPU, small:  python -m experiments.bench_backbone --batch 2 --num_points 256 --preset small
+GPU, full:   python -m experiments.bench_backbone --out results/bench_backbone.json
+             (batch 16, N = 2000, ToolFlowNet sizes; add --dtype bfloat16 --norm none for variants)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import tempfile
+import time
+
+from absl import app, flags
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from dense6d_jax.models import pointnet2
+
+_BATCH = flags.DEFINE_integer("batch", 16, "clouds per update")
+_N = flags.DEFINE_integer("num_points", 2000, "points per cloud")
+_PRESET = flags.DEFINE_enum("preset", "default", list(pointnet2.PRESETS), "network size preset")
+_NORM = flags.DEFINE_string("norm", None, "override config.norm (layer | none)")
+_DTYPE = flags.DEFINE_string("dtype", None, "override config.dtype (float32 | bfloat16)")
+_OUT_DIMS = flags.DEFINE_list("out_dims", ["3", "6"], "output widths to measure")
+_MODES = flags.DEFINE_list("modes", ["precomputed", "inside"], "index modes to measure")
+_SCAN = flags.DEFINE_integer("scan", 10, "updates per jitted call (lax.scan over distinct batches)")
+_REPEATS = flags.DEFINE_integer("repeats", 5, "timed calls per configuration (after one warm-up)")
+_OUT = flags.DEFINE_string("out", None, "optional JSON path for the results")
+
+
+def _synthetic_batches(key, num, b, n):
+  """`num` batches of scene-like clouds: (num, b, n, 3) points in a 0.5 m box, one-hot classes."""
+  k1, k2 = jax.random.split(key)
+  pts = jax.random.uniform(k1, (num, b, n, 3), minval=-0.25, maxval=0.25)
+  cls = jax.nn.one_hot(jax.random.randint(k2, (num, b, n), 0, 3), 3)
+  mask = jnp.ones((num, b, n), bool)
+  return pts, cls, mask
+
+
+def _bench_one(cfg, out_dim, mode, b, n, scan, repeats):
+  net = pointnet2.PointNet2Seg(config=cfg, out_dim=out_dim)
+  pts, cls, mask = _synthetic_batches(jax.random.key(0), scan, b, n)
+  target = jax.random.normal(jax.random.key(1), (scan, b, n, out_dim))
+  precompute = jax.jit(jax.vmap(jax.vmap(lambda p, m: pointnet2.precompute_indices(p, m, cfg))))
+  t0 = time.perf_counter()
+  idx = jax.block_until_ready(precompute(pts, mask)) if mode == "precomputed" else None
+  t_pre = time.perf_counter() - t0
+  params = jax.jit(net.init)({"params": jax.random.key(2)}, pts[0], cls[0], mask[0],
+                             indices=None if idx is None else jax.tree.map(lambda x: x[0], idx))
+  tx = optax.adam(1e-4)
+  opt_state = tx.init(params)
+
+  def loss_fn(params, batch, key):
+    p, c, m, i, y = batch
+    out = net.apply(params, p, c, m, indices=i, train=True, rngs={"dropout": key})
+    err = jnp.sum(jnp.square(out - y), axis=-1) * m
+    return jnp.sum(err) / jnp.maximum(jnp.sum(m), 1)
+
+  def update(carry, batch):
+    params, opt_state, key = carry
+    key, sub = jax.random.split(key)
+    loss, grads = jax.value_and_grad(loss_fn)(params, batch, sub)
+    updates, opt_state = tx.update(grads, opt_state, params)
+    return (optax.apply_updates(params, updates), opt_state, key), loss
+
+  @jax.jit
+  def run(params, opt_state, key, batches):
+    (params, opt_state, key), losses = jax.lax.scan(update, (params, opt_state, key), batches)
+    return params, opt_state, key, losses
+
+  batches = (pts, cls, mask, idx, target)
+  key = jax.random.key(3)
+  t0 = time.perf_counter()
+  compiled = run.lower(params, opt_state, key, batches).compile()
+  t_compile = time.perf_counter() - t0
+  state = jax.block_until_ready(compiled(params, opt_state, key, batches))  # warm-up
+  times = []
+  for _ in range(repeats):
+    t0 = time.perf_counter()
+    state = jax.block_until_ready(compiled(*state[:3], batches))
+    times.append(time.perf_counter() - t0)
+  losses = np.asarray(state[3])
+  if not np.all(np.isfinite(losses)):
+    raise RuntimeError(f"non-finite loss in benchmark ({mode}, D={out_dim}): {losses}")
+  best = min(times)
+  return {
+      "out_dim": out_dim, "mode": mode, "compile_s": t_compile,
+      "precompute_s": t_pre if mode == "precomputed" else None,
+      "updates_per_s": scan / best, "updates_per_s_median": scan / float(np.median(times)),
+      "ms_per_update": 1e3 * best / scan,
+  }
+
+
+def _hardware():
+  dev = jax.devices()[0]
+  name = getattr(dev, "device_kind", str(dev))
+  cpu = platform.processor() or "unknown"
+  try:
+    out = subprocess.run(["lscpu"], capture_output=True, text=True, check=False).stdout
+    cpu = next((l.split(":", 1)[1].strip() for l in out.splitlines() if "Model name" in l), cpu)
+  except OSError:
+    pass
+  return {"backend": jax.default_backend(), "device": name, "num_devices": jax.device_count(),
+          "cpu": cpu, "cpu_cores": os.cpu_count(), "jax": jax.__version__}
+
+
+def _write_json(path, obj):
+  d = os.path.dirname(os.path.abspath(path))
+  os.makedirs(d, exist_ok=True)
+  fd, tmp = tempfile.mkstemp(dir=d, suffix=".tmp")
+  with os.fdopen(fd, "w") as f:
+    json.dump(obj, f, indent=2)
+  os.replace(tmp, path)
+
+
+def main(argv):
+  del argv
+  cfg = pointnet2.PRESETS[_PRESET.value]
+  if _NORM.value is not None:
+    cfg = cfg.replace(norm=_NORM.value)
+  if _DTYPE.value is not None:
+    cfg = cfg.replace(dtype=_DTYPE.value)
+  hw = _hardware()
+  b, n = _BATCH.value, _N.value
+  rows = []
+  for mode in _MODES.value:
+    if mode not in ("precomputed", "inside"):
+      raise ValueError(f"--modes entries must be 'precomputed' or 'inside', got {mode!r}")
+    for d in _OUT_DIMS.value:
+      r = _bench_one(cfg, int(d), mode, b, n, _SCAN.value, _REPEATS.value)
+      rows.append(r)
+      print(f"  done D={d} {mode}: {r['updates_per_s']:.1f} updates/s", flush=True)
+  s1, s2 = cfg.sizes(n)
+  print(f"\nPointNet++ ({_PRESET.value}, norm={cfg.norm}, dtype={cfg.dtype}) fwd+bwd+Adam, "
+        f"batch {b}, N = {n} (S1 = {s1}, S2 = {s2}, K = {cfg.sa1.max_neighbors}/"
+        f"{cfg.sa2.max_neighbors}); device: {hw['device']} ({hw['backend']}), cpu: {hw['cpu']} "
+        f"x{hw['cpu_cores']}, jax {hw['jax']}; {_SCAN.value} updates per call, best of "
+        f"{_REPEATS.value}\n")
+  print("| D | indices | updates/s | median updates/s | ms/update | compile s | precompute s |")
+  print("|---|---|---|---|---|---|---|")
+  for r in rows:
+    pre = "-" if r["precompute_s"] is None else f"{r['precompute_s']:.2f}"
+    print(f"| {r['out_dim']} | {r['mode']} | {r['updates_per_s']:.1f} | "
+          f"{r['updates_per_s_median']:.1f} | {r['ms_per_update']:.2f} | {r['compile_s']:.1f} | "
+          f"{pre} |")
+  if _OUT.value:
+    _write_json(_OUT.value, {"hardware": hw, "batch": b, "num_points": n, "preset": _PRESET.value,
+                             "config": repr(cfg), "scan": _SCAN.value, "rows": rows})
+    print(f"\nwrote {_OUT.value}")
+
+
+if __name__ == "__main__":
+  app.run(main)
