@@ -192,11 +192,14 @@ def test_deterministic_per_key():
 def test_vmap_matches_loop():
   s = _scene()
   keys = jax.random.split(jax.random.key(9), 3)
-  batched = jax.vmap(lambda k: observation.observe(ENV, s, k, 20, 8))(keys)
+  f = lambda k: observation.observe(ENV, s, k, 20, 8)
+  batched = jax.jit(jax.vmap(f))(keys)
+  single = jax.jit(f)
   for i in range(3):
-    one = jax.jit(lambda k: observation.observe(ENV, s, k, 20, 8))(keys[i])
-    np.testing.assert_array_equal(batched.points[i], one.points)
+    one = single(keys[i])
     np.testing.assert_array_equal(batched.mask[i], one.mask)
+    np.testing.assert_array_equal(batched.classes[i], one.classes)
+    np.testing.assert_allclose(batched.points[i], one.points, rtol=0, atol=1e-7)  # same points, fp rounding
 
 
 def test_bad_sizes():

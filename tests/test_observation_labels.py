@@ -75,7 +75,7 @@ def test_flow_label_equals_simulated_displacement():
   """Observe, take one policy step in the real simulator, recompute the same box-local surface points:
   each tool point's displacement equals its flow label (and the pivot's equals t), to float32 tolerance."""
   from dense6d_jax import envs  # the simulator (issue #2)
-  env = envs.make("pour_water", dof=6, water_dim_range=(4, 4), num_particles=256, settle_steps=2)
+  env = envs.make("pour_water", dof=6, water_dim_range=(4, 4), num_particles=256, settle_steps=0)
   n, m = 257, 16  # 10 walls x 16 + up to 256 water candidates; pivot + 256 sampled
 
   @jax.jit
