@@ -159,10 +159,15 @@ def rotation_angle(m: jax.Array) -> jax.Array:
 # ---------------------------------------------------------------------------------------------
 
 
+def _det3(a: jax.Array) -> jax.Array:
+  """Determinant of a (3, 3) matrix by cofactors (no LU: cheaper, batch-friendly on GPUs)."""
+  return jnp.dot(a[0], jnp.cross(a[1], a[2]))
+
+
 def _polar_svd(m: jax.Array):
   """SVD with the reflection folded in: m = U' diag(s') V^T, det(U' V^T) = +1, s'_3 signed."""
   u, s, vt = jnp.linalg.svd(m)
-  d = jnp.sign(jnp.linalg.det(u) * jnp.linalg.det(vt))
+  d = jnp.sign(_det3(u) * _det3(vt))
   d = jnp.where(d == 0, 1.0, d).astype(m.dtype)
   flip = jnp.stack([jnp.ones_like(d), jnp.ones_like(d), d])
   u = u * flip[None, :]

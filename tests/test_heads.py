@@ -158,7 +158,7 @@ def test_dense_loss_values_match_numpy():
   batch = make_batch(3)
   pts, act, piv = (np.asarray(batch[k], np.float64) for k in ("points", "action", "pivot"))
   tool = np.asarray(batch["classes"][..., 0] > 0.5) & np.asarray(batch["mask"])
-  ts, rs = 0.03, 0.07
+  ts, rs = 0.004, 0.2  # non-default scales (shared with the normalisation test: one compile)
   out = RNG.normal(size=(B, N, 7))
   err = np.zeros((B, N))
   for b in range(B):
@@ -210,7 +210,7 @@ def test_normalisation_round_trip_and_single_constant():
   np.testing.assert_allclose(np.asarray(norm.decode_dense(norm.encode_dense(x))), np.asarray(x), rtol=1e-6)
   np.testing.assert_allclose(np.asarray(norm.decode_flow(norm.encode_flow(x[:, :3]))), np.asarray(x[:, :3]), rtol=1e-6)
   batch = make_batch(5)
-  for name in ALL:
+  for name in ("flow", "rp_dense", "lwp_dense"):  # one per head class
     head = heads.get(name, trans_scale=0.004, rot_scale=0.2)
     out = exact_outputs(head, batch)  # encoded with this head's constants
     got = _jitted(head)[2](out, batch, jax.random.PRNGKey(0))

@@ -66,6 +66,11 @@ class CollectConfig:
 PRESETS: dict[str, CollectConfig] = {
     # The seed paper: 100 training demos, N = 2000, 25 held-out configs; 10 test demos.
     "paper": CollectConfig(),
+    # CPU smoke run (~1 min on 2 cores): the smallest water block, few points. The demonstrator does not
+    # succeed on it, so failed episodes are kept: for checking the pipeline, not for training.
+    "tiny": CollectConfig(num_demos=2, num_test_demos=1, num_eval=2, num_points=256, points_per_wall=32,
+                          batch_size=2, keep_failed=True,
+                          env={"water_dim_range": (4, 4), "num_particles": 256}),
 }
 
 

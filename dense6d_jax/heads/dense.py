@@ -39,15 +39,19 @@ _LWP_MODES = ("paper", "decoupled")
 
 
 def _per_point(head, out6, points, classes, mask, action, pivot):
-  """Shared per-instance quantities: errors e (N,), tool mask, dense mask, actions (N,6)."""
-  norm = head.normalizer
+  """Shared per-instance quantities: errors e (N,), tool mask (N,), dense-loss mask (N,)."""
   tool = _common.tool_mask(classes, mask)
   dense = tool if head.dense_points == "tool" else mask
-  labels = norm.encode_dense(geometry.dense_labels(action, points, pivot))
-  err = _common.safe_norm(out6 - labels)  # (N,)
-  phys = norm.decode_dense(jax.lax.stop_gradient(out6))
-  actions = jax.vmap(geometry.dense_to_action, in_axes=(0, 0, None))(phys, points, pivot)
-  return err, tool, dense, actions
+  labels = head.normalizer.encode_dense(geometry.dense_labels(action, points, pivot))
+  return _common.safe_norm(out6 - labels), tool, dense
+
+
+def _actions_at(head, out6, points, pivot):
+  """Actions (..., 6) implied by (..., 6) outputs at (..., 3) points (no gradient; metrics)."""
+  phys = head.normalizer.decode_dense(jax.lax.stop_gradient(out6))
+  if phys.ndim == 1:
+    return geometry.dense_to_action(phys, points, pivot)
+  return jax.vmap(geometry.dense_to_action, in_axes=(0, 0, None))(phys, points, pivot)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,12 +100,12 @@ class DenseHead:
     _common.check_batch(self.name, self.out_dim, outputs, batch)
 
     def one(out, points, classes, mask, action, pivot):
-      err, tool, dense, actions = _per_point(self, out, points, classes, mask, action, pivot)
+      err, tool, dense = _per_point(self, out, points, classes, mask, action, pivot)
       loss = err[0] if self.train_on == "pivot" else _common.masked_mean(err, dense)
-      t_err, r_err = _common.action_errors(actions, action[None])
       if self.select == "pivot":
-        t_err, r_err = t_err[0], r_err[0]
+        t_err, r_err = _common.action_errors(_actions_at(self, out[0], points[0], pivot), action)
       else:
+        t_err, r_err = _common.action_errors(_actions_at(self, out, points, pivot), action[None])
         t_err, r_err = _common.masked_mean(t_err, tool), _common.masked_mean(r_err, tool)
       return loss, t_err, r_err
 
@@ -206,7 +210,7 @@ class LWPHead:
     _common.check_batch(self.name, self.out_dim, outputs, batch)
 
     def one(out, points, classes, mask, action, pivot):
-      err, tool, dense, actions = _per_point(self, out[:, :6], points, classes, mask, action, pivot)
+      err, tool, dense = _per_point(self, out[:, :6], points, classes, mask, action, pivot)
       logw = self._log_weights(out[:, 6], tool)
       w = jnp.where(tool, jnp.exp(logw), 0.0)
       if self.mode == "paper":
@@ -216,7 +220,7 @@ class LWPHead:
         kl = jnp.sum(jnp.where(tool, jnp.exp(logq) * (logq - logw), 0.0))
         loss = _common.masked_mean(err, dense) + self.weight_coef * kl
       i = jnp.argmax(jnp.where(tool, out[:, 6], -jnp.inf))
-      t_err, r_err = _common.action_errors(actions[i], action)
+      t_err, r_err = _common.action_errors(_actions_at(self, out[i, :6], points[i], pivot), action)
       entropy = -jnp.sum(jnp.where(tool, w * logw, 0.0))
       return loss, t_err, r_err, jnp.max(w), entropy
 

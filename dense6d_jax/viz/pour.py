@@ -218,6 +218,13 @@ def write_png(path: str, image: np.ndarray) -> None:
   _atomic(path, lambda tmp: imageio.imwrite(tmp, image, format="PNG"))
 
 
+def write_npz(path: str, rec: dict) -> None:
+  """Save a ``record_pour`` recording (dict of arrays) as .npz, atomically."""
+  if not path.lower().endswith(".npz"):
+    raise ValueError(f"write_npz: path must end in .npz, got {path!r}")
+  _atomic(path, lambda tmp: np.savez_compressed(tmp, **rec))
+
+
 def write_gif(path: str, images: list[np.ndarray], fps: float = 10.0) -> None:
   """Write frames (each (H, W, 3) uint8, same shape) as a looping GIF (or .mp4 if imageio-ffmpeg is
   installed), atomically."""

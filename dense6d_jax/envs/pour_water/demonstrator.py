@@ -1,8 +1,9 @@
 """Scripted pouring demonstrator (REFERENCE §1's state machine, per policy step), 3-DoF actions.
 
-Phases: 0 transport (rise and move so the lip ends above the target, the box clear of the target's rim
-at every tilt angle up to ``THETA_MAX``; x held back until the box is above the target rim), 1 tilt
-about +y at ``TILT_RATE``, 2 hold, 3 tilt back to <= 5 degrees and rest. Velocity commands are
+Phases: 0 transport (rise and move until the pouring lip, the box's +x top corner, is above the target
+and the box clears the target rim; x held back until the box is above the rim), 1 tilt about +y at
+``TILT_RATE`` *about the lip* (the lip stays put, so the stream leaves from one place whatever the fill),
+2 hold, 3 tilt back to ~2 degrees (about the lip) and rest. Velocity commands are
 rate-limited (``ACCEL``) so the water does not slosh out. Pure and jittable; vmap over envs.
 """
 
@@ -41,20 +42,27 @@ def _tilt(rot):
   return jnp.arctan2(rot[0, 2], rot[2, 2])
 
 
-def pour_pose(params):
-  """Pivot (x, z) where the tilt happens, from the task parameters (m)."""
-  lx, height, b = params.box_size[0], params.box_size[2], params.box_wall
-  th = jnp.linspace(0.0, THETA_MAX, 24)
-  cx = jnp.array([-1.0, 1.0, -1.0, 1.0]) * (lx / 2 + b)
-  cz = jnp.array([-b / 2, -b / 2, height + b / 2, height + b / 2])
-  z_rel = -cx[None] * jnp.sin(th)[:, None] + cz[None] * jnp.cos(th)[:, None]
-  z_low = jnp.min(z_rel)
+def _lip_local(params):
+  """The pouring lip: the +x top outer corner of the pouring box, in its frame (x, z), m."""
+  return params.box_size[0] / 2 + params.box_wall, params.box_size[2] + params.box_wall / 2
+
+
+def lip_goal(params):
+  """World (x, z) where the lip is held during the pour: above the target (shifted back by
+  ``LIP_OFFSET`` of its length, as the water leaves with +x speed), high enough that the upright box's
+  bottom clears the target rim by ``CLEARANCE``."""
+  qx, qz = _lip_local(params)
   rim = params.target_size[2] + params.target_wall
-  z_pour = rim + CLEARANCE - z_low
-  qx, qz = lx / 2 + b, height + b / 2
-  lip_x = qx * jnp.cos(LIP_ANGLE) + qz * jnp.sin(LIP_ANGLE)
-  x_pour = params.target_x - LIP_OFFSET * params.target_size[0] - lip_x
-  return x_pour, z_pour
+  x = params.target_x - LIP_OFFSET * params.target_size[0]
+  z = rim + CLEARANCE + qz + params.box_wall / 2
+  return x, z
+
+
+def pour_pose(params):
+  """Pivot (x, z) of the upright box at the start of the tilt (m)."""
+  qx, qz = _lip_local(params)
+  x, z = lip_goal(params)
+  return x - qx, z - qz
 
 
 def act(env_state, demo_state: DemoState):
@@ -89,7 +97,16 @@ def act(env_state, demo_state: DemoState):
   ry = jnp.where(phase == 1, jnp.minimum(TILT_RATE, THETA_MAX - theta),
                  jnp.where(phase == 3, -jnp.minimum(BACK_RATE, jnp.maximum(theta - math.radians(2.0), 0.0)),
                            0.0))
-  trans = jnp.where(phase == 0, v_cmd, zero3)
+  # tilt about the lip: t = (L* - o) - R (L - o), L the current lip, L* its goal (self-correcting)
+  qx, qz = _lip_local(params)
+  c, s_ = jnp.cos(theta), jnp.sin(theta)
+  lip_rel = jnp.stack([qx * c + qz * s_, 0.0, -qx * s_ + qz * c])  # R(theta) q
+  gx, gz = lip_goal(params)
+  goal_rel = jnp.stack([gx, pivot[1], gz]) - pivot
+  cr, sr = jnp.cos(ry), jnp.sin(ry)
+  rot_lip = jnp.stack([cr * lip_rel[0] + sr * lip_rel[2], lip_rel[1], -sr * lip_rel[0] + cr * lip_rel[2]])
+  t_tilt = goal_rel - rot_lip
+  trans = jnp.where(phase == 0, v_cmd, jnp.where((phase == 1) | (phase == 3), t_tilt, zero3))
   action = jnp.concatenate([trans, jnp.stack([0.0, ry, 0.0])]).astype(jnp.float32)
 
   next_phase = jnp.select(
