@@ -15,8 +15,9 @@ Point ops backend (printed with the results, say it beside any figure):
 `--ops auto` picks the first available. Building torch-cluster on a GPU machine with nvcc:
   pip wheel --no-build-isolation --no-deps torch-cluster==1.6.3 -w wheels/ && pip install wheels/*
 
-  python benchmarks/torch_pointnet2.py --batch 16 --num_points 2000 --out results/torch_bench.json
-  python benchmarks/torch_pointnet2.py --batch 2 --num_points 256 --small   # CPU smoke test
+  python -m benchmarks.torch_pointnet2 --batch 16 --num_points 2000 --out results/torch_bench.json
+  python -m benchmarks.torch_pointnet2 --batch 2 --num_points 256 --small   # CPU smoke test
+  python -m benchmarks.torch_pointnet2 --check   # same function as the JAX network (shared weights)
 """
 
 from __future__ import annotations
@@ -162,7 +163,8 @@ SIZES = {
 
 
 def _mlp(channels, norm):
-  kw = dict(norm="layer_norm", norm_kwargs={"mode": "node"}) if norm == "layer" else \
+  # per-node LayerNorm with flax's epsilon, so --check can compare against the JAX network exactly
+  kw = dict(norm="layer_norm", norm_kwargs={"mode": "node", "eps": 1e-6}) if norm == "layer" else \
       dict(norm="batch_norm") if norm == "batch" else dict(norm=None)
   return MLP(channels, plain_last=True, **kw)
 
@@ -257,6 +259,51 @@ def bench(out_dim, args, ops, device):
   return {"out_dim": out_dim, "updates_per_s": args.steps / dt, "ms_per_update": 1e3 * dt / args.steps}
 
 
+def check_against_jax(args):
+  """Loads the JAX network's parameters into this one and compares outputs (small preset, eval)."""
+  import jax
+  import numpy as np
+  from dense6d_jax.models import pointnet2
+
+  b, n = 2, 128
+  cfg = pointnet2.PRESETS["small"]
+  rng = np.random.default_rng(0)
+  pos = rng.uniform(-0.25, 0.25, size=(b, n, 3)).astype(np.float32)
+  x = np.eye(3, dtype=np.float32)[rng.integers(0, 3, size=(b, n))]
+  mask = np.ones((b, n), bool)
+  jnet = pointnet2.PointNet2Seg(config=cfg, out_dim=6)
+  params = jax.jit(jnet.init)({"params": jax.random.key(0)}, pos, x, mask)["params"]
+  want = np.asarray(jax.jit(jnet.apply)({"params": params}, pos, x, mask))
+
+  tnet = PointNet2Seg(3, 6, SIZES["small"], "layer", PlainOps()).eval()
+
+  def load(mlp, p, names):
+    for i, name in enumerate(names):
+      mlp.lins[i].weight.data = torch.tensor(np.asarray(p[name]["kernel"]).T.copy())
+      mlp.lins[i].bias.data = torch.tensor(np.asarray(p[name]["bias"]))
+      if f"norm_{i}" in p:
+        mlp.norms[i].weight.data = torch.tensor(np.asarray(p[f"norm_{i}"]["scale"]))
+        mlp.norms[i].bias.data = torch.tensor(np.asarray(p[f"norm_{i}"]["bias"]))
+
+  for sa in ("sa1", "sa2"):
+    p = dict(params[sa]["mlp"], dense_0=params[sa]["dense_0"])
+    load(getattr(tnet, sa).conv.local_nn, p, [f"dense_{i}" for i in range(3)])
+  load(tnet.sa3, params["sa3"], [f"dense_{i}" for i in range(3)])
+  load(tnet.fp3, dict(params["fp3"], dense_0=params["fp3_dense_0"]), ["dense_0", "dense_1"])
+  load(tnet.fp2, params["fp2"], ["dense_0", "dense_1"])
+  load(tnet.fp1, params["fp1"], ["dense_0", "dense_1", "dense_2"])
+  load(tnet.head, dict(params["head"], out=params["out"]), ["dense_0", "dense_1", "out"])
+  with torch.no_grad():
+    got, _ = tnet(torch.tensor(x.reshape(b * n, 3)), torch.tensor(pos.reshape(b * n, 3)), b)
+  err = float(np.abs(got.numpy().reshape(b, n, 6) - want).max())
+  scale = float(np.abs(want).max())
+  print(f"check: max |torch - jax| = {err:.2e} (max |output| {scale:.2e}), B = {b}, N = {n}, "
+        f"small preset, plain-torch ops")
+  if not err <= 1e-4 * max(scale, 1.0):
+    raise SystemExit("check FAILED: the PyTorch network differs from dense6d_jax's")
+  print("check passed: same function as dense6d_jax.models.pointnet2")
+
+
 def main():
   p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   p.add_argument("--batch", type=int, default=16)
@@ -272,7 +319,12 @@ def main():
   p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
   p.add_argument("--tf32", action="store_true", help="allow TF32 matmuls (JAX's GPU default)")
   p.add_argument("--out", default=None, help="optional JSON path")
+  p.add_argument("--check", action="store_true",
+                 help="only compare against dense6d_jax's network with shared weights (CPU)")
   args = p.parse_args()
+  if args.check:
+    check_against_jax(args)
+    return
   device = torch.device(args.device)
   if args.tf32:
     torch.backends.cuda.matmul.allow_tf32 = True

@@ -86,6 +86,8 @@ def _bench_one(cfg, out_dim, mode, b, n, scan, repeats):
   t0 = time.perf_counter()
   compiled = run.lower(params, opt_state, key, batches).compile()
   t_compile = time.perf_counter() - t0
+  cost = compiled.cost_analysis()
+  cost = (cost[0] if isinstance(cost, (list, tuple)) else cost) or {}
   state = jax.block_until_ready(compiled(params, opt_state, key, batches))  # warm-up
   times = []
   for _ in range(repeats):
@@ -101,6 +103,11 @@ def _bench_one(cfg, out_dim, mode, b, n, scan, repeats):
       "precompute_s": t_pre if mode == "precomputed" else None,
       "updates_per_s": scan / best, "updates_per_s_median": scan / float(np.median(times)),
       "ms_per_update": 1e3 * best / scan,
+      # XLA's static cost estimate of the compiled program. HloCostAnalysis counts a loop body
+      # once, so for the scan this is one update; loops inside an update (FPS, searchsorted in
+      # "inside" mode) are likewise counted as one trip, i.e. undercounted.
+      "xla_gflop_per_update": cost.get("flops", float("nan")) / 1e9,
+      "xla_gb_accessed_per_update": cost.get("bytes accessed", float("nan")) / 1e9,
   }
 
 
@@ -149,13 +156,18 @@ def main(argv):
         f"{cfg.sa2.max_neighbors}); device: {hw['device']} ({hw['backend']}), cpu: {hw['cpu']} "
         f"x{hw['cpu_cores']}, jax {hw['jax']}; {_SCAN.value} updates per call, best of "
         f"{_REPEATS.value}\n")
-  print("| D | indices | updates/s | median updates/s | ms/update | compile s | precompute s |")
-  print("|---|---|---|---|---|---|---|")
+  print("| D | indices | updates/s | median updates/s | ms/update | compile s | precompute s "
+        "| XLA GFLOP/update | XLA GB/update | achieved TFLOP/s | achieved GB/s |")
+  print("|---|---|---|---|---|---|---|---|---|---|---|")
   for r in rows:
     pre = "-" if r["precompute_s"] is None else f"{r['precompute_s']:.2f}"
+    sec = r["ms_per_update"] / 1e3
     print(f"| {r['out_dim']} | {r['mode']} | {r['updates_per_s']:.1f} | "
           f"{r['updates_per_s_median']:.1f} | {r['ms_per_update']:.2f} | {r['compile_s']:.1f} | "
-          f"{pre} |")
+          f"{pre} | {r['xla_gflop_per_update']:.1f} | {r['xla_gb_accessed_per_update']:.2f} | "
+          f"{r['xla_gflop_per_update'] / sec / 1e3:.2f} | "
+          f"{r['xla_gb_accessed_per_update'] / sec:.0f} |")
+  print("\n(precompute s: indices for all scan x batch clouds, compile included.)")
   if _OUT.value:
     _write_json(_OUT.value, {"hardware": hw, "batch": b, "num_points": n, "preset": _PRESET.value,
                              "config": repr(cfg), "scan": _SCAN.value, "rows": rows})
