@@ -18,12 +18,21 @@ from absl import app, flags
 
 from dense6d_jax.data import collect
 
-_PRESET = flags.DEFINE_enum("preset", "paper", sorted(collect.PRESETS), "CollectConfig preset.")
-_OUT = flags.DEFINE_string("out", None, "Output dataset directory.", required=True)
-_NUM_DEMOS = flags.DEFINE_integer("num_demos", None, "Successful training demos (overrides the preset).")
-_SET = flags.DEFINE_string("set", "", "CollectConfig overrides, key=value,...")
-_ENV = flags.DEFINE_string("env", "", "Env config overrides, key=value,... (merged over the preset's).")
-_OVERWRITE = flags.DEFINE_bool("overwrite", False, "Replace an existing dataset at --out.")
+
+def define_flags(flag_values=None) -> dict:
+  """The CLI's flags, defined on ``flag_values`` (default absl's global FLAGS) only when called, so that
+  importing this module (tests, other scripts) defines none."""
+  fv = {"flag_values": flags.FLAGS if flag_values is None else flag_values}
+  return {
+      "preset": flags.DEFINE_enum("preset", "paper", sorted(collect.PRESETS), "CollectConfig preset.", **fv),
+      "out": flags.DEFINE_string("out", None, "Output dataset directory (required).", **fv),
+      "num_demos": flags.DEFINE_integer("num_demos", None, "Successful training demos (overrides the preset).",
+                                        **fv),
+      "set": flags.DEFINE_string("set", "", "CollectConfig overrides, key=value,...", **fv),
+      "env": flags.DEFINE_string("env", "", "Env config overrides, key=value,... (merged over the preset's).",
+                                 **fv),
+      "overwrite": flags.DEFINE_bool("overwrite", False, "Replace an existing dataset at --out.", **fv),
+  }
 
 
 def _split_top_level(text: str) -> list[str]:
@@ -74,11 +83,15 @@ def build_config(preset: str, num_demos: int | None, set_text: str, env_text: st
   return dataclasses.replace(cfg, env=env, **updates)
 
 
-def main(argv):
-  del argv
-  cfg = build_config(_PRESET.value, _NUM_DEMOS.value, _SET.value, _ENV.value)
-  collect.collect(cfg, _OUT.value, overwrite=_OVERWRITE.value)
+def main(argv, fl: dict) -> None:
+  if len(argv) > 1:
+    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  if not fl["out"].value:
+    raise app.UsageError("--out is required")
+  cfg = build_config(fl["preset"].value, fl["num_demos"].value, fl["set"].value, fl["env"].value)
+  collect.collect(cfg, fl["out"].value, overwrite=fl["overwrite"].value)
 
 
 if __name__ == "__main__":
-  app.run(main)
+  _FLAGS = define_flags()
+  app.run(lambda argv: main(argv, _FLAGS))
