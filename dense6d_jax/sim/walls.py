@@ -35,32 +35,33 @@ def _project_one(x_loc, p_loc, e):
   """Swept projection of one particle against one box, box-local coordinates.
 
   ``x_loc`` is the particle's start-of-substep position in the box frame *at the start of the substep*,
-  ``p_loc`` its current predicted position in the box frame *at the end*. If the segment x -> p enters the
-  box, p is put back on the entry face (tangential motion kept: frictionless); if x was already inside,
-  p goes to the nearest face. Segments that miss leave p unchanged. Shapes: (3,), (3,), (3,).
+  ``p_loc`` its current predicted position in the box frame *at the end*. If x started outside and p is
+  inside, or the segment x -> p crosses the box (tunnelling), p is put back on the entry face: the face
+  of the slab x entered last, among the slabs x started outside of (so round-off on a face a particle
+  rests on cannot pick a far face); tangential motion is kept (frictionless). If x was already inside,
+  p goes to its nearest face. Shapes: (3,), (3,), (3,).
   """
   d = p_loc - x_loc
   safe = jnp.where(d >= 0, jnp.maximum(d, 1e-12), jnp.minimum(d, -1e-12))
   t1 = (-e - x_loc) / safe
   t2 = (e - x_loc) / safe
-  t_near = jnp.minimum(t1, t2)
+  outside = jnp.abs(x_loc) >= e
+  t_near = jnp.where(outside, jnp.minimum(t1, t2), -jnp.inf)
   t_far = jnp.maximum(t1, t2)
   t_enter = jnp.max(t_near)
   t_exit = jnp.min(t_far)
   axis_enter = jnp.argmax(t_near)
-  start_inside = jnp.all(jnp.abs(x_loc) < e)
-  hit = (~start_inside) & (t_enter <= t_exit) & (t_enter <= 1.0) & (t_exit >= 0.0)
-  eye = jnp.eye(3, dtype=p_loc.dtype)
-  # entry face: the side x started on
-  side_enter = jnp.sign(x_loc[axis_enter])
-  side_enter = jnp.where(side_enter == 0, 1.0, side_enter)
-  p_hit = jnp.where(eye[axis_enter] > 0, side_enter * (e + _TINY), p_loc)
-  # already inside (start and end): nearest face of p
+  start_inside = ~jnp.any(outside)
   p_inside = jnp.all(jnp.abs(p_loc) < e)
+  crosses = (t_enter <= t_exit) & (t_enter <= 1.0) & (t_exit >= 0.0)
+  entering = (~start_inside) & (p_inside | crosses)
+  eye = jnp.eye(3, dtype=p_loc.dtype)
+  side_enter = jnp.where(x_loc[axis_enter] >= 0, 1.0, -1.0)
+  p_hit = jnp.where(eye[axis_enter] > 0, side_enter * (e + _TINY), p_loc)
   axis_near = jnp.argmin(e - jnp.abs(p_loc))
   side_near = jnp.where(p_loc[axis_near] >= 0, 1.0, -1.0)
   p_near = jnp.where(eye[axis_near] > 0, side_near * (e + _TINY), p_loc)
-  return jnp.where(hit, p_hit, jnp.where(start_inside & p_inside, p_near, p_loc))
+  return jnp.where(entering, p_hit, jnp.where(p_inside, p_near, p_loc))
 
 
 def collide(x: jax.Array, p: jax.Array, walls0: Walls, walls1: Walls, margin: float,
