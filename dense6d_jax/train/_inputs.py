@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import time
+import functools
 from collections.abc import Mapping
 from typing import Any
 
@@ -94,7 +94,7 @@ def precompute_indices(model: Model, points: np.ndarray, mask: np.ndarray, chunk
   leading dim M.
   """
   m = points.shape[0]
-  fn = jax.jit(jax.vmap(model.precompute_indices))
+  fn = _jitted_precompute(model)
   outs = []
   for start in range(0, m, chunk):
     p, k = points[start:start + chunk], mask[start:start + chunk]
@@ -106,6 +106,11 @@ def precompute_indices(model: Model, points: np.ndarray, mask: np.ndarray, chunk
   return jax.tree.map(lambda *xs: np.concatenate(xs), *outs)
 
 
+@functools.lru_cache(maxsize=16)
+def _jitted_precompute(model: Model):
+  return jax.jit(jax.vmap(model.precompute_indices))
+
+
 def device_split(model: Model, split: Mapping[str, Any], sharding=None, with_indices: bool = True) -> dict:
   """The head fields of a split (+ precomputed indices) as device arrays (replicated over `sharding`)."""
   data = {k: np.asarray(split[k], np.float32 if SPLIT_FIELDS[k][1] == "f" else bool) for k in SPLIT_FIELDS}
@@ -114,9 +119,3 @@ def device_split(model: Model, split: Mapping[str, Any], sharding=None, with_ind
   if sharding is None:
     return jax.tree.map(jnp.asarray, data)
   return jax.device_put(data, sharding)
-
-
-def timed(fn, *args):
-  t0 = time.perf_counter()
-  out = jax.block_until_ready(fn(*args))
-  return out, time.perf_counter() - t0
