@@ -54,13 +54,18 @@ def evaluate_rollouts(env, policy_fn: PolicyFn, variables, eval_params, key: jax
   return jax.vmap(over_configs, in_axes=(0, None, 0))(variables, eval_params, keys)
 
 
-def make_policy_fn(env, model: Model, num_points: int) -> PolicyFn:
-  """observation -> network -> head.action, for one env state (the policy of the paper's evaluation)."""
+def make_policy_fn(env, model: Model, num_points: int, points_per_wall: int | None = None) -> PolicyFn:
+  """observation -> network -> head.action, for one env state (the policy of the paper's evaluation).
+
+  `num_points` and `points_per_wall` must be the dataset's (its meta), so the policy sees clouds like
+  those it was trained on.
+  """
   from dense6d_jax.data import observation
+  ppw = observation.DEFAULT_POINTS_PER_WALL if points_per_wall is None else points_per_wall
 
   def policy_fn(variables, env_state, key):
     k_obs, k_act = jax.random.split(key)
-    obs = observation.observe(env, env_state, k_obs, num_points=num_points)
+    obs = observation.observe(env, env_state, k_obs, num_points=num_points, points_per_wall=ppw)
     return model.act(variables, obs.points, obs.classes, obs.mask, k_act)
 
   return policy_fn

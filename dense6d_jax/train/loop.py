@@ -124,9 +124,10 @@ class Evaluator:
   """Rollouts on the held-out configurations (one jitted call, vmapped over seeds and configurations)
   and the split losses (eval mode), for a stacked TrainState."""
 
-  def __init__(self, env, model: Model, config: TrainConfig, eval_params, splits: dict[str, dict]):
+  def __init__(self, env, model: Model, config: TrainConfig, eval_params, splits: dict[str, dict],
+               points_per_wall: int | None = None):
     self.config, self.eval_params, self.splits = config, eval_params, splits
-    policy_fn = eval_lib.make_policy_fn(env, model, config.num_points)
+    policy_fn = eval_lib.make_policy_fn(env, model, config.num_points, points_per_wall)
     self._rollouts = jax.jit(lambda v, p, k: eval_lib.evaluate_rollouts(
         env, policy_fn, v, p, k, config.num_steps, stacked_seeds=True))
     self._split_loss = _jitted_split_loss(model, config.eval_batch_size)
@@ -212,7 +213,8 @@ def train_and_evaluate(config: TrainConfig, workdir: str | os.PathLike,
   log(f"compiled the epoch ({steps_per_epoch} updates x {config.num_seeds} seed(s)) in {compile_s:.1f}s")
   metrics.append({"kind": "compile", "epoch": start, "compile_s": compile_s})
 
-  evaluator = Evaluator(env, model, config, eval_params, {"train": train_data, "test": test_data})
+  evaluator = Evaluator(env, model, config, eval_params, {"train": train_data, "test": test_data},
+                        ds.meta.get("points_per_wall"))
   last_good = start
   epoch_times: list[float] = []
   result: dict | None = None
@@ -279,7 +281,7 @@ def evaluate_workdir(workdir: str | os.PathLike, epoch: int | None = None,
   env = envs.make("pour_water", **dict(config.env))
   eval_params = _inputs.check_eval_params(ds.eval_params, config.num_eval) if config.num_eval else None
   splits = {name: _inputs.device_split(model, getattr(ds, name)) for name in ("train", "test")}
-  result = Evaluator(env, model, config, eval_params, splits)(state)
+  result = Evaluator(env, model, config, eval_params, splits, ds.meta.get("points_per_wall"))(state)
   out = {"head": config.head, "epoch": epoch, "seeds": list(config.seeds), **result, "hardware": hardware(),
          "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
   ckpt_lib.write_text_atomic(Path(workdir) / f"eval_{epoch}.json",

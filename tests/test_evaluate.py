@@ -1,0 +1,141 @@
+"""Batched evaluation: one vmapped call == a loop of single rollouts; split losses == a per-sample loop.
+
+The fast tests use a toy env with the pour-water env's interface (rigid tool walls that follow the action,
+a fixed target wall, water riding in the tool) and the real observation -> PointNet++ -> head policy; the
+slow one uses the real (tiny) pour-water env.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import struct
+
+from dense6d_jax.data import dataset
+from dense6d_jax.train import _inputs, config as config_lib, evaluate as eval_lib
+from dense6d_jax.train._model import build_model
+from test_train import N, synthetic_config, synthetic_dataset
+
+
+@struct.dataclass
+class _Params:
+  start: jax.Array  # (3,) initial pivot
+
+
+@struct.dataclass
+class _State:
+  pivot: jax.Array
+  params: _Params
+  metrics: dict
+
+
+@struct.dataclass
+class _Walls:
+  center: jax.Array
+  rot: jax.Array
+  half_size: jax.Array
+  owner: jax.Array
+  valid: jax.Array
+
+
+class _ToyEnv:
+  """Translation-only rigid 'pour': performance grows with the distance moved towards +x."""
+
+  def sample_params(self, key):
+    return _Params(start=jax.random.uniform(key, (3,), minval=-0.05, maxval=0.05))
+
+  def _metrics(self, pivot, params):
+    perf = jnp.clip((pivot[0] - params.start[0]) / 0.02, 0.0, 1.0)
+    return {"performance": perf, "success": (perf > 0.75).astype(jnp.float32)}
+
+  def reset_from_params(self, params):
+    return _State(pivot=params.start, params=params, metrics=self._metrics(params.start, params))
+
+  def step(self, state, action):
+    pivot = state.pivot + jnp.clip(action[:3], -0.08, 0.08) + jnp.array([0.005, 0.0, 0.0])
+    return state.replace(pivot=pivot, metrics=self._metrics(pivot, state.params))
+
+  def tool_pose(self, state):
+    return state.pivot, jnp.eye(3)
+
+  def walls(self, state):
+    center = jnp.stack([state.pivot + jnp.array([0.0, 0.0, -0.01]), state.pivot + jnp.array([0.05, 0.0, 0.05]),
+                        jnp.array([0.3, 0.0, 0.05])])
+    half = jnp.array([[0.05, 0.05, 0.01], [0.01, 0.05, 0.05], [0.01, 0.05, 0.05]])
+    return _Walls(center=center, rot=jnp.broadcast_to(jnp.eye(3), (3, 3, 3)), half_size=half,
+                  owner=jnp.array([0, 0, 1]), valid=jnp.ones(3, bool))
+
+  def water(self, state):
+    offsets = jnp.stack([jnp.linspace(-0.03, 0.03, 6), jnp.zeros(6), jnp.full(6, 0.02)], 1)
+    return state.pivot + offsets, jnp.arange(6) < 5
+
+
+NUM_STEPS, NUM_CONFIGS = 4, 3
+
+
+@pytest.fixture(scope="module")
+def policy():
+  cfg = dataclasses.replace(config_lib.get_preset("test"), num_points=N)
+  model = build_model(cfg)
+  variables = jax.jit(jax.vmap(lambda k: model.init(k, N)))(jax.random.split(jax.random.PRNGKey(0), 2))  # 2 seeds
+  env = _ToyEnv()
+  return env, model, variables, eval_lib.make_policy_fn(env, model, N, points_per_wall=16)
+
+
+def test_vmapped_evaluation_equals_a_loop_of_single_rollouts(policy):
+  env, _, variables, policy_fn = policy
+  params = jax.vmap(env.sample_params)(jax.random.split(jax.random.PRNGKey(1), NUM_CONFIGS))
+  key = jax.random.PRNGKey(2)
+  batched = jax.jit(lambda v, p, k: eval_lib.evaluate_rollouts(env, policy_fn, v, p, k, NUM_STEPS,
+                                                               stacked_seeds=True))
+  final, perf = batched(variables, params, key)
+  assert perf.shape == (2, NUM_CONFIGS, NUM_STEPS) and final["success"].shape == (2, NUM_CONFIGS)
+
+  single = jax.jit(lambda v, p, k: eval_lib.rollout(env, policy_fn, v, p, k, NUM_STEPS))
+  keys = jax.random.split(key, (2, NUM_CONFIGS))
+  for s in range(2):
+    for c in range(NUM_CONFIGS):
+      f1, p1 = single(jax.tree.map(lambda x: x[s], variables), jax.tree.map(lambda x: x[c], params), keys[s, c])
+      np.testing.assert_allclose(np.asarray(perf[s, c]), np.asarray(p1), rtol=1e-5, atol=1e-6)
+      for name in ("performance", "success"):
+        np.testing.assert_allclose(np.asarray(final[name][s, c]), np.asarray(f1[name]), rtol=1e-5, atol=1e-6)
+  # The policy really acted: the tool moved by more than the env's constant drift in some rollout.
+  assert not np.allclose(np.asarray(perf), np.clip(0.005 * np.arange(1, NUM_STEPS + 1) / 0.02, 0, 1))
+  summary = eval_lib.summarize_rollouts(jax.device_get(final))
+  np.testing.assert_allclose(summary["success"], np.asarray(final["success"], np.float64).mean(-1))
+
+
+def test_split_loss_equals_the_mean_of_per_sample_losses(tmp_path, policy):
+  _, model, variables, _ = policy
+  ds = dataset.load(synthetic_dataset(tmp_path / "ds"))
+  data = _inputs.device_split(model, ds.test)
+  m = int(data["action"].shape[0])  # 12 samples: chunks of 5 leave a padded last chunk
+  losses = jax.jit(jax.vmap(eval_lib.make_split_loss(model, 5), in_axes=(0, None)))(variables, data)
+  one = jax.jit(lambda v, b: model.head.loss(model.apply(v, b, train=False)[0], b)[0])
+  for s in range(2):
+    v = jax.tree.map(lambda x: x[s], variables)
+    ref = np.mean([float(one(v, jax.tree.map(lambda x: x[i:i + 1], data))) for i in range(m)],
+                  dtype=np.float64)
+    np.testing.assert_allclose(float(losses["loss"][s]), ref, rtol=1e-5)
+
+
+@pytest.mark.slow
+def test_vmapped_evaluation_equals_loop_on_the_real_env():
+  from dense6d_jax import envs
+  cfg = config_lib.get_preset("test")
+  env = envs.make("pour_water", **dict(cfg.env))
+  model = build_model(cfg)
+  variables = jax.jit(lambda k: model.init(k, cfg.num_points))(jax.random.PRNGKey(0))
+  policy_fn = eval_lib.make_policy_fn(env, model, cfg.num_points, points_per_wall=16)
+  params = jax.vmap(env.sample_params)(jax.random.split(jax.random.PRNGKey(1), 2))
+  key = jax.random.PRNGKey(2)
+  final, perf = jax.jit(lambda v, p, k: eval_lib.evaluate_rollouts(env, policy_fn, v, p, k, 2))(
+      variables, params, key)
+  single = jax.jit(lambda v, p, k: eval_lib.rollout(env, policy_fn, v, p, k, 2))
+  for c, k in enumerate(jax.random.split(key, 2)):
+    f1, p1 = single(variables, jax.tree.map(lambda x: x[c], params), k)
+    np.testing.assert_allclose(np.asarray(perf[c]), np.asarray(p1), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(final["performance"][c]), np.asarray(f1["performance"]),
+                               rtol=1e-4, atol=1e-5)
