@@ -7,8 +7,8 @@ r"""Simulator throughput of the pour-water env: environment simulator-steps/s an
 What is timed: a jitted ``lax.scan`` rollout of ``--policy_steps`` policy steps (the scripted demonstrator
 chooses the actions; each policy step is ``action_repeat`` simulator steps of ``substeps`` PBF substeps)
 under ``jax.vmap`` over ``batch`` environments, starting from settled ``reset`` states. Compile time is
-measured apart (ahead-of-time ``lower().compile()``), then one warm-up call, then the best of
-``--repeats`` calls, each ending in ``block_until_ready``. The baseline is the same work done by a Python
+measured apart (ahead-of-time ``lower().compile()``), then one warm-up call (not in the CPU preset,
+where a call takes seconds), then the best of ``--repeats`` calls, each ending in ``block_until_ready``. The baseline is the same work done by a Python
 loop over single environments calling a jitted single-env policy step (demonstrator + ``env.step``); its
 rate does not depend on the batch, so it is measured once per particle count on ``--loop_envs`` envs.
 
@@ -26,6 +26,7 @@ traffic that cannot stay in registers); whether they hit cache or DRAM is the de
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -38,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dense6d_jax import envs
+from dense6d_jax import envs, sim
 from dense6d_jax.envs.pour_water import demonstrator
 
 
@@ -53,19 +54,23 @@ class BenchConfig:
   loop_max_batch: int = 25          # the ratio column is filled for batches up to this
   settle_steps: int | None = 20     # None: the env's default
   seed: int = 0
+  breakdown: bool = False           # also time the parts of a substep at the largest batch
+  max_env_particles: int = 0        # skip batches with batch x P above this (0: no cap)
+  warmup: bool = True               # one untimed call after compiling
   env_overrides: tuple[tuple[str, object], ...] = ()
 
 
 PRESETS = {
-    # 2-core CPU: ~2-3 minutes, most of it XLA compiles.
-    "cpu": BenchConfig(batches=(1, 25), dims=(6, 10), policy_steps=2, repeats=1, loop_envs=2,
-                       settle_steps=20),
+    # 2-core CPU: ~3 minutes on an idle machine, most of it XLA compiles; the 4000-particle block at
+    # batch 1 only (max_env_particles).
+    "cpu": BenchConfig(batches=(1, 25), dims=(6, 10), policy_steps=1, repeats=1, loop_envs=1,
+                       settle_steps=10, max_env_particles=25 * 864, warmup=False),
     # The issue's sweep on one GPU: 1, 25, 256, 1024 envs at ~1000 and 4000 particles.
-    "gpu": BenchConfig(batches=(1, 25, 256, 1024), dims=(6, 7, 10), policy_steps=10, repeats=3,
-                       loop_envs=4, loop_max_batch=1024, settle_steps=None),
+    "gpu": BenchConfig(batches=(1, 25, 256, 1024), dims=(6, 10), policy_steps=10, repeats=3,
+                       loop_envs=4, loop_max_batch=1024, settle_steps=None, breakdown=True),
     # Tests: seconds of run time (compiles dominate).
     "smoke": BenchConfig(batches=(1, 2), dims=(2,), policy_steps=1, repeats=1, loop_envs=1,
-                         settle_steps=0),
+                         settle_steps=0, warmup=False),
 }
 
 
@@ -138,6 +143,8 @@ def device_name() -> str:
 
 
 # ------------------------------------------------------------------------------------------ helpers
+_LOG = functools.partial(print, flush=True)
+
 def _make_env(cfg: BenchConfig, d: int):
   over = dict(cfg.env_overrides)
   over.update(water_dim_range=(d, d), num_particles=4 * d ** 3)
@@ -187,13 +194,20 @@ def _is_oom(err: Exception) -> bool:
 
 
 # ------------------------------------------------------------------------------------------ benchmark
-def bench_dims(cfg: BenchConfig, d: int, log=print) -> list[dict]:
-  """All batch sizes of ``cfg`` at water block ``d``; one row per batch (``error`` set on failure)."""
+def bench_dims(cfg: BenchConfig, d: int, log=None) -> tuple[list[dict], list[dict], dict]:
+  """All batch sizes of ``cfg`` at water block ``d``: (rows, one per batch with ``error`` set on an OOM;
+  breakdown rows; the cost model). ``log``: progress lines (default: print, flushed)."""
+  log = log or _LOG
   env = _make_env(cfg, d)
   c = env.config
   p_cap = c.num_particles
   sim_steps = cfg.policy_steps * c.action_repeat
-  b_max = max(cfg.batches)
+  batches = [b for b in cfg.batches if not cfg.max_env_particles or b * p_cap <= cfg.max_env_particles]
+  batches = batches or [min(cfg.batches)]
+  if len(batches) < len(cfg.batches):
+    log(f"[d={d} P={p_cap}] batches {sorted(set(cfg.batches) - set(batches))} skipped "
+        f"(batch x P > max_env_particles={cfg.max_env_particles})")
+  b_max = max(batches)
   params = _full_params(env, b_max, cfg.seed + d)
 
   t0 = time.perf_counter()
@@ -222,7 +236,8 @@ def bench_dims(cfg: BenchConfig, d: int, log=print) -> list[dict]:
         out.append(s.fluid.pos)
       return out
 
-    jax.block_until_ready(loop())  # warm-up
+    if cfg.warmup:
+      jax.block_until_ready(loop())
     secs, _ = _timed(loop, repeats=cfg.repeats)
     loop_rate = n_loop * sim_steps / secs
     log(f"[d={d} P={p_cap}] Python loop over {n_loop} single envs: {loop_rate:,.0f} env-steps/s "
@@ -232,7 +247,7 @@ def bench_dims(cfg: BenchConfig, d: int, log=print) -> list[dict]:
     return env.rollout(state, demonstrator.act, demo_state, cfg.policy_steps)
 
   rows = []
-  for batch in cfg.batches:
+  for batch in batches:
     row = dict(device=device_name(), jax=jax.__version__, batch=batch, particles=p_cap, dims=d,
                substeps=c.substeps, iterations=c.iterations, action_repeat=c.action_repeat,
                policy_steps=cfg.policy_steps, sim_steps=sim_steps, settle_steps=c.settle_steps,
@@ -242,7 +257,8 @@ def bench_dims(cfg: BenchConfig, d: int, log=print) -> list[dict]:
       t0 = time.perf_counter()
       compiled = jax.jit(jax.vmap(rollout)).lower(s_b, ps_b).compile()
       row["compile_s"] = time.perf_counter() - t0
-      jax.block_until_ready(compiled(s_b, ps_b))  # warm-up
+      if cfg.warmup:
+        jax.block_until_ready(compiled(s_b, ps_b))
       secs, (final, metrics) = _timed(compiled, s_b, ps_b, repeats=cfg.repeats)
     except Exception as err:  # noqa: BLE001 -- an OOM at the largest sizes is a result, not a crash
       if not _is_oom(err):
@@ -264,11 +280,79 @@ def bench_dims(cfg: BenchConfig, d: int, log=print) -> list[dict]:
     rows.append(row)
     log(f"[d={d} P={p_cap} B={batch}] compile {row['compile_s']:.1f} s, run {secs:.3f} s, "
         f"{env_steps:,.0f} env-steps/s, {pss:.3g} particle-substeps/s")
-  return rows
+  parts = []
+  done = [r["batch"] for r in rows if "error" not in r]
+  if cfg.breakdown and done:
+    b = max(done)
+    try:
+      parts = breakdown(env, jax.tree.map(lambda a: a[:b], states), repeats=cfg.repeats)
+    except Exception as err:  # noqa: BLE001
+      if not _is_oom(err):
+        raise
+      log(f"[d={d} P={p_cap} B={b}] breakdown: out of memory")
+    for r in parts:
+      log(f"[d={d} P={p_cap} B={b}] {r['part']}: {r['ms']:.3f} ms ({100 * r['share_of_substep']:.0f}%)")
+  return rows, parts, model
+
+def breakdown(env, states, repeats: int = 3, calls: int = 10) -> list[dict]:
+  """Seconds per call of the parts of one PBF substep on a batch of settled states (vmap + jit each),
+  and of one whole policy step per substep: the neighbour search, one wall-projection pass, the whole
+  substep, and ``env.step`` / (action_repeat x substeps), which adds the MJX kinematics, the action
+  rejection test and the metrics. Each timing: ``calls`` async calls in a Python loop, then one
+  ``block_until_ready``; best of ``repeats``; compiled by a first call that is not timed."""
+  c = env.config
+  pbf = c.pbf()
+  dt = c.dt / c.substeps
+  fluid, walls = states.fluid, states.walls
+  batch = fluid.pos.shape[0]
+
+  def neighbours(f):
+    return sim.find_neighbours(f.pos, f.valid, h=pbf.h, domain_lo=pbf.domain_lo, shape=pbf.grid,
+                               row_capacity=pbf.row_capacity, max_neighbours=pbf.max_neighbours)
+
+  def wall_pass(f, w):
+    return sim.collide(f.pos, f.pos + jnp.array([0.0, 0.0, -1e-3]), w, w, pbf.margin, f.valid)
+
+  def substep(f, w):
+    return sim.substep(f, w, w, dt, pbf)
+
+  actions = jnp.zeros((batch, 6), jnp.float32)
+  parts = [
+      ("neighbour search", jax.jit(jax.vmap(neighbours)), (fluid,), 1.0),
+      ("one wall pass (all walls)", jax.jit(jax.vmap(wall_pass)), (fluid, walls), 1.0),
+      ("whole substep", jax.jit(jax.vmap(substep)), (fluid, walls), 1.0),
+      ("env.step per substep", jax.jit(jax.vmap(env.step)), (states, actions),
+       1.0 / (c.action_repeat * c.substeps)),
+  ]
+  out = []
+  for name, fn, args, scale in parts:
+    jax.block_until_ready(fn(*args))
+
+    def many(fn=fn, args=args):
+      return [fn(*args) for _ in range(calls)]
+
+    secs, _ = _timed(many, repeats=repeats)
+    out.append(dict(part=name, batch=batch, particles=c.num_particles, ms=1e3 * secs / calls * scale))
+  sub = next(r["ms"] for r in out if r["part"] == "whole substep")
+  rest = sub - out[0]["ms"] - (c.iterations + 1) * out[1]["ms"]
+  out.insert(3, dict(part=f"density iterations + XSPH (substep - search - {c.iterations + 1} wall passes)",
+                     batch=batch, particles=c.num_particles, ms=rest))
+  for r in out:
+    r["share_of_substep"] = r["ms"] / sub
+  return out
 
 
-def run(cfg: BenchConfig, log=print) -> list[dict]:
-  """The whole sweep: ``bench_dims`` for every ``cfg.dims``."""
+def breakdown_markdown(rows: list[dict]) -> str:
+  lines = ["| part | batch | particles | ms per call | share of a substep |", "|---|---|---|---|---|"]
+  for r in rows:
+    lines.append(f"| {r['part']} | {r['batch']} | {r['particles']} | {r['ms']:.3f} | "
+                 f"{100 * r['share_of_substep']:.0f}% |")
+  return "\n".join(lines) + "\n"
+
+
+def run(cfg: BenchConfig, log=None) -> dict:
+  """The whole sweep: ``bench_dims`` for every ``cfg.dims``. Returns {"rows": one dict per (dims,
+  batch), "breakdown": part timings (if ``cfg.breakdown``), "cost_models": {dims: cost_model}}."""
   for b in cfg.batches:
     if b < 1:
       raise ValueError(f"batch sizes must be >= 1, got {cfg.batches}")
@@ -277,17 +361,21 @@ def run(cfg: BenchConfig, log=print) -> list[dict]:
       raise ValueError(f"water block dims must be >= 2, got {cfg.dims}")
   if cfg.policy_steps < 1 or cfg.repeats < 1 or cfg.loop_envs < 0:
     raise ValueError(f"policy_steps and repeats must be >= 1 and loop_envs >= 0, got {cfg}")
-  rows = []
+  out = {"rows": [], "breakdown": [], "cost_models": {}}
   for d in cfg.dims:
-    rows += bench_dims(cfg, d, log=log)
-  return rows
+    rows, parts, model = bench_dims(cfg, d, log=log)
+    out["rows"] += rows
+    out["breakdown"] += parts
+    out["cost_models"][d] = model
+  return out
 
 
 # ------------------------------------------------------------------------------------------ output
 _COLUMNS = [
     ("batch", "batch", "{}"), ("particles", "particles", "{}"),
     ("substeps x iters", None, None), ("compile s", "compile_s", "{:.1f}"), ("run s", "run_s", "{:.3f}"),
-    ("env-steps/s", "env_steps_per_s", "{:,.0f}"), ("particle-substeps/s", "particle_substeps_per_s", "{:.3g}"),
+    ("env-steps/s", "env_steps_per_s", "{:,.0f}"),
+    ("particle-substeps/s", "particle_substeps_per_s", "{:.3g}"),
     ("vs Python loop", "vs_loop", "{:.1f}x"), ("overflow", "overflow", "{}"),
     ("GFLOP/s", "gflops", "{:.1f}"), ("GB/s", "gbytes", "{:.1f}"),
 ]
@@ -343,33 +431,27 @@ def write_atomic(path: str, text: str) -> None:
     raise
 
 
-def write_results(path: str, rows: list[dict], model: dict, argv: list[str]) -> None:
-  """``.json``: {command, rows, cost_model}; ``.md``: the markdown table with the command."""
-  command = "python -m experiments.bench_sim " + " ".join(argv)
+def report(results: dict, command: str) -> str:
+  """Markdown: the command, then per water block size the table (and the breakdown if measured)."""
+  text = [f"`{command}`\n"]
+  for d, model in results["cost_models"].items():
+    text.append(markdown([r for r in results["rows"] if r["dims"] == d], model))
+    parts = [r for r in results["breakdown"] if r["particles"] == 4 * d ** 3]
+    if parts:
+      text.append("where the time goes:\n\n" + breakdown_markdown(parts))
+  return "\n".join(text)
+
+
+def write_results(path: str, results: dict, command: str) -> None:
+  """``.json``: {command, rows, breakdown, cost_models}; ``.md``: ``report``. Written atomically."""
   if path.endswith(".json"):
-    write_atomic(path, json.dumps({"command": command, "cost_model": model, "rows": rows}, indent=1) + "\n")
+    models = {str(k): v for k, v in results["cost_models"].items()}
+    data = {"command": command, **results, "cost_models": models}
+    write_atomic(path, json.dumps(data, indent=1) + "\n")
   elif path.endswith(".md"):
-    write_atomic(path, f"`{command}`\n\n" + markdown(rows, model))
+    write_atomic(path, report(results, command))
   else:
     raise ValueError(f"--out must end in .json or .md, got {path!r}")
-
-
-def parse_overrides(text: str) -> dict:
-  """``"a=1,b=(4, 4),c=x"`` -> ``{"a": 1, "b": (4, 4), "c": "x"}``: Python literals, or bare strings."""
-  import ast
-  try:
-    call = ast.parse(f"f({text})", mode="eval").body
-  except SyntaxError as err:
-    raise ValueError(f"overrides {text!r} are not of the form key=value,...") from err
-  if not isinstance(call, ast.Call) or call.args or any(k.arg is None for k in call.keywords):
-    raise ValueError(f"overrides {text!r} are not of the form key=value,...")
-  out = {}
-  for k in call.keywords:
-    try:
-      out[k.arg] = ast.literal_eval(k.value)
-    except ValueError:
-      out[k.arg] = ast.get_source_segment(f"f({text})", k.value)
-  return out
 
 
 # ------------------------------------------------------------------------------------------ CLI
@@ -390,6 +472,10 @@ def define_flags(flag_values=None):
       "settle_steps": flags.DEFINE_integer("settle_steps", None,
                                            "Settle steps in reset (default: preset's).", **fv),
       "seed": flags.DEFINE_integer("seed", None, "Config sampling seed.", **fv),
+      "max_env_particles": flags.DEFINE_integer("max_env_particles", None,
+                                                "Skip batches with batch x P above this (0: no cap).", **fv),
+      "breakdown": flags.DEFINE_bool("breakdown", None, "Time the parts of a substep (default: preset's).",
+                                     **fv),
       "env": flags.DEFINE_string("env", "", "Env config overrides key=value,... (e.g. iterations=3).", **fv),
       "out": flags.DEFINE_string("out", None, "Also write the table to FILE.json or FILE.md.", **fv),
   }
@@ -402,7 +488,8 @@ def config_from_flags(fl) -> BenchConfig:
     up["batches"] = tuple(int(b) for b in fl["batches"].value)
   if fl["dims"].value:
     up["dims"] = tuple(int(d) for d in fl["dims"].value)
-  for name in ("policy_steps", "repeats", "loop_envs", "settle_steps", "seed"):
+  for name in ("policy_steps", "repeats", "loop_envs", "settle_steps", "seed", "breakdown",
+               "max_env_particles"):
     if fl[name].value is not None:
       up[name] = fl[name].value
   if fl["env"].value:
@@ -414,25 +501,17 @@ def main(argv, fl) -> None:
   if len(argv) > 1:
     raise ValueError(f"unexpected arguments {argv[1:]}")
   cfg = config_from_flags(fl)
-  if fl["out"].value and not fl["out"].value.endswith((".json", ".md")):
-    raise ValueError(f"--out must end in .json or .md, got {fl['out'].value!r}")
-  rows = run(cfg)
-  text = []
-  models = {}
-  for d in cfg.dims:
-    sub = [r for r in rows if r["dims"] == d]
-    models[d] = cost_model(_make_env(cfg, d).config, sub[0]["walls"])
-    text.append(markdown(sub, models[d]))
-  print("\n" + "\n".join(text), flush=True)
-  if fl["out"].value:
-    model = models[cfg.dims[0]]
-    path = fl["out"].value
-    if path.endswith(".md"):
-      write_atomic(path, "`python -m experiments.bench_sim " + " ".join(sys.argv[1:]) + "`\n\n"
-                   + "\n".join(text))
-    else:
-      write_results(path, rows, model, sys.argv[1:])
-    print(f"wrote {path}")
+  out = fl["out"].value
+  if out and not out.endswith((".json", ".md")):
+    raise ValueError(f"--out must end in .json or .md, got {out!r}")
+  command = "python -m experiments.bench_sim " + " ".join(
+      f"--{name}={fl[name].value if not isinstance(fl[name].value, list) else ','.join(fl[name].value)}"
+      for name in fl if fl[name].present)
+  results = run(cfg)
+  print("\n" + report(results, command), flush=True)
+  if out:
+    write_results(out, results, command)
+    print(f"wrote {out}")
 
 
 if __name__ == "__main__":

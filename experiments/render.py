@@ -7,8 +7,8 @@ r"""Render a scripted-demonstrator pour headless on the CPU (matplotlib Agg; no 
 Each frame: side view (x-z, the pouring plane) and a 3/4 3D view; walls are the env's colliders
 (``env.walls``, oriented boxes), particles coloured in the pouring box / in the target / spilled (the
 env's own tests, ``env.water_in_boxes``); the title has the policy step and the metrics. ``--out`` ending in
-.mp4 needs imageio-ffmpeg. ``--still`` also writes one frame as PNG (``--still_step``; default the frame
-with the most water outside both boxes, i.e. mid-pour).
+.mp4 needs imageio-ffmpeg. ``--still`` also writes one frame as PNG (``--still_step``; default mid-pour:
+the first frame with < 70% of the water left in the pouring box).
 """
 
 from __future__ import annotations
@@ -30,14 +30,15 @@ PARTICLES = {
 
 
 def choose_still(rec: dict) -> int:
-  """Frame index with the largest fraction of water outside both boxes (mid-pour); the last if none."""
-  airborne = 1.0 - rec["in_tool"] - rec["performance"]
-  return int(np.argmax(airborne)) if np.max(airborne) > 0 else rec["pos"].shape[0] - 1
+  """Mid-pour frame: the first with < 70% of the water left in the pouring box; the last if none."""
+  started = np.flatnonzero(rec["in_tool"] < 0.7)
+  return int(started[0]) if started.size else rec["pos"].shape[0] - 1
 
 
 def render(out: str, *, particles: str = "full", seed: int = 0, steps: int | None = None, stride: int = 1,
            fps: float = 10.0, still: str | None = None, still_step: int | None = None,
-           frames_dir: str | None = None, env_overrides: dict | None = None, log=print) -> dict:
+           frames_dir: str | None = None, npz: str | None = None, env_overrides: dict | None = None,
+           log=print) -> dict:
   """Run the demonstrator on the config sampled from ``seed`` and write the animation (and still).
 
   Returns a summary dict: frames drawn, final metrics, record / draw seconds, the still frame's step,
@@ -60,6 +61,9 @@ def render(out: str, *, particles: str = "full", seed: int = 0, steps: int | Non
   log(f"recorded {rec['pos'].shape[0] - 1} policy steps, {n_valid} particles, in {t_rec:.1f} s "
       f"(incl. compile); final performance {rec['performance'][-1]:.3f}, spilled {rec['spilled'][-1]:.3f}, "
       f"left in pouring box {rec['in_tool'][-1]:.3f}")
+  if npz:
+    viz.pour.write_npz(npz, rec)
+    log(f"wrote {npz}")
   limits = viz.frame_limits(rec)
   title = f"pour_water seed {seed}, {n_valid} particles"
   idx = list(range(0, rec["pos"].shape[0], stride))
@@ -121,6 +125,7 @@ def define_flags(flag_values=None):
                                          "Policy step of the still (default: mid-pour).", **fv),
       "frames_dir": flags.DEFINE_string("frames_dir", None,
                                         "Also write every drawn frame as PNG here.", **fv),
+      "npz": flags.DEFINE_string("npz", None, "Also save the recording's arrays (.npz) here.", **fv),
       "env": flags.DEFINE_string("env", "", "Env config overrides key=value,...", **fv),
   }
 
@@ -133,7 +138,8 @@ def main(argv, fl) -> None:
     overrides = parse_overrides(fl["env"].value)
   render(fl["out"].value, particles=fl["particles"].value, seed=fl["seed"].value, steps=fl["steps"].value,
          stride=fl["stride"].value, fps=fl["fps"].value, still=fl["still"].value,
-         still_step=fl["still_step"].value, frames_dir=fl["frames_dir"].value, env_overrides=overrides)
+         still_step=fl["still_step"].value, frames_dir=fl["frames_dir"].value, npz=fl["npz"].value,
+         env_overrides=overrides)
 
 
 if __name__ == "__main__":

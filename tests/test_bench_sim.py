@@ -31,7 +31,9 @@ def test_main_prints_a_table_and_writes_json(tmp_path, capsys):
   assert row["particle_substeps_per_s"] == pytest.approx(
       row["env_steps_per_s"] * row["substeps"] * row["particles"])
   assert row["vs_loop"] == pytest.approx(row["env_steps_per_s"] / row["loop_env_steps_per_s"])
-  assert row["gflops"] == pytest.approx(row["particle_substeps_per_s"] * data["cost_model"]["flops"] / 1e9)
+  model = data["cost_models"]["2"]
+  assert row["gflops"] == pytest.approx(row["particle_substeps_per_s"] * model["flops"] / 1e9)
+  assert data["command"].startswith("python -m experiments.bench_sim --preset=smoke")
   assert row["overflow"] >= 0 and row["nan"] == 0 and row["compile_s"] > 0
   assert "jax " in text and "device: " in text
 

@@ -92,6 +92,13 @@ def test_recorded_regions_agree_with_the_env_metrics(tiny_render):
     viz.draw_frame(rec, 3)
 
 
+def test_still_is_the_first_frame_with_less_than_70_percent_left():
+  rec = {"in_tool": np.array([1.0, 0.9, 0.65, 0.2, 0.0]), "pos": np.zeros((5, 1, 3))}
+  assert render.choose_still(rec) == 2
+  rec["in_tool"] = np.ones(5)
+  assert render.choose_still(rec) == 4  # never poured: the last frame
+
+
 def test_bad_paths_and_presets_are_named(tmp_path):
   with pytest.raises(ValueError, match="must end in .gif or .mp4"):
     render.render(str(tmp_path / "x.avi"))
