@@ -275,3 +275,35 @@ def test_bad_shapes_name_the_problem():
     head.loss(jnp.zeros((B, N, 6)), dict(batch, mask=batch["mask"][:, :-1]))
   with pytest.raises(ValueError, match="classes must be"):
     heads.get("flow").action(jnp.zeros((N, 3)), batch["points"][0], batch["classes"][0, :3], batch["mask"][0])
+
+
+def test_flow_head_grad_finite_on_a_symmetric_box_at_exact_labels():
+  """A square box's tool points have coincident singular values (jax#8732's NaN case)."""
+  head = heads.get("flow")
+  batch = make_batch(8)
+  corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (0.0, 1.0)]) * 0.1
+  pts = np.asarray(batch["points"]).copy()
+  pts[:, 1:9] = pts[:, :1] + corners  # points 1..8: the box corners (tool); point 0: floor centre
+  is_tool = np.asarray(batch["classes"][..., 0] > 0.5)
+  mask = np.asarray(batch["mask"]) & ((np.arange(N) < 9) | ~is_tool)  # tool = centre + corners only
+  mask[:, :9] = True
+  batch = dict(batch, points=jnp.asarray(pts, jnp.float32), mask=jnp.asarray(mask))
+  out = exact_outputs(head, batch)
+  g = _jitted(head)[1](out, batch)
+  assert np.all(np.isfinite(np.asarray(g)))
+  got = _jitted(head)[2](out, batch, jax.random.PRNGKey(0))
+  np.testing.assert_allclose(np.asarray(got), np.asarray(batch["action"]), atol=2e-6)
+
+
+def test_readme_example_runs():
+  import pathlib
+
+  text = (pathlib.Path(__file__).parents[1] / "README.md").read_text()
+  section = text.split("### Heads and the Procrustes layer", 1)[1]
+  code = section.split("```python\n", 1)[1].split("```", 1)[0]
+  scope = {}
+  exec(compile(code, "README.md", "exec"), scope)
+  np.testing.assert_allclose(np.asarray(scope["geometry"].flow_to_transform(
+      scope["points"][0], scope["flow"], scope["mask"][0], pivot=scope["points"][0, 0])),
+      np.asarray(scope["action"][0]), atol=2e-6)
+  assert scope["a"].shape == (6,) and np.isfinite(float(scope["loss"]))
