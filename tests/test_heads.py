@@ -307,3 +307,23 @@ def test_readme_example_runs():
       scope["points"][0], scope["flow"], scope["mask"][0], pivot=scope["points"][0, 0])),
       np.asarray(scope["action"][0]), atol=2e-6)
   assert scope["a"].shape == (6,) and np.isfinite(float(scope["loss"]))
+
+
+@pytest.mark.parametrize("name", ["flow", "rp_dense", "lwp_dense"])
+def test_loss_gradient_matches_finite_differences_float64(name):
+  """(lwp's decoupled mode stops the gradient through its target on purpose: tested above.)"""
+  head = heads.get(name)
+  with jax.enable_x64(True):
+    batch = {k: (v.astype(jnp.float64) if v.dtype == jnp.float32 else v) for k, v in make_batch(9).items()}
+    batch = {k: v[:1] for k, v in batch.items()}
+    out = exact_outputs(head, batch) + 0.5 * jnp.asarray(RNG.normal(size=(1, N, head.out_dim)))
+    f = jax.jit(lambda o: head.loss(o, batch)[0])
+    g = np.asarray(jax.jit(jax.grad(lambda o: head.loss(o, batch)[0]))(out))
+    x = np.asarray(out)
+    fd = np.zeros_like(x)
+    eps = 1e-6
+    for i in np.ndindex(x.shape):
+      e = np.zeros_like(x)
+      e[i] = eps
+      fd[i] = (float(f(jnp.asarray(x + e))) - float(f(jnp.asarray(x - e)))) / (2 * eps)
+  np.testing.assert_allclose(g, fd, atol=1e-6 * max(1.0, np.abs(fd).max()))
