@@ -23,7 +23,7 @@ ACCEL = 0.008                      # max change of the translation command per p
 CLEARANCE = 0.03                   # m above the target rim
 HOLD_STEPS = 8
 LIP_ANGLE = math.radians(100.0)    # the lip is placed over the target centre at this tilt
-LIP_OFFSET = 0.25                  # ... shifted back by this fraction of the target length
+LIP_OFFSET = 0.4                   # ... shifted back by this fraction of the target length
 
 
 @struct.dataclass

@@ -42,6 +42,7 @@ class Config:
   relaxation: float = 0.1
   scorr_k: float = 0.001
   xsph_c: float = 0.05
+  cohesion: float = 0.3
   row_capacity: int = 36
   max_neighbours: int = 48
 
@@ -52,7 +53,7 @@ class Config:
   def pbf(self) -> sim.PBFParams:
     return sim.PBFParams(
         rest_distance=self.rest_distance, kernel_ratio=self.kernel_ratio, iterations=self.iterations,
-        relaxation=self.relaxation, scorr_k=self.scorr_k, xsph_c=self.xsph_c,
+        relaxation=self.relaxation, scorr_k=self.scorr_k, xsph_c=self.xsph_c, cohesion=self.cohesion,
         row_capacity=self.row_capacity, max_neighbours=self.max_neighbours)
 
   def validate(self) -> "Config":
@@ -97,7 +98,8 @@ class TaskParams:
   box_wall: () pouring box wall/floor thickness.
   target_size: (3,) target box interior length, width, height. target_wall: () its thickness.
   target_x: () x of the target floor centre (pouring box starts at x = 0).
-  init_pos: (3,) initial pivot (pouring box floor centre). init_rotvec: (3,) initial orientation.
+  init_pos: (3,) initial pivot (pouring box floor centre; the box hovers ``_clearance()`` above the ground).
+  init_rotvec: (3,) initial orientation (axis-angle, rad).
   """
   water_dims: jax.Array
   num_water: jax.Array
@@ -177,7 +179,7 @@ class PourWater:
         water_dims=jnp.stack([nx, ny, nz]).astype(jnp.int32), num_water=n.astype(jnp.int32),
         box_size=f32(jnp.stack([lx, ly, height])), box_wall=f32(wall),
         target_size=f32(jnp.stack([nx * s + 0.07, ny * s + 0.07, t_height])), target_wall=f32(t_wall),
-        target_x=f32(dist), init_pos=f32(jnp.stack([0.0, 0.0, wall / 2])), init_rotvec=jnp.zeros(3, jnp.float32))
+        target_x=f32(dist), init_pos=f32(jnp.stack([0.0, 0.0, wall / 2 + self._clearance()])), init_rotvec=jnp.zeros(3, jnp.float32))
 
   def _lattice_extent(self, lx, ly, wall):
     s, m = self.config.rest_distance, self._pbf.margin * 1.2
@@ -199,13 +201,20 @@ class PourWater:
     return sim.Walls(center=data.geom_xpos, rot=data.geom_xmat.reshape(-1, 3, 3), half_size=size,
                      owner=jnp.asarray(self._owner), valid=jnp.ones(_scene.NUM_GEOMS, bool))
 
+  def _clearance(self) -> float:
+    """Gap (m) the pouring box keeps from the ground and the target: room for one particle between
+    two inflated walls, so a moving box never squeezes water into a wall."""
+    return 2.0 * self._pbf.margin + 1e-3
+
   def _allowed(self, pivot, rot, params: TaskParams):
-    """SoftGym's rejection: no overlap with the target box, nothing below the ground, inside the domain."""
+    """SoftGym's rejection: no overlap with the target box, nothing below the ground (both with a
+    ``_clearance()`` gap), the box inside the fluid domain."""
     hc, he = _geometry.hull(params.box_size, params.box_wall)
     center = pivot + rot @ hc
     signs = jnp.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], jnp.float32)
     corners = center + (signs * he) @ rot.T
-    above = jnp.all(corners[:, 2] >= -1e-4)
+    gap = self._clearance()
+    above = jnp.all(corners[:, 2] >= gap - 1e-4)
     lo = jnp.asarray(self._pbf.domain_lo) + 0.05
     hi = jnp.asarray(self._pbf.domain_hi) - 0.05
     in_domain = jnp.all((corners[:, :2] >= lo[:2]) & (corners[:, :2] <= hi[:2])) & jnp.all(corners[:, 2] <= hi[2])
@@ -213,6 +222,7 @@ class PourWater:
                        params.target_size[1] / 2 + params.target_wall,
                        (params.target_size[2] + params.target_wall) / 2])
     tgt_c = jnp.stack([params.target_x, 0.0, tgt_e[2]])
+    tgt_e = tgt_e + gap
     hit = _geometry.boxes_overlap(center, rot, he, tgt_c, jnp.eye(3), tgt_e)
     return above & in_domain & ~hit
 

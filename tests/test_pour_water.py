@@ -1,0 +1,198 @@
+"""pour_water env: rest, random actions, vmap == loop, determinism, MJX vs C MuJoCo, bad input."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from dense6d_jax import envs, sim
+from dense6d_jax.envs import pour_water
+
+SMALL = dict(water_dim_range=(3, 3), num_particles=108, settle_steps=30)
+
+
+@functools.lru_cache(maxsize=None)
+def _env(**kw):
+  return envs.make("pour_water", **{**SMALL, **kw})
+
+
+def _walls_np(w):
+  return [np.asarray(a) for a in (w.center, w.rot, w.half_size)]
+
+
+def _inside_walls(pos, walls):
+  """(P,) particle strictly inside some wall (uninflated), float64 NumPy."""
+  c, r, h = _walls_np(walls)
+  loc = np.einsum("pwj,wjk->pwk", pos[:, None, :].astype(np.float64) - c[None], r)
+  return np.any(np.all(np.abs(loc) < h[None] - 1e-6, axis=-1), axis=1)
+
+
+def test_water_at_rest_800_steps():
+  env = _env()
+  state = jax.jit(env.reset)(jax.random.PRNGKey(0))
+  zero = lambda st, ps: (jnp.zeros(6, jnp.float32), ps)
+  final, metrics = jax.jit(lambda s: env.rollout(s, zero, (), 100))(state)  # 100 x 8 = 800 steps
+  pos, valid = (np.asarray(a) for a in env.water(final))
+  pos = pos[valid]
+  assert np.all(np.isfinite(pos))
+  _, in_tool = (np.asarray(a) for a in env.water_in_boxes(final))
+  assert np.mean(in_tool[valid]) >= 0.999
+  rho = np.asarray(sim.density(final.fluid.pos, final.fluid.valid, env._pbf))[valid]
+  # compression-only constraint: bounded above; mean near rest (the free surface is under-dense)
+  assert rho.max() < 1.05
+  assert 0.8 < rho.mean() < 1.02
+  assert float(jnp.max(metrics["nan"])) == 0.0 and int(jnp.sum(metrics["overflow"])) == 0
+
+
+def test_random_actions_1000_steps_conserve_and_contain():
+  env = _env(dof=6)
+  state = jax.jit(env.reset)(jax.random.PRNGKey(1))
+  n0 = int(jnp.sum(state.fluid.valid))
+
+  def policy(st, key):
+    key, sub = jax.random.split(key)
+    bound = jnp.asarray(env._bound)
+    return jax.random.uniform(sub, (6,), minval=-bound, maxval=bound), key
+
+  def body(carry, _):
+    st, key = carry
+    a, key = policy(st, key)
+    st = env.step(st, a)
+    return (st, key), (st.fluid.pos, st.walls)
+
+  (final, _), (traj, walls) = jax.jit(
+      lambda s: jax.lax.scan(body, (s, jax.random.PRNGKey(2)), None, length=125))(state)
+  traj = np.asarray(traj)
+  valid = np.asarray(final.fluid.valid)
+  assert int(valid.sum()) == n0
+  assert np.all(np.isfinite(traj))
+  lo, hi = np.asarray(env._pbf.domain_lo), np.asarray(env._pbf.domain_hi)
+  assert np.all(traj[:, valid] >= lo - 1e-6) and np.all(traj[:, valid] <= hi + 1e-6)
+  for t in range(traj.shape[0]):
+    w = jax.tree.map(lambda a: a[t], walls)
+    assert not _inside_walls(traj[t][valid], w).any(), f"particle inside a wall at policy step {t}"
+
+
+def test_vmap_equals_loop_and_is_deterministic():
+  env = _env()
+  keys = jax.random.split(jax.random.PRNGKey(3), 2)
+  actions = jnp.array([[0.03, 0.0, 0.05, 0.0, 0.05, 0.0]] * 3, jnp.float32)
+
+  def run(key):
+    st = env.reset(key)
+    def body(st, a):
+      st = env.step(st, a)
+      return st, st.metrics["performance"]
+    st, _ = jax.lax.scan(body, st, actions)
+    return st.fluid.pos, env.tool_pose(st)[0]
+
+  batched = jax.jit(jax.vmap(run))(keys)
+  single = jax.jit(run)
+  for i in range(2):
+    pos, pivot = single(keys[i])
+    np.testing.assert_allclose(np.asarray(batched[0][i]), np.asarray(pos), atol=2e-5)
+    np.testing.assert_allclose(np.asarray(batched[1][i]), np.asarray(pivot), atol=1e-6)
+  again = jax.jit(jax.vmap(run))(keys)
+  np.testing.assert_array_equal(np.asarray(again[0]), np.asarray(batched[0]))
+
+
+def test_mjx_wall_poses_match_c_mujoco():
+  env = _env()
+  params = env.sample_params(jax.random.PRNGKey(4))
+  state = env.reset_from_params(params)
+  state = env.step(state, jnp.array([0.05, 0.0, 0.07, 0.0, 0.1, 0.0], jnp.float32))
+  m = mujoco.MjModel.from_xml_string(pour_water.mjcf(params))
+  d = mujoco.MjData(m)
+  d.mocap_pos[0] = np.asarray(state.data.mocap_pos[0])
+  d.mocap_quat[0] = np.asarray(state.data.mocap_quat[0])
+  mujoco.mj_kinematics(m, d)
+  w = env.walls(state)
+  np.testing.assert_allclose(np.asarray(w.center), d.geom_xpos, atol=1e-5)
+  np.testing.assert_allclose(np.asarray(w.rot).reshape(-1, 9), d.geom_xmat, atol=1e-5)
+  np.testing.assert_allclose(np.asarray(w.half_size), m.geom_size, atol=1e-6)
+  pivot, rot = env.tool_pose(state)
+  # the action moved the pivot by (t_x, 0, t_z) and rotated about +y by r_y
+  np.testing.assert_allclose(np.asarray(pivot), np.asarray(params.init_pos) + [0.05, 0.0, 0.07], atol=1e-5)
+  th = 0.1
+  np.testing.assert_allclose(np.asarray(rot), [[np.cos(th), 0, np.sin(th)], [0, 1, 0],
+                                               [-np.sin(th), 0, np.cos(th)]], atol=1e-5)
+
+
+def test_sample_params_ranges():
+  env = envs.make("pour_water")
+  p = jax.vmap(env.sample_params)(jax.random.split(jax.random.PRNGKey(5), 64))
+  dims = np.asarray(p.water_dims)
+  assert dims[:, :2].min() >= 4 and dims[:, :2].max() <= 10
+  m = dims[:, :2].min(1)
+  assert np.all((dims[:, 2] == 4 * m) | (dims[:, 2] == (3.5 * m).astype(int)))
+  assert np.all(np.asarray(p.num_water) == dims.prod(1)) and np.asarray(p.num_water).max() <= 4000
+  s = 0.01815
+  np.testing.assert_allclose(np.asarray(p.box_size[:, 0]), dims[:, 0] * s + 0.1, rtol=1e-6)
+  np.testing.assert_allclose(np.asarray(p.target_size[:, 1]), dims[:, 1] * s + 0.07, rtol=1e-6)
+  tw = np.asarray(p.target_wall)
+  assert tw.min() >= 0.008 and tw.max() <= 0.01
+  dist = np.asarray(p.target_x) - (dims[:, 0] + 4) * s / 2
+  assert np.all(dist >= 0.05 * m - 1e-6) and np.all(dist <= 0.09 * m + 1e-6)
+  extra = np.asarray(p.target_size[:, 2] - p.box_size[:, 2])
+  assert extra.min() >= 0 and extra.max() <= 0.1 + 1e-6
+  # the boxes never overlap at the start
+  gap = np.asarray(p.target_x - p.target_size[:, 0] / 2 - p.target_wall - p.box_size[:, 0] / 2 - p.box_wall)
+  assert gap.min() > 0
+
+
+def test_rejects_moves_into_target_and_below_ground():
+  env = _env(settle_steps=0)
+  state = env.reset(jax.random.PRNGKey(6))
+  down = env.step(state, jnp.array([0, 0, -0.05, 0, 0, 0], jnp.float32))
+  assert float(down.metrics["rejected"]) == 1.0
+  np.testing.assert_allclose(np.asarray(env.tool_pose(down)[0]), np.asarray(env.tool_pose(state)[0]))
+  step = jax.jit(env.step)
+  right = jnp.array([0.08, 0, 0, 0, 0, 0], jnp.float32)
+  st = state
+  for _ in range(15):
+    st = step(st, right)
+  assert float(st.metrics["rejected"]) == 1.0
+  p = st.params
+  pivot, _ = env.tool_pose(st)
+  assert float(pivot[0] + p.box_size[0] / 2 + p.box_wall) <= float(p.target_x - p.target_size[0] / 2 - p.target_wall)
+
+
+def test_bad_action_shape_and_dtype():
+  env = _env(settle_steps=0)
+  state = env.reset(jax.random.PRNGKey(7))
+  with pytest.raises(ValueError, match="shape"):
+    env.step(state, jnp.zeros(3, jnp.float32))
+  with pytest.raises(ValueError, match="shape"):
+    env.step(state, jnp.zeros((2, 6), jnp.float32))
+  with pytest.raises(ValueError, match="dtype"):
+    env.step(state, jnp.zeros(6, jnp.int32))
+
+
+def test_nan_action_is_a_flagged_no_op():
+  env = _env(settle_steps=0)
+  state = env.reset(jax.random.PRNGKey(8))
+  a = jnp.array([jnp.nan, 0, 0.05, 0, jnp.inf, 0], jnp.float32)
+  out = jax.jit(env.step)(state, a)
+  assert float(out.metrics["nan_action"]) == 1.0 and float(out.metrics["nan"]) == 0.0
+  # NaN/inf components are replaced by 0: only t_z = 0.05 acts
+  np.testing.assert_allclose(np.asarray(env.tool_pose(out)[0]),
+                             np.asarray(env.tool_pose(state)[0]) + [0, 0, 0.05], atol=1e-6)
+  assert np.all(np.isfinite(np.asarray(out.fluid.pos)))
+
+
+def test_bad_config_values():
+  with pytest.raises(ValueError, match="unknown environment"):
+    envs.make("pour_milk")
+  with pytest.raises(ValueError, match="unknown config field.*valid fields"):
+    envs.make("pour_water", num_partcles=10)
+  with pytest.raises(ValueError, match="dof"):
+    envs.make("pour_water", dof=4)
+  with pytest.raises(ValueError, match="num_particles"):
+    envs.make("pour_water", num_particles=100)
+  with pytest.raises(ValueError, match="water_dim_range"):
+    envs.make("pour_water", water_dim_range=(5, 4))
+  with pytest.raises(ValueError, match="dt"):
+    envs.make("pour_water", dt=-0.01)
