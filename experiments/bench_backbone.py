@@ -149,7 +149,7 @@ def main(argv):
     for d in _OUT_DIMS.value:
       r = _bench_one(cfg, int(d), mode, b, n, _SCAN.value, _REPEATS.value)
       rows.append(r)
-      print(f"  done D={d} {mode}: {r['updates_per_s']:.1f} updates/s", flush=True)
+      print(f"  done D={d} {mode}: {r['updates_per_s']:.3g} updates/s", flush=True)
   s1, s2 = cfg.sizes(n)
   print(f"\nPointNet++ ({_PRESET.value}, norm={cfg.norm}, dtype={cfg.dtype}) fwd+bwd+Adam, "
         f"batch {b}, N = {n} (S1 = {s1}, S2 = {s2}, K = {cfg.sa1.max_neighbors}/"
@@ -162,8 +162,8 @@ def main(argv):
   for r in rows:
     pre = "-" if r["precompute_s"] is None else f"{r['precompute_s']:.2f}"
     sec = r["ms_per_update"] / 1e3
-    print(f"| {r['out_dim']} | {r['mode']} | {r['updates_per_s']:.1f} | "
-          f"{r['updates_per_s_median']:.1f} | {r['ms_per_update']:.2f} | {r['compile_s']:.1f} | "
+    print(f"| {r['out_dim']} | {r['mode']} | {r['updates_per_s']:.3g} | "
+          f"{r['updates_per_s_median']:.3g} | {r['ms_per_update']:.4g} | {r['compile_s']:.1f} | "
           f"{pre} | {r['xla_gflop_per_update']:.1f} | {r['xla_gb_accessed_per_update']:.2f} | "
           f"{r['xla_gflop_per_update'] / sec / 1e3:.2f} | "
           f"{r['xla_gb_accessed_per_update'] / sec:.0f} |")

@@ -167,6 +167,21 @@ def test_gradients_finite_and_mask_free(model):
   assert sum(float(jnp.abs(g).sum()) for g in leaves) > 0.0
 
 
+def test_neighbor_max_gradient_equals_jax_max_on_duplicate_rows():
+  # Padding repeats a neighbour, so grouped rows can be identical: the custom max VJP (all of the
+  # cotangent to the first argmax) must give the same weight gradient as jnp.max (split evenly).
+  rng = np.random.default_rng(12)
+  x = rng.normal(size=(2, 5, 8, 4)).astype(np.float32)
+  x[:, :, 5:] = x[:, :, :1]  # slots 5..7 repeat slot 0
+  w = rng.normal(size=(4, 6)).astype(np.float32)
+  c = rng.normal(size=(2, 5, 6)).astype(np.float32)
+  ours = jax.grad(lambda w: jnp.sum(c * pointnet2._max_over_neighbors(jnp.tanh(x @ w))))(w)
+  ref = jax.grad(lambda w: jnp.sum(c * jnp.max(jnp.tanh(x @ w), axis=2)))(w)
+  np.testing.assert_allclose(np.asarray(ours), np.asarray(ref), rtol=1e-5, atol=1e-6)
+  np.testing.assert_array_equal(np.asarray(pointnet2._max_over_neighbors(jnp.asarray(x))),
+                                x.max(axis=2))
+
+
 def test_no_retrace_with_same_shapes(model):
   net, variables, apply = model
   pts, feats, mask = _batch(8)

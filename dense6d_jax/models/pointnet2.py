@@ -267,6 +267,31 @@ def precompute_indices_batched(points: jax.Array, mask: jax.Array | None, config
 _bgather = jax.vmap(ops.gather)  # (B, N, C), (B, ...) -> (B, ..., C)
 
 
+@jax.custom_vjp
+def _max_over_neighbors(h: jax.Array) -> jax.Array:
+  """max over axis 2 of (B, S, K, C) -> (B, S, C), with a gradient routed to the first argmax.
+
+  JAX's own max gradient splits the cotangent among ties, which costs two more passes over the
+  largest activation of the network (a tie count, then a divide). Ties here are padding slots that
+  repeat the same neighbour, i.e. identical rows: sending the whole cotangent to the first copy
+  gives the same parameter gradient, and the backward pass never reads `h` again.
+  """
+  return jnp.max(h, axis=2)
+
+
+def _max_over_neighbors_fwd(h):
+  return jnp.max(h, axis=2), (jnp.argmax(h, axis=2).astype(jnp.int32), h.shape[2])
+
+
+def _max_over_neighbors_bwd(res, g):
+  arg, k = res
+  hit = jnp.arange(k, dtype=jnp.int32)[None, None, :, None] == arg[:, :, None, :]
+  return (jnp.where(hit, g[:, :, None, :], jnp.zeros((), g.dtype)),)
+
+
+_max_over_neighbors.defvjp(_max_over_neighbors_fwd, _max_over_neighbors_bwd)
+
+
 def _knn_weights(src_pos, dst_pos, idx, src_valid):
   """(B, M, 3), (B, N, 3), (B, N, k), (B, M) -> normalised weights (B, N, k) float32."""
   k = idx.shape[-1]
@@ -350,7 +375,7 @@ class _SetAbstraction(nn.Module):
       h = _SplitDense(width, self.dtype, name="dense_0")(_bgather(feats, neighbors), rel,
                                                          split=False)
     h = _MLP(self.cfg.mlp, self.norm, self.dtype, first_done=True, name="mlp")(h)
-    return jnp.max(h, axis=2), center_pos
+    return _max_over_neighbors(h), center_pos
 
 
 class PointNet2Seg(nn.Module):
