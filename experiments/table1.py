@@ -1,0 +1,163 @@
+r"""The seed paper's Table I and Fig. 4: train and evaluate every head over several seeds.
+
+  python -m experiments.table1 --preset=quick                     # CPU, small; all five heads, 3 seeds
+  python -m experiments.table1 --preset=paper --seeds=3           # the paper's protocol (GPU)
+  python -m experiments.table1 --preset=quick --heads=flow,rp_dense --seeds=2 --set epochs=5
+
+Each head trains all its seeds in one job (`jax.vmap` over seeds, config field `num_seeds`) in
+`<workdir>/<head>` (resumable: run the same command again), on one shared demo dataset. Writes
+`results/table1.md` (train loss, test loss, success, percentage as mean +- standard error over seeds,
+beside the paper's numbers, with the command, hardware, jax version and date) and `results/fig4.png`.
+Both are written atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+# Seed paper, Table I (REFERENCE.md section 3): train loss, test loss, success, percentage.
+PAPER = {
+    "flow": ("ToolFlowNet", 0.0018, 0.0046, 0.60, 0.72),
+    "sfp_single": ("SFP-Single", 0.0081, 0.0146, 0.20, 0.42),
+    "rp_dense": ("RP-Dense", 0.0073, 0.0136, 0.68, 0.77),
+    "sfp_dense": ("SFP-Dense", 0.0074, 0.0140, 0.40, 0.53),
+    "lwp_dense": ("LWP-Dense", 0.0045, 0.0356, 0.00, 0.08),
+}
+COLUMNS = ("train_loss", "test_loss", "success", "performance")
+
+
+def mean_se(values) -> tuple[float, float]:
+  """Mean and standard error (sample std / sqrt(n); NaN for one value)."""
+  v = np.asarray(values, np.float64)
+  se = v.std(ddof=1) / np.sqrt(v.size) if v.size > 1 else float("nan")
+  return float(v.mean()), float(se)
+
+
+def _cell(values, digits: int) -> str:
+  if values is None:
+    return "n/a"
+  m, se = mean_se(values)
+  return f"{m:.{digits}f} ± {se:.{digits}f}" if np.isfinite(se) else f"{m:.{digits}f}"
+
+
+def render_table(summaries: dict[str, dict], command: str, hardware: dict, config_line: str) -> str:
+  """Markdown of Table I: ours (mean ± SE over seeds) beside the paper's single run."""
+  devices = ", ".join(sorted(set(hardware["devices"])))
+  lines = [
+      "# Table I: dense transformation vs flow (PourWater)",
+      "",
+      f"- command: `{command}`",
+      f"- hardware: {hardware['backend']} ({devices}; {hardware['num_devices']} device(s)); host CPU "
+      f"{hardware['cpu']} ({hardware['cpu_count']} cores)",
+      f"- jax {hardware['jax']}; date {datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds')}",
+      f"- config: {config_line}",
+      "- ours: mean ± standard error over seeds (each seed a separate training run, same demos); losses are "
+      "each head's own training loss (different units per head, as in the paper), evaluated over the "
+      "train / test split in eval mode; success and percentage from the final checkpoint on the held-out "
+      "configurations. Paper: a single run, 100 demos, N = 2000, 500 epochs, 25 held-out configurations.",
+      "",
+      "| method | train loss | test loss | success | percentage | paper train loss | paper test loss | "
+      "paper success | paper percentage |",
+      "|---|---|---|---|---|---|---|---|---|",
+  ]
+  for head, s in summaries.items():
+    name, *paper = PAPER[head]
+    ours = [_cell(s["train_loss"], 4), _cell(s["test_loss"], 4), _cell(s.get("success"), 2),
+            _cell(s.get("performance"), 2)]
+    lines.append(f"| {name} | " + " | ".join(ours) + " | " + " | ".join(f"{p:g}" for p in paper) + " |")
+  seeds = {h: s["seeds"] for h, s in summaries.items()}
+  lines += ["", f"Seeds per method: {seeds}. Epoch of the evaluated checkpoint: "
+            f"{ {h: s['epoch'] for h, s in summaries.items()} }.", ""]
+  return "\n".join(lines)
+
+
+def plot_fig4(summaries: dict[str, dict], path: Path) -> None:
+  """Bar chart of success per method (ours with SE error bars, the paper's beside), written atomically."""
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+  heads = list(summaries)
+  x = np.arange(len(heads))
+  ours = [mean_se(summaries[h].get("success", [0.0])) for h in heads]  # no rollouts (num_eval=0): 0
+  fig, ax = plt.subplots(figsize=(7, 3.6), dpi=120)
+  ax.bar(x - 0.2, [m for m, _ in ours], 0.4, yerr=[0 if not np.isfinite(se) else se for _, se in ours],
+         capsize=3, label="ours (mean ± SE over seeds)", color="tab:blue")
+  ax.bar(x + 0.2, [PAPER[h][3] for h in heads], 0.4, label="seed paper (Table I)", color="tab:gray")
+  ax.set_xticks(x, [PAPER[h][0] for h in heads])
+  ax.set_ylabel("success rate")
+  ax.set_ylim(0, 1)
+  ax.legend(loc="upper right", fontsize=8)
+  ax.set_title("PourWater: success per method")
+  fig.tight_layout()
+  path.parent.mkdir(parents=True, exist_ok=True)
+  fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
+  os.close(fd)
+  try:
+    fig.savefig(tmp, format="png")
+    os.replace(tmp, path)
+  finally:
+    plt.close(fig)
+    if os.path.exists(tmp):
+      os.remove(tmp)
+
+
+def main(argv: list[str] | None = None) -> int:
+  p = argparse.ArgumentParser(prog="python -m experiments.table1", description=__doc__.split("\n\n")[0])
+  p.add_argument("--preset", default="quick", help="config preset: paper, quick, test")
+  p.add_argument("--seeds", type=int, default=3, help="training seeds per method (vmapped in one job)")
+  p.add_argument("--heads", default=",".join(PAPER), help="comma-separated heads")
+  p.add_argument("--workdir", default=None, help="root of the per-head work directories "
+                 "(default: runs/table1_<preset>)")
+  p.add_argument("--results", default="results", help="where table1.md and fig4.png go")
+  p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                 help="config override applied to every head")
+  args = p.parse_args(argv)
+  heads = [h.strip() for h in args.heads.split(",") if h.strip()]
+  unknown = [h for h in heads if h not in PAPER]
+  if unknown:
+    print(f"error: unknown head(s) {unknown}; valid heads: {', '.join(PAPER)}", file=sys.stderr)
+    return 1
+  if args.seeds < 1:
+    print(f"error: --seeds must be >= 1, got {args.seeds}", file=sys.stderr)
+    return 1
+  from dense6d_jax.train import config as config_lib
+  try:
+    base = config_lib.apply_overrides(config_lib.get_preset(args.preset), [*args.set, f"num_seeds={args.seeds}"])
+  except ValueError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 1
+  from dense6d_jax.data.dataset import DatasetError
+  from dense6d_jax.train import loop
+  from dense6d_jax.train.checkpoint import WorkdirError
+  root = Path(args.workdir or f"runs/table1_{args.preset}")
+  summaries = {}
+  for head in heads:
+    cfg = config_lib.apply_overrides(base, [f"head={head}"])
+    print(f"===== {head}: {args.seeds} seed(s) in {root / head}", flush=True)
+    try:
+      summaries[head] = loop.train_and_evaluate(cfg, root / head)
+    except (ValueError, DatasetError, WorkdirError, loop.TrainingDiverged) as e:
+      print(f"error ({head}): {e}", file=sys.stderr)
+      return 1
+  hw = loop.hardware()
+  config_line = (f"preset {base.preset}, {base.num_demos} demos, N = {base.num_points}, {base.epochs} epochs, "
+                 f"batch {base.batch_size}, lr {base.lr:g}, backbone {base.backbone}, env overrides "
+                 f"{dict(base.env)}, {base.num_eval} held-out configurations x {base.num_steps} steps")
+  command = "python -m experiments.table1 " + " ".join(sys.argv[1:] if argv is None else argv)
+  from dense6d_jax.train.checkpoint import write_text_atomic
+  results = Path(args.results)
+  write_text_atomic(results / "table1.md", render_table(summaries, command.strip(), hw, config_line))
+  plot_fig4(summaries, results / "fig4.png")
+  print(f"wrote {results / 'table1.md'} and {results / 'fig4.png'}")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

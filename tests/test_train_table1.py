@@ -1,0 +1,32 @@
+"""Table I: mean +- standard error against NumPy, and a one-head table end to end on synthetic data."""
+
+import numpy as np
+
+from experiments import table1
+from test_train import N, synthetic_dataset
+
+
+def test_mean_and_standard_error_match_numpy():
+  v = [0.2, 0.5, 0.9]
+  m, se = table1.mean_se(v)
+  assert np.isclose(m, np.mean(v)) and np.isclose(se, np.std(v, ddof=1) / np.sqrt(3))
+  assert np.isnan(table1.mean_se([0.4])[1])
+
+
+def test_table_and_figure_are_written(tmp_path):
+  ds = synthetic_dataset(tmp_path / "ds")
+  argv = ["--preset=test", "--heads=rp_dense", "--seeds=1", f"--workdir={tmp_path}/runs",
+          f"--results={tmp_path}/results", f"--set=dataset={ds}", "--set=collect=False", "--set=num_eval=0",
+          f"--set=num_points={N}", "--set=batch_size=4", "--set=epochs=1"]
+  assert table1.main(argv) == 0
+  md = (tmp_path / "results" / "table1.md").read_text()
+  assert "| RP-Dense |" in md and "| 0.68 | 0.77 |" in md  # the paper's success / percentage beside ours
+  assert "command: `python -m experiments.table1 --preset=test" in md and "jax " in md
+  png = (tmp_path / "results" / "fig4.png").read_bytes()
+  assert png[:8] == b"\x89PNG\r\n\x1a\n"
+  assert not [p for p in (tmp_path / "results").iterdir() if p.name.startswith(".")]  # no temp files left
+
+
+def test_unknown_head_is_refused(capsys):
+  assert table1.main(["--heads=flow,cnn"]) == 1
+  assert "unknown head(s) ['cnn']" in capsys.readouterr().err
