@@ -42,7 +42,7 @@ class Config:
   relaxation: float = 0.1
   scorr_k: float = 0.001
   xsph_c: float = 0.05
-  cohesion: float = 0.3
+  cohesion: float = 0.6
   row_capacity: int = 36
   max_neighbours: int = 48
 
