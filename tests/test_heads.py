@@ -66,8 +66,13 @@ def batched_action(head, out, batch, key):
 
 @functools.lru_cache(maxsize=None)
 def _jitted(head):
-  loss = jax.jit(head.loss)
-  grad = jax.jit(jax.grad(lambda o, b: head.loss(o, b)[0]))
+  """(loss_fn -> (loss, metrics), grad_fn -> d loss / d outputs, batched action fn).
+
+  loss and grad share one compiled value_and_grad (compiles dominate this file's run time).
+  """
+  vg = jax.jit(jax.value_and_grad(head.loss, has_aux=True))
+  loss = lambda o, b: vg(o, b)[0]
+  grad = lambda o, b: vg(o, b)[1]
   act = jax.jit(functools.partial(batched_action, head))
   return loss, grad, act
 
@@ -303,9 +308,7 @@ def test_readme_example_runs():
   code = section.split("```python\n", 1)[1].split("```", 1)[0]
   scope = {}
   exec(compile(code, "README.md", "exec"), scope)
-  np.testing.assert_allclose(np.asarray(scope["geometry"].flow_to_transform(
-      scope["points"][0], scope["flow"], scope["mask"][0], pivot=scope["points"][0, 0])),
-      np.asarray(scope["action"][0]), atol=2e-6)
+  np.testing.assert_allclose(np.asarray(scope["R"]), np_rodrigues(np.asarray(scope["action"][0, 3:], np.float64)), atol=2e-6)
   assert scope["a"].shape == (6,) and np.isfinite(float(scope["loss"]))
 
 
