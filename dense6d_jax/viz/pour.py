@@ -41,7 +41,8 @@ def record_pour(env, params, num_steps: int | None = None,
   Returns a dict of NumPy arrays, T = num_steps + 1 frames (frame 0 = the reset state):
     pos (T, P, 3) m; region (T, P) int8 (0 pouring box, 1 target, 2 spilled; see REGION_NAMES);
     valid (P,) bool; wall_center (T, W, 3); wall_rot (T, W, 3, 3); wall_half (W, 3); wall_owner (W,);
-    wall_valid (W,); performance, spilled, in_tool (T,) float32 fractions; step (T,) int32 policy steps.
+    wall_valid (W,); pivot (T, 3), tool_rot (T, 3, 3) the pouring box pose (``env.tool_pose``);
+    performance, spilled, in_tool (T,) float32 fractions; step (T,) int32 policy steps.
   """
   act, init = policy if policy is not None else (demonstrator.act, demonstrator.init)
   steps = env.config.episode_length if num_steps is None else int(num_steps)
@@ -54,7 +55,9 @@ def record_pour(env, params, num_steps: int | None = None,
     walls = env.walls(state)
     pos, _ = env.water(state)
     m = state.metrics
-    return dict(pos=pos, region=region, wall_center=walls.center, wall_rot=walls.rot,
+    pivot, rot = env.tool_pose(state)
+    return dict(pos=pos, region=region, wall_center=walls.center, wall_rot=walls.rot, pivot=pivot,
+                tool_rot=rot,
                 performance=m["performance"], spilled=m["spilled"], in_tool=m["in_tool"], step=state.step)
 
   @jax.jit
@@ -103,22 +106,23 @@ def _hull_2d(points: np.ndarray) -> np.ndarray:
   return np.asarray(lower[:-1] + upper[:-1])
 
 
-def frame_limits(rec: dict, margin: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+def frame_limits(rec: dict, margin: float = 0.12, particles: bool = False) -> tuple[np.ndarray, np.ndarray]:
   """Fixed (lo (3,), hi (3,)) view bounds over a whole recording: every non-ground wall corner at every
-  frame and every valid particle, plus ``margin`` metres; z starts at the ground (>= -margin)."""
-  pts = [rec["pos"][:, rec["valid"]].reshape(-1, 3)]
+  frame (and every valid particle if ``particles``), plus ``margin`` metres; z from just below the
+  ground. Particles outside are not drawn; the legend still counts them."""
+  pts = [rec["pos"][:, rec["valid"]].reshape(-1, 3)] if particles else []
   for w in np.flatnonzero(rec["wall_valid"] & (rec["wall_owner"] != _OWNER_GROUND)):
     for t in range(rec["pos"].shape[0]):
       pts.append(box_corners(rec["wall_center"][t, w], rec["wall_rot"][t, w], rec["wall_half"][w]))
   pts = np.concatenate(pts)
   pts = pts[np.all(np.isfinite(pts), axis=1)]
   lo, hi = pts.min(0) - margin, pts.max(0) + margin
-  lo[2] = max(lo[2], -margin)
+  lo[2] = max(lo[2], -0.03)
   return lo, hi
 
 
 def draw_frame(rec: dict, t: int, limits=None, *, title: str = "", dpi: int = 80,
-               size=(11.0, 4.2), point_size: float = 3.0) -> np.ndarray:
+               size=(11.0, 5.0), point_size: float = 3.0) -> np.ndarray:
   """RGB image (H, W, 3) uint8 of frame ``t`` of a ``record_pour`` recording: side view x-z (left) and a
   3/4 3D view (right). ``limits`` = (lo, hi) from ``frame_limits`` keeps the camera fixed over frames."""
   from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -133,6 +137,7 @@ def draw_frame(rec: dict, t: int, limits=None, *, title: str = "", dpi: int = 80
   valid = rec["valid"]
   pos = rec["pos"][t][valid]
   region = rec["region"][t][valid]
+  shown = np.all((pos >= lo) & (pos <= hi), axis=1)
   walls = [w for w in np.flatnonzero(rec["wall_valid"]) if rec["wall_owner"][w] != _OWNER_GROUND]
   corners = {w: box_corners(rec["wall_center"][t, w], rec["wall_rot"][t, w], rec["wall_half"][w])
              for w in walls}
@@ -153,16 +158,20 @@ def draw_frame(rec: dict, t: int, limits=None, *, title: str = "", dpi: int = 80
     ax.add_patch(Polygon(poly, closed=True, facecolor=colour if cut else "none",
                          edgecolor="k" if cut else colour, lw=0.5 if cut else 0.8, alpha=0.8 if cut else 0.6,
                          zorder=1))
+  up = rec["tool_rot"][t][:, 2] * 0.08  # the pouring box's up axis from its floor centre
+  ax.annotate("", xy=(rec["pivot"][t][0] + up[0], rec["pivot"][t][2] + up[2]),
+              xytext=(rec["pivot"][t][0], rec["pivot"][t][2]),
+              arrowprops=dict(arrowstyle="->", color="k", lw=1.0), zorder=3)
   for r, (name, colour) in enumerate(zip(REGION_NAMES, _REGION_COLOURS)):
     sel = region == r
-    ax.scatter(pos[sel, 0], pos[sel, 2], s=point_size, c=colour, lw=0, label=f"{name} ({sel.sum()})",
-               zorder=2)
+    ax.scatter(pos[sel & shown, 0], pos[sel & shown, 2], s=point_size, c=colour, lw=0,
+               label=f"{name} ({sel.sum()})", zorder=2)
   ax.set_xlim(lo[0], hi[0])
   ax.set_ylim(lo[2], hi[2])
   ax.set_aspect("equal")
   ax.set_xlabel("x (m)")
   ax.set_ylabel("z (m)")
-  ax.set_title("side view (x-z; section at y = 0)", fontsize=9)
+  ax.set_title("side view (x-z; section at y = 0; arrow: pouring box up)", fontsize=9)
   ax.legend(loc="upper left", fontsize=7, markerscale=3, frameon=False)
 
   # 3/4 view
@@ -176,8 +185,8 @@ def draw_frame(rec: dict, t: int, limits=None, *, title: str = "", dpi: int = 80
     boxes = Poly3DCollection(faces, facecolors=colours, edgecolors=(0, 0, 0, 0.3), lw=0.3)
     boxes.set_zorder(1)
     ax3.add_collection3d(boxes)
-  ax3.scatter(pos[:, 0], pos[:, 1], pos[:, 2], s=point_size * 0.7, lw=0,
-              c=[_REGION_COLOURS[int(r)] for r in region], depthshade=False, zorder=2)
+  ax3.scatter(pos[shown, 0], pos[shown, 1], pos[shown, 2], s=point_size * 0.7, lw=0,
+              c=[_REGION_COLOURS[int(r)] for r in region[shown]], depthshade=False, zorder=2)
   ax3.set_xlim(lo[0], hi[0])
   ax3.set_ylim(lo[1], hi[1])
   ax3.set_zlim(lo[2], hi[2])
@@ -187,7 +196,7 @@ def draw_frame(rec: dict, t: int, limits=None, *, title: str = "", dpi: int = 80
   ax3.set_ylabel("y")
   ax3.set_zlabel("z")
   ax3.tick_params(labelsize=6)
-  fig.subplots_adjust(left=0.06, right=0.99, bottom=0.08, top=0.9, wspace=0.02)
+  fig.subplots_adjust(left=0.06, right=0.99, bottom=0.1, top=0.86, wspace=0.02)
 
   fig.canvas.draw()
   return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
