@@ -164,3 +164,17 @@ def test_bad_inputs_raise_clear_errors():
     ops.knn_interpolate(pts[:2], jnp.zeros((2, 1)), pts, k=3)
   with pytest.raises(ValueError, match="src_feats"):
     ops.knn_interpolate(pts, jnp.zeros((9, 1)), pts, k=3)
+
+
+def test_ties_go_to_the_lowest_index():
+  # A small integer grid: distances are exact in float32 and full of ties.
+  g = np.stack(np.meshgrid(*[np.arange(4.0)] * 3, indexing="ij"), -1).reshape(-1, 3)
+  pts = jnp.asarray(g, jnp.float32)
+  idx, _ = ops.farthest_point_sample(pts, 20)
+  np.testing.assert_array_equal(np.asarray(idx), _fps_ref(g, 20, np.ones(len(g), bool))[0])
+  feats = np.random.default_rng(0).normal(size=(len(g), 2))
+  want_idx, want = _knn_ref(g, feats, g[::5] + 0.5, 3, np.ones(len(g), bool))
+  got_idx, _ = ops.knn_indices(pts, pts[::5] + 0.5, 3)
+  np.testing.assert_array_equal(np.asarray(got_idx), want_idx)
+  nbr, _ = ops.ball_query(pts, pts[::7], 1.5, 8)
+  np.testing.assert_array_equal(np.asarray(nbr), _ball_ref(g, g[::7], 1.5, 8, np.ones(len(g), bool))[0])
