@@ -26,7 +26,9 @@ def knn_indices(src_points: jax.Array, dst_points: jax.Array, k: int,
     valid: (N, k) bool, False for slots beyond the number of valid sources; those repeat
       `indices[:, 0]` and must get zero weight.
 
-  One (N, M) distance matrix and `lax.top_k` (a partial selection, not a sort, for small k).
+  k rounds of (argmin, knock out) over the (N, M) distance matrix: for PointNet++'s k = 3 that is
+  three fused reductions. (`lax.top_k` was 2x faster on the CPU in isolation, but XLA turned it back
+  into a full sort of every row as soon as its indices fed further ops: 15x slower.)
   """
   _checks.points("src_points", src_points)
   _checks.points("dst_points", dst_points)
@@ -38,8 +40,13 @@ def knn_indices(src_points: jax.Array, dst_points: jax.Array, k: int,
   d2 = jnp.sum(jnp.square(jnp.asarray(dst_points, jnp.float32)[:, None, :]
                           - jnp.asarray(src_points, jnp.float32)[None, :, :]), axis=-1)
   d2 = jnp.where(src_mask[None, :], d2, jnp.inf)
-  _, idx = jax.lax.top_k(-d2, k)  # stable: equal distances keep the lower index first
-  idx = idx.astype(jnp.int32)
+  cols = jnp.arange(m, dtype=jnp.int32)
+  idx = []
+  for _ in range(k):  # static, k is tiny
+    j = jnp.argmin(d2, axis=1).astype(jnp.int32)  # ties: lowest index
+    idx.append(j)
+    d2 = jnp.where(cols[None, :] == j[:, None], jnp.inf, d2)
+  idx = jnp.stack(idx, axis=1)
   valid = jnp.arange(k)[None, :] < jnp.sum(src_mask, dtype=jnp.int32)
   valid = jnp.broadcast_to(valid, idx.shape)
   return jnp.where(valid, idx, idx[:, :1]), valid
