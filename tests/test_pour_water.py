@@ -11,12 +11,15 @@ import pytest
 from dense6d_jax import envs, sim
 from dense6d_jax.envs import pour_water
 
-SMALL = dict(water_dim_range=(3, 3), num_particles=108, settle_steps=30)
+# One small env (108 particles, 6-DoF so every action component acts) and its jitted reset/step, shared
+# by the tests so each compiles once.
+SMALL = dict(dof=6, water_dim_range=(3, 3), num_particles=108, settle_steps=30)
 
 
 @functools.lru_cache(maxsize=None)
-def _env(**kw):
-  return envs.make("pour_water", **{**SMALL, **kw})
+def _env():
+  env = envs.make("pour_water", **SMALL)
+  return env, jax.jit(env.reset), jax.jit(env.step)
 
 
 def _walls_np(w):
@@ -31,79 +34,65 @@ def _inside_walls(pos, walls):
 
 
 def test_water_at_rest_800_steps():
-  env = _env()
-  state = jax.jit(env.reset)(jax.random.PRNGKey(0))
-  zero = lambda st, ps: (jnp.zeros(6, jnp.float32), ps)
-  final, metrics = jax.jit(lambda s: env.rollout(s, zero, (), 100))(state)  # 100 x 8 = 800 steps
-  pos, valid = (np.asarray(a) for a in env.water(final))
-  pos = pos[valid]
-  assert np.all(np.isfinite(pos))
-  _, in_tool = (np.asarray(a) for a in env.water_in_boxes(final))
+  env, reset, step = _env()
+  state = reset(jax.random.PRNGKey(0))
+  zero = jnp.zeros(6, jnp.float32)
+  overflow = 0
+  for _ in range(100):  # 100 policy steps x 8 = 800 simulator steps
+    state = step(state, zero)
+    overflow += int(state.metrics["overflow"])
+    assert float(state.metrics["nan"]) == 0.0
+  pos, valid = (np.asarray(a) for a in env.water(state))
+  assert np.all(np.isfinite(pos[valid]))
+  _, in_tool = (np.asarray(a) for a in env.water_in_boxes(state))
   assert np.mean(in_tool[valid]) >= 0.999
-  rho = np.asarray(sim.density(final.fluid.pos, final.fluid.valid, env._pbf))[valid]
-  # compression-only constraint: bounded above; mean near rest (the free surface is under-dense)
+  rho = np.asarray(sim.density(state.fluid.pos, state.fluid.valid, env._pbf))[valid]
+  # compression resisted fully: bounded above; the mean is below 1 because of the free surface
   assert rho.max() < 1.05
   assert 0.8 < rho.mean() < 1.02
-  assert float(jnp.max(metrics["nan"])) == 0.0 and int(jnp.sum(metrics["overflow"])) == 0
+  assert overflow == 0
 
 
 def test_random_actions_1000_steps_conserve_and_contain():
-  env = _env(dof=6)
-  state = jax.jit(env.reset)(jax.random.PRNGKey(1))
+  env, reset, step = _env()
+  state = reset(jax.random.PRNGKey(1))
   n0 = int(jnp.sum(state.fluid.valid))
-
-  def policy(st, key):
-    key, sub = jax.random.split(key)
-    bound = jnp.asarray(env._bound)
-    return jax.random.uniform(sub, (6,), minval=-bound, maxval=bound), key
-
-  def body(carry, _):
-    st, key = carry
-    a, key = policy(st, key)
-    st = env.step(st, a)
-    return (st, key), (st.fluid.pos, st.walls)
-
-  (final, _), (traj, walls) = jax.jit(
-      lambda s: jax.lax.scan(body, (s, jax.random.PRNGKey(2)), None, length=125))(state)
-  traj = np.asarray(traj)
-  valid = np.asarray(final.fluid.valid)
-  assert int(valid.sum()) == n0
-  assert np.all(np.isfinite(traj))
+  bound = np.asarray(env._bound)
+  rng = np.random.default_rng(2)
   lo, hi = np.asarray(env._pbf.domain_lo), np.asarray(env._pbf.domain_hi)
-  assert np.all(traj[:, valid] >= lo - 1e-6) and np.all(traj[:, valid] <= hi + 1e-6)
-  for t in range(traj.shape[0]):
-    w = jax.tree.map(lambda a: a[t], walls)
-    assert not _inside_walls(traj[t][valid], w).any(), f"particle inside a wall at policy step {t}"
+  for t in range(125):  # 125 policy steps x 8 = 1000 simulator steps
+    state = step(state, jnp.asarray(rng.uniform(-bound, bound), jnp.float32))
+    pos, valid = (np.asarray(a) for a in env.water(state))
+    assert int(valid.sum()) == n0
+    p = pos[valid]
+    assert np.all(np.isfinite(p)), f"non-finite particle at policy step {t}"
+    assert np.all(p >= lo - 1e-6) and np.all(p <= hi + 1e-6)
+    assert not _inside_walls(p, env.walls(state)).any(), f"particle inside a wall at policy step {t}"
 
 
 def test_vmap_equals_loop_and_is_deterministic():
-  env = _env()
-  keys = jax.random.split(jax.random.PRNGKey(3), 2)
-  actions = jnp.array([[0.03, 0.0, 0.05, 0.0, 0.05, 0.0]] * 3, jnp.float32)
-
-  def run(key):
-    st = env.reset(key)
-    def body(st, a):
-      st = env.step(st, a)
-      return st, st.metrics["performance"]
-    st, _ = jax.lax.scan(body, st, actions)
-    return st.fluid.pos, env.tool_pose(st)[0]
-
-  batched = jax.jit(jax.vmap(run))(keys)
-  single = jax.jit(run)
+  env, reset, step = _env()
+  states = [reset(k) for k in jax.random.split(jax.random.PRNGKey(3), 2)]
+  actions = jnp.array([[0.03, 0.0, 0.05, 0.0, 0.05, 0.0], [0.0, 0.02, 0.06, 0.05, 0.0, -0.04]], jnp.float32)
+  batch = jax.tree.map(lambda *a: jnp.stack(a), *states)
+  vstep = jax.jit(jax.vmap(env.step))
+  out = vstep(vstep(batch, actions), actions)
   for i in range(2):
-    pos, pivot = single(keys[i])
-    np.testing.assert_allclose(np.asarray(batched[0][i]), np.asarray(pos), atol=2e-5)
-    np.testing.assert_allclose(np.asarray(batched[1][i]), np.asarray(pivot), atol=1e-6)
-  again = jax.jit(jax.vmap(run))(keys)
-  np.testing.assert_array_equal(np.asarray(again[0]), np.asarray(batched[0]))
+    single = step(step(states[i], actions[i]), actions[i])
+    np.testing.assert_allclose(np.asarray(out.fluid.pos[i]), np.asarray(single.fluid.pos), atol=2e-5)
+    np.testing.assert_allclose(np.asarray(env.tool_pose(out)[0][i]), np.asarray(env.tool_pose(single)[0]),
+                               atol=1e-6)
+  again = vstep(vstep(batch, actions), actions)
+  np.testing.assert_array_equal(np.asarray(again.fluid.pos), np.asarray(out.fluid.pos))
+  np.testing.assert_array_equal(np.asarray(reset(jax.random.PRNGKey(3)).fluid.pos),
+                                np.asarray(reset(jax.random.PRNGKey(3)).fluid.pos))
 
 
 def test_mjx_wall_poses_match_c_mujoco():
-  env = _env()
-  params = env.sample_params(jax.random.PRNGKey(4))
-  state = env.reset_from_params(params)
-  state = env.step(state, jnp.array([0.05, 0.0, 0.07, 0.0, 0.1, 0.0], jnp.float32))
+  env, reset, step = _env()
+  state = reset(jax.random.PRNGKey(4))
+  params = state.params
+  state = step(state, jnp.array([0.05, 0.0, 0.07, 0.0, 0.1, 0.0], jnp.float32))
   m = mujoco.MjModel.from_xml_string(pour_water.mjcf(params))
   d = mujoco.MjData(m)
   d.mocap_pos[0] = np.asarray(state.data.mocap_pos[0])
@@ -144,12 +133,11 @@ def test_sample_params_ranges():
 
 
 def test_rejects_moves_into_target_and_below_ground():
-  env = _env(settle_steps=0)
-  state = env.reset(jax.random.PRNGKey(6))
-  down = env.step(state, jnp.array([0, 0, -0.05, 0, 0, 0], jnp.float32))
+  env, reset, step = _env()
+  state = reset(jax.random.PRNGKey(6))
+  down = step(state, jnp.array([0, 0, -0.05, 0, 0, 0], jnp.float32))
   assert float(down.metrics["rejected"]) == 1.0
   np.testing.assert_allclose(np.asarray(env.tool_pose(down)[0]), np.asarray(env.tool_pose(state)[0]))
-  step = jax.jit(env.step)
   right = jnp.array([0.08, 0, 0, 0, 0, 0], jnp.float32)
   st = state
   for _ in range(15):
@@ -161,8 +149,8 @@ def test_rejects_moves_into_target_and_below_ground():
 
 
 def test_bad_action_shape_and_dtype():
-  env = _env(settle_steps=0)
-  state = env.reset(jax.random.PRNGKey(7))
+  env, reset, _ = _env()
+  state = reset(jax.random.PRNGKey(7))
   with pytest.raises(ValueError, match="shape"):
     env.step(state, jnp.zeros(3, jnp.float32))
   with pytest.raises(ValueError, match="shape"):
@@ -172,10 +160,10 @@ def test_bad_action_shape_and_dtype():
 
 
 def test_nan_action_is_a_flagged_no_op():
-  env = _env(settle_steps=0)
-  state = env.reset(jax.random.PRNGKey(8))
+  env, reset, step = _env()
+  state = reset(jax.random.PRNGKey(8))
   a = jnp.array([jnp.nan, 0, 0.05, 0, jnp.inf, 0], jnp.float32)
-  out = jax.jit(env.step)(state, a)
+  out = step(state, a)
   assert float(out.metrics["nan_action"]) == 1.0 and float(out.metrics["nan"]) == 0.0
   # NaN/inf components are replaced by 0: only t_z = 0.05 acts
   np.testing.assert_allclose(np.asarray(env.tool_pose(out)[0]),

@@ -38,6 +38,7 @@ class PBFParams:
   scorr_dq: float = 0.2              # dq = scorr_dq * h
   xsph_c: float = 0.05
   cohesion: float = 0.0              # weight of the tensile (rho < rho0) side of the constraint
+  tension_cap: float = 0.1           # ... applied to max(rho/rho0 - 1, -tension_cap) only
   gravity: float = -9.8              # along z
   margin_ratio: float = 0.5          # collision radius = margin_ratio * rest_distance
   row_capacity: int = 36             # slots per 3-cell stencil row (12 per cell)
@@ -68,6 +69,7 @@ class PBFParams:
         "scorr_dq": 0 < self.scorr_dq < 1,
         "xsph_c": 0 <= self.xsph_c <= 1,
         "cohesion": 0 <= self.cohesion <= 1,
+        "tension_cap": 0 <= self.tension_cap <= 1,
         "margin_ratio": self.margin_ratio >= 0,
         "row_capacity": self.row_capacity >= 1,
         "max_neighbours": self.max_neighbours >= 1,
@@ -157,7 +159,9 @@ def substep(fluid: Fluid, walls0: Walls, walls1: Walls, dt: float, params: PBFPa
     px, py, pz = p[:, 0], p[:, 1], p[:, 2]
     dx, dy, dz, r2, w, g = pair_terms(px, py, pz)
     rho = jnp.sum(w, 1) + w_self
-    c = jnp.maximum(rho - 1.0, 0.0) + params.cohesion * jnp.minimum(rho - 1.0, 0.0)
+    # compression fully; tension weakly and capped: uncapped, lone spray particles (rho << 1) pulled
+    # each other together by ~1 cm per iteration and flew off at metres per second.
+    c = jnp.maximum(rho - 1.0, 0.0) + params.cohesion * jnp.clip(rho - 1.0, -params.tension_cap, 0.0)
     gix, giy, giz = jnp.sum(g * dx, 1), jnp.sum(g * dy, 1), jnp.sum(g * dz, 1)
     denom = gix * gix + giy * giy + giz * giz + jnp.sum(g * g * r2, 1) + eps
     lam = jnp.where(valid, -c / denom, 0.0)

@@ -20,7 +20,7 @@ TILT_RATE = math.radians(3.0)      # per policy step (SoftGym: 0.5 deg per simul
 BACK_RATE = math.radians(6.0)
 SPEED = 0.04                       # m per policy step (0.005 m per simulator step)
 ACCEL = 0.008                      # max change of the translation command per policy step
-CLEARANCE = 0.03                   # m above the target rim
+CLEARANCE = 0.03                   # m above the target rim (> the env's 0.0192 m gap)
 HOLD_STEPS = 8
 LIP_ANGLE = math.radians(100.0)    # the lip is placed over the target centre at this tilt
 LIP_OFFSET = 0.4                   # ... shifted back by this fraction of the target length
@@ -83,7 +83,7 @@ def act(env_state, demo_state: DemoState):
   rim = params.target_size[2] + params.target_wall
   low = pivot[2] - b / 2
   # until the bottom clears the rim, keep the box's +x edge short of the target
-  x_room = jnp.where(low > rim + 0.5 * CLEARANCE, jnp.inf, target_left - 0.03 - edge)
+  x_room = jnp.where(low > rim + CLEARANCE - 0.005, jnp.inf, target_left - 0.03 - edge)
   want = want.at[0].set(jnp.minimum(want[0], jnp.maximum(x_room, 0.0)))
   # speed profile: slow down near the goal (v <= sqrt(2 a d)), rate-limited change
   dist = jnp.abs(want)

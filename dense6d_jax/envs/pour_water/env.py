@@ -43,6 +43,7 @@ class Config:
   scorr_k: float = 0.001
   xsph_c: float = 0.05
   cohesion: float = 0.6
+  tension_cap: float = 0.1
   row_capacity: int = 36
   max_neighbours: int = 48
 
@@ -54,6 +55,7 @@ class Config:
     return sim.PBFParams(
         rest_distance=self.rest_distance, kernel_ratio=self.kernel_ratio, iterations=self.iterations,
         relaxation=self.relaxation, scorr_k=self.scorr_k, xsph_c=self.xsph_c, cohesion=self.cohesion,
+        tension_cap=self.tension_cap,
         row_capacity=self.row_capacity, max_neighbours=self.max_neighbours)
 
   def validate(self) -> "Config":
