@@ -206,12 +206,14 @@ def train_and_evaluate(config: TrainConfig, workdir: str | os.PathLike,
 
   # ---- compile (timed apart)
   epoch_fn = step_lib.jitted_train_epoch(model, config.lr, num_samples, config.batch_size, mesh)
-  t0 = time.perf_counter()
-  compiled = epoch_fn.lower(state, train_data).compile()
-  compile_s = time.perf_counter() - t0
   steps_per_epoch = num_samples // config.batch_size
-  log(f"compiled the epoch ({steps_per_epoch} updates x {config.num_seeds} seed(s)) in {compile_s:.1f}s")
-  metrics.append({"kind": "compile", "epoch": start, "compile_s": compile_s})
+  compile_s = 0.0
+  if start < config.epochs:
+    t0 = time.perf_counter()
+    compiled = epoch_fn.lower(state, train_data).compile()
+    compile_s = time.perf_counter() - t0
+    log(f"compiled the epoch ({steps_per_epoch} updates x {config.num_seeds} seed(s)) in {compile_s:.1f}s")
+    metrics.append({"kind": "compile", "epoch": start, "compile_s": compile_s})
 
   evaluator = Evaluator(env, model, config, eval_params, {"train": train_data, "test": test_data},
                         ds.meta.get("points_per_wall"))
