@@ -229,6 +229,18 @@ def test_precompute_batched_and_int16_indices(model):
                                 np.asarray(apply(variables, pts, feats, mask, indices=small)))
 
 
+def test_bfloat16_compute_close_to_float32(model):
+  # bf16 keeps 8 mantissa bits (relative rounding 2^-9 per op); ~12 layers deep, a few % is expected.
+  net, variables, apply = model
+  pts, feats, mask = _batch(13)
+  idx = _precompute(pts, mask)
+  bf16 = pointnet2.PointNet2Seg(config=CFG.replace(dtype="bfloat16"), out_dim=6)
+  got = jax.jit(bf16.apply)(variables, pts, feats, mask, indices=idx)
+  want = np.asarray(apply(variables, pts, feats, mask, indices=idx))
+  assert got.dtype == jnp.float32 and np.isfinite(np.asarray(got)).all()
+  assert np.abs(np.asarray(got) - want).max() < 0.05 * np.abs(want).max()
+
+
 def test_presets():
   assert pointnet2.default_config() == pointnet2.PRESETS["default"]
   d = pointnet2.default_config()
