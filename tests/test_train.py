@@ -92,7 +92,7 @@ def test_overrides_set_fields_and_nested_env_entries():
   c = config_lib.apply_overrides(config_lib.get_preset("quick"),
                                  ["lr=3e-4", "config.batch_size=8", "env.water_dim_range=(4,6)", "head=flow"])
   assert (c.lr, c.batch_size, c.head, c.env["water_dim_range"]) == (3e-4, 8, "flow", (4, 6))
-  assert c.env["num_particles"] == 500  # the preset's other env entries survive
+  assert c.env["num_particles"] == config_lib.get_preset("quick").env["num_particles"]  # the preset's other env entries survive
 
 
 @pytest.mark.parametrize("override, message", [
