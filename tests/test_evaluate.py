@@ -139,3 +139,17 @@ def test_vmapped_evaluation_equals_loop_on_the_real_env():
     np.testing.assert_allclose(np.asarray(perf[c]), np.asarray(p1), rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(np.asarray(final["performance"][c]), np.asarray(f1["performance"]),
                                rtol=1e-4, atol=1e-5)
+
+
+def test_evaluate_cli_reproduces_the_final_evaluation(tmp_path, capsys):
+  import json
+  from dense6d_jax.train import loop
+  from experiments import evaluate as evaluate_cli
+  from test_train import quiet
+  ds = synthetic_dataset(tmp_path / "ds")
+  summary = loop.train_and_evaluate(synthetic_config(ds, epochs=1), tmp_path / "run", log=quiet)
+  assert evaluate_cli.main([f"--workdir={tmp_path}/run"]) == 0
+  out = json.loads((tmp_path / "run" / "eval_1.json").read_text())
+  assert out["epoch"] == 1 and out["train_loss"] == summary["train_loss"] and out["test_loss"] == summary["test_loss"]
+  assert evaluate_cli.main([f"--workdir={tmp_path}/empty"]) == 1
+  assert "holds no checkpoint" in capsys.readouterr().err
