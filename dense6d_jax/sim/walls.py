@@ -86,8 +86,11 @@ def collide(x: jax.Array, p: jax.Array, walls0: Walls, walls1: Walls, margin: fl
     p_loc = (p - c1) @ r1
     q_loc = project(x_loc, p_loc, e)
     q = q_loc @ r1.T + c1
-    keep = active[:, None] & walls1.valid[w]
-    return jnp.where(keep, q, p)
+    # Only particles the wall moved are written back: the round trip world -> box -> world is not the
+    # identity in float32 (nor for a slightly non-orthonormal rot), and 11 walls x 5 passes of that
+    # drifted all water toward the moving box at ~0.25 m/s when its poses were blended linearly.
+    moved = jnp.any(q_loc != p_loc, axis=-1) & active & walls1.valid[w]
+    return jnp.where(moved[:, None], q, p)
 
   return jax.lax.fori_loop(0, walls1.center.shape[0], body, p)
 

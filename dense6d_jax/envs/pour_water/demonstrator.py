@@ -16,14 +16,14 @@ import jax.numpy as jnp
 from flax import struct
 
 THETA_MAX = math.radians(115.0)
-TILT_RATE = math.radians(3.0)      # per policy step (SoftGym: 0.5 deg per simulator step = 4)
+TILT_RATE = math.radians(2.0)      # per policy step (SoftGym: 0.5 deg per simulator step = 4)
 BACK_RATE = math.radians(6.0)
 SPEED = 0.04                       # m per policy step (0.005 m per simulator step)
 ACCEL = 0.008                      # max change of the translation command per policy step
 CLEARANCE = 0.03                   # m above the target rim (> the env's 0.0192 m gap)
 HOLD_STEPS = 8
 LIP_ANGLE = math.radians(100.0)    # the lip is placed over the target centre at this tilt
-LIP_OFFSET = 0.4                   # ... shifted back by this fraction of the target length
+LIP_OFFSET = 0.6                   # ... shifted back by this fraction of the target length
 
 
 @struct.dataclass

@@ -280,9 +280,11 @@ class PourWater:
     walls1 = self._walls(data, state.params)
     sub_dt = c.dt / c.substeps
 
-    def lerp(a):  # wall pose a fraction a into the step (rotations blended linearly: tiny steps)
-      return walls1.replace(center=walls0.center + a * (walls1.center - walls0.center),
-                            rot=walls0.rot + a * (walls1.rot - walls0.rot))
+    def lerp(a):  # wall pose a fraction a into the step: centres blended linearly, rotations blended
+      # then re-orthonormalised by one Newton step of the polar decomposition (error O(angle^4)).
+      rot = walls0.rot + a * (walls1.rot - walls0.rot)
+      rot = rot @ (1.5 * jnp.eye(3) - 0.5 * jnp.swapaxes(rot, -1, -2) @ rot)
+      return walls1.replace(center=walls0.center + a * (walls1.center - walls0.center), rot=rot)
 
     def substep(k, fluid):
       return sim.substep(fluid, lerp(k / c.substeps), lerp((k + 1) / c.substeps), sub_dt, self._pbf)
