@@ -163,7 +163,7 @@ def _paper() -> TrainConfig:
 
 def _quick() -> TrainConfig:
   return TrainConfig(
-      preset="quick", lr=1e-3, batch_size=16, epochs=10, num_demos=8, num_test_demos=2, num_points=256,
+      preset="quick", lr=1e-3, batch_size=16, epochs=40, num_demos=8, num_test_demos=2, num_points=256,
       env={"water_dim_range": (4, 4), "num_particles": 256}, backbone="small",
       collect_overrides={"eval_demonstrator": False}, eval_every=0, num_eval=25, num_steps=100,
       ckpt_every=5, log_every=1)
