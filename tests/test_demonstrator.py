@@ -1,6 +1,7 @@
 """The scripted demonstrator pours: > 75% of the water into the target on several small configs."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from dense6d_jax import envs
@@ -11,27 +12,22 @@ def test_demonstrator_pours_small_configs():
   env = envs.make("pour_water", water_dim_range=(3, 4), num_particles=256, settle_steps=50)
   keys = jax.random.split(jax.random.PRNGKey(0), 3)
 
-  def one(key):
+  def one(key):  # like env.rollout, but also keeps the actions
     st = env.reset(key)
-    st, m = env.rollout(st, demonstrator.act, demonstrator.init(st), env.config.episode_length)
-    return m
+    def body(carry, _):
+      st, ds = carry
+      action, ds = demonstrator.act(st, ds)
+      st = env.step(st, action)
+      return (st, ds), (st.metrics, action)
+    _, (m, actions) = jax.lax.scan(body, (st, demonstrator.init(st)), None, length=env.config.episode_length)
+    return m, actions
 
-  m = jax.jit(jax.vmap(one))(keys)
+  m, actions = jax.jit(jax.vmap(one))(keys)  # pure, jittable and vmappable
   perf = np.asarray(m["performance"][:, -1])
   assert np.all(perf > 0.75), perf
   assert np.all(np.asarray(m["success"][:, -1]) == 1.0)
-  assert float(np.max(m["nan"])) == 0.0 and float(np.sum(m["rejected"])) == 0.0
-
-
-def test_demonstrator_is_pure_and_vmappable():
-  env = envs.make("pour_water", water_dim_range=(3, 3), num_particles=108, settle_steps=0)
-  states = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(1), 2))
-  ds = jax.vmap(demonstrator.init)(states)
-  a1, d1 = jax.jit(jax.vmap(demonstrator.act))(states, ds)
-  a2, d2 = jax.vmap(demonstrator.act)(states, ds)
-  np.testing.assert_array_equal(np.asarray(a1), np.asarray(a2))
-  assert a1.shape == (2, 6) and a1.dtype == np.float32
-  bound = np.asarray(env._bound)
-  assert np.all(np.abs(np.asarray(a1)) <= bound + 1e-6)
-  # 3-DoF: only t_x, t_z, r_y are used
-  np.testing.assert_array_equal(np.asarray(a1)[:, [1, 3, 5]], 0.0)
+  assert float(jnp.max(m["nan"])) == 0.0 and float(jnp.sum(m["rejected"])) == 0.0
+  actions = np.asarray(actions)
+  assert actions.dtype == np.float32 and actions.shape == (3, env.config.episode_length, 6)
+  assert np.all(np.abs(actions) <= np.asarray(env._bound) + 1e-6)  # never relies on the env's clipping
+  np.testing.assert_array_equal(actions[..., [1, 3, 5]], 0.0)  # 3-DoF: only t_x, t_z, r_y

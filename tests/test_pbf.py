@@ -37,6 +37,7 @@ def test_neighbour_overflow_is_counted():
   valid = jnp.ones(60, bool)
   _, mask, lost = sim.find_neighbours(pos, valid, h=PP.h, domain_lo=PP.domain_lo, shape=PP.grid,
                                       row_capacity=8, max_neighbours=10)
+  found = int(jnp.sum(mask))
   # each particle's own stencil row holds all 60: 52 are beyond the 8 row slots, none beyond K = 10
   assert int(lost) == 60 * (60 - 8)
   # with self among the 8 slots or not, found + lost accounts for all 59 true neighbours

@@ -80,8 +80,8 @@ def test_vmap_equals_loop_and_is_deterministic():
   for i in range(2):
     single = step(step(states[i], actions[i]), actions[i])
     np.testing.assert_allclose(np.asarray(out.fluid.pos[i]), np.asarray(single.fluid.pos), atol=2e-5)
-    np.testing.assert_allclose(np.asarray(env.tool_pose(out)[0][i]), np.asarray(env.tool_pose(single)[0]),
-                               atol=1e-6)
+    np.testing.assert_allclose(np.asarray(jax.vmap(env.tool_pose)(out)[0][i]),
+                               np.asarray(env.tool_pose(single)[0]), atol=1e-6)
   again = vstep(vstep(batch, actions), actions)
   np.testing.assert_array_equal(np.asarray(again.fluid.pos), np.asarray(out.fluid.pos))
   np.testing.assert_array_equal(np.asarray(reset(jax.random.PRNGKey(3)).fluid.pos),

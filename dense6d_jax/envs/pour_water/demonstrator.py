@@ -47,14 +47,16 @@ def _lip_local(params):
   return params.box_size[0] / 2 + params.box_wall, params.box_size[2] + params.box_wall / 2
 
 
-def lip_goal(params):
-  """World (x, z) where the lip is held during the pour: above the target (shifted back by
-  ``LIP_OFFSET`` of its length, as the water leaves with +x speed), high enough that the upright box's
-  bottom clears the target rim by ``CLEARANCE``."""
+def lip_goal(params, theta=0.0):
+  """World (x, z) where the lip is held while the box is tilted by ``theta`` (rad): above the target
+  (shifted back by ``LIP_OFFSET`` of its length, as the water leaves with +x speed), as low as lets the
+  box clear the target rim by ``CLEARANCE``: the lowest point below the lip is the +x bottom corner,
+  (height + wall) cos(theta) below it, so the lip comes down as the box tilts (a shorter fall splashes
+  and drifts less) and goes back up as it tilts back."""
   qx, qz = _lip_local(params)
   rim = params.target_size[2] + params.target_wall
   x = params.target_x - LIP_OFFSET * params.target_size[0]
-  z = rim + CLEARANCE + qz + params.box_wall / 2
+  z = rim + CLEARANCE + (qz + params.box_wall / 2) * jnp.maximum(jnp.cos(theta), 0.0)
   return x, z
 
 
@@ -101,7 +103,7 @@ def act(env_state, demo_state: DemoState):
   qx, qz = _lip_local(params)
   c, s_ = jnp.cos(theta), jnp.sin(theta)
   lip_rel = jnp.stack([qx * c + qz * s_, 0.0, -qx * s_ + qz * c])  # R(theta) q
-  gx, gz = lip_goal(params)
+  gx, gz = lip_goal(params, theta + ry)
   goal_rel = jnp.stack([gx, pivot[1], gz]) - pivot
   cr, sr = jnp.cos(ry), jnp.sin(ry)
   rot_lip = jnp.stack([cr * lip_rel[0] + sr * lip_rel[2], lip_rel[1], -sr * lip_rel[0] + cr * lip_rel[2]])
