@@ -2,9 +2,10 @@
 
 Phases: 0 transport (rise and move until the pouring lip, the box's +x top corner, is above the target
 and the box clears the target rim; x held back until the box is above the rim), 1 tilt about +y at
-``TILT_RATE`` *about the lip* (the lip stays put, so the stream leaves from one place whatever the fill),
-2 hold, 3 tilt back to ~2 degrees (about the lip) and rest. Velocity commands are
-rate-limited (``ACCEL``) so the water does not slosh out. Pure and jittable; vmap over envs.
+``TILT_RATE`` *about the lip* (the lip keeps its x, so the stream leaves from one place whatever the
+fill, and comes down as the box tilts so that the box's lowest point stays ``CLEARANCE`` above the rim),
+2 hold, 3 tilt back to ~2 degrees (the same way) and rest. Translation commands are rate-limited
+(``ACCEL``) so the water does not slosh out. Pure and jittable; vmap over envs.
 """
 
 from __future__ import annotations
@@ -22,8 +23,7 @@ SPEED = 0.04                       # m per policy step (0.005 m per simulator st
 ACCEL = 0.008                      # max change of the translation command per policy step
 CLEARANCE = 0.03                   # m above the target rim (> the env's 0.0192 m gap)
 HOLD_STEPS = 8
-LIP_ANGLE = math.radians(100.0)    # the lip is placed over the target centre at this tilt
-LIP_OFFSET = 0.6                   # ... shifted back by this fraction of the target length
+LIP_OFFSET = 0.6                   # lip x = target centre - LIP_OFFSET * target length
 
 
 @struct.dataclass
@@ -36,10 +36,6 @@ class DemoState:
 def init(state) -> DemoState:
   del state
   return DemoState(phase=jnp.int32(0), counter=jnp.int32(0), velocity=jnp.zeros(3, jnp.float32))
-
-
-def _tilt(rot):
-  return jnp.arctan2(rot[0, 2], rot[2, 2])
 
 
 def _lip_local(params):
