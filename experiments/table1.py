@@ -18,6 +18,7 @@ import datetime
 import os
 import sys
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -47,8 +48,12 @@ def _cell(values, digits: int) -> str:
   return f"{m:.{digits}f} ± {se:.{digits}f}" if np.isfinite(se) else f"{m:.{digits}f}"
 
 
-def render_table(summaries: dict[str, dict], command: str, hardware: dict, config_line: str) -> str:
-  """Markdown of Table I: ours (mean ± SE over seeds) beside the paper's single run."""
+def render_table(summaries: dict[str, dict], command: str, hardware: dict, config_line: str,
+                 pending: Sequence[str] = ()) -> str:
+  """Markdown of Table I: ours (mean ± SE over seeds) beside the paper's single run.
+
+  `pending`: heads requested but not finished yet (listed under the table).
+  """
   devices = ", ".join(sorted(set(hardware["devices"])))
   lines = [
       "# Table I: dense transformation vs flow (PourWater)",
@@ -75,6 +80,8 @@ def render_table(summaries: dict[str, dict], command: str, hardware: dict, confi
   seeds = {h: s["seeds"] for h, s in summaries.items()}
   lines += ["", f"Seeds per method: {seeds}. Epoch of the evaluated checkpoint: "
             f"{ {h: s['epoch'] for h, s in summaries.items()} }.", ""]
+  if pending:
+    lines += [f"Not finished (yet): {', '.join(pending)}.", ""]
   return "\n".join(lines)
 
 
@@ -137,6 +144,16 @@ def main(argv: list[str] | None = None) -> int:
   from dense6d_jax.train import loop
   from dense6d_jax.train.checkpoint import WorkdirError
   root = Path(args.workdir or f"runs/table1_{args.preset}")
+  hw = loop.hardware()
+  config_line = (f"preset {base.preset}, {base.num_demos} demos, N = {base.num_points}, {base.epochs} epochs, "
+                 f"batch {base.batch_size}, lr {base.lr:g}, backbone {base.backbone}, env overrides "
+                 f"{dict(base.env)}, {base.num_eval} held-out configurations x {base.num_steps} steps")
+  if base.preset != "paper":
+    config_line += (f" -- the {base.preset} scale (small, CPU-sized), NOT the paper's protocol "
+                    "(100 demos, N = 2000, 500 epochs, full env): compare the ranking, not the numbers")
+  command = "python -m experiments.table1 " + " ".join(sys.argv[1:] if argv is None else argv)
+  from dense6d_jax.train.checkpoint import write_text_atomic
+  results = Path(args.results)
   summaries = {}
   for head in heads:
     cfg = config_lib.apply_overrides(base, [f"head={head}"])
@@ -146,16 +163,12 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, DatasetError, WorkdirError, loop.TrainingDiverged) as e:
       print(f"error ({head}): {e}", file=sys.stderr)
       return 1
-  hw = loop.hardware()
-  config_line = (f"preset {base.preset}, {base.num_demos} demos, N = {base.num_points}, {base.epochs} epochs, "
-                 f"batch {base.batch_size}, lr {base.lr:g}, backbone {base.backbone}, env overrides "
-                 f"{dict(base.env)}, {base.num_eval} held-out configurations x {base.num_steps} steps")
-  command = "python -m experiments.table1 " + " ".join(sys.argv[1:] if argv is None else argv)
-  from dense6d_jax.train.checkpoint import write_text_atomic
-  results = Path(args.results)
-  write_text_atomic(results / "table1.md", render_table(summaries, command.strip(), hw, config_line))
-  plot_fig4(summaries, results / "fig4.png")
-  print(f"wrote {results / 'table1.md'} and {results / 'fig4.png'}")
+    # Rewritten after every head, so an interrupted table keeps the methods that finished.
+    pending = [h for h in heads if h not in summaries]
+    write_text_atomic(results / "table1.md", render_table(summaries, command.strip(), hw, config_line, pending))
+    plot_fig4(summaries, results / "fig4.png")
+    print(f"wrote {results / 'table1.md'} and {results / 'fig4.png'} ({len(summaries)}/{len(heads)} methods)",
+          flush=True)
   return 0
 
 

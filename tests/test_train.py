@@ -7,6 +7,7 @@ compiled epoch (`step.jitted_train_epoch` is memoised on model and shapes).
 
 import dataclasses
 import json
+import re
 from pathlib import Path
 
 import jax
@@ -105,6 +106,32 @@ def test_overrides_set_fields_and_nested_env_entries():
 def test_bad_overrides_name_the_problem(override, message):
   with pytest.raises(ValueError, match=message):
     config_lib.apply_overrides(config_lib.get_preset("test"), [override])
+
+
+def test_head_options_reach_the_head_and_survive_the_stored_config(tmp_path):
+  from dense6d_jax import heads
+  from dense6d_jax.train import checkpoint as ckpt_lib
+  c = config_lib.apply_overrides(config_lib.get_preset("test"),
+                                 ["head=lwp_dense", "head_options.mode=decoupled", "head_options.temperature=0.2"])
+  assert dict(c.head_options) == {"mode": "decoupled", "temperature": 0.2}
+  assert build_model(c).head == heads.get("lwp_dense", mode="decoupled", temperature=0.2)
+  ckpt_lib.claim_workdir(tmp_path, c)  # the config.json a run (and load_policy) rebuilds its model from
+  stored = ckpt_lib.read_config(tmp_path)
+  assert stored == c and build_model(stored).head == build_model(c).head
+  other = config_lib.apply_overrides(c, ["head_options.mode=paper"])
+  with pytest.raises(ckpt_lib.WorkdirError, match="head_options"):
+    ckpt_lib.claim_workdir(tmp_path, other)
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["head=rp_dense", "head_options.mode=decoupled"],
+     "head 'rp_dense': unknown option(s) ['mode']; valid options: ['dense_points', 'rot_scale', 'trans_scale']"),
+    (["head=lwp_dense", "head_options.mode=sideways"], "lwp_dense: mode must be one of"),
+    (["head_options=3"], "'head_options' expects a mapping"),
+])
+def test_bad_head_options_name_the_problem(overrides, message):
+  with pytest.raises(ValueError, match=re.escape(message)):
+    config_lib.apply_overrides(config_lib.get_preset("test"), overrides)
 
 
 def test_unknown_preset_lists_presets():

@@ -73,10 +73,11 @@ def _backbone_config(config: TrainConfig):
 
 
 def build_model(config: TrainConfig) -> Model:
-  """The backbone and head named by `config` (unknown head -> ValueError listing the heads)."""
+  """The backbone and head named by `config` (`heads.get(head, **head_options)`; unknown head or option ->
+  ValueError listing the valid ones)."""
   from dense6d_jax import heads
   from dense6d_jax.models import pointnet2
-  head = heads.get(config.head)
+  head = heads.get(config.head, **dict(config.head_options))
   bb = _backbone_config(config)
   net = pointnet2.PointNet2Seg(config=bb, out_dim=head.out_dim)
   return Model(net=net, head=head, backbone_config=bb)

@@ -27,7 +27,7 @@ HEAD_NAMES = ("flow", "sfp_single", "rp_dense", "sfp_dense", "lwp_dense")
 
 # Fields that may differ when a run is resumed on an existing work directory: they change how long or how
 # often things happen, not what one training step computes.
-_MAPPING_FIELDS = ("env", "backbone_overrides", "collect_overrides")
+_MAPPING_FIELDS = ("env", "backbone_overrides", "collect_overrides", "head_options")
 RESUMABLE_FIELDS = frozenset({"epochs", "eval_every", "ckpt_every", "max_to_keep", "log_every", "preset"})
 
 
@@ -37,6 +37,9 @@ class TrainConfig:
 
   Attributes:
     head: action head name (`dense6d_jax.heads.get`): flow, sfp_single, rp_dense, sfp_dense, lwp_dense.
+    head_options: keyword options of that head, `heads.get(head, **head_options)` (e.g. {"mode":
+      "decoupled"} for LWP-Dense's remedy, {"dense_points": "all"}); unknown option -> ValueError listing
+      the head's valid ones. Stored in the checkpointed config, so `load_policy` rebuilds the same head.
     preset: name of the preset this config was built from (informational).
     seed: first training seed (network init, shuffling, dropout, evaluation noise).
     num_seeds: seeds `seed, seed+1, ...` trained together in one job (`jax.vmap` over seeds).
@@ -65,6 +68,7 @@ class TrainConfig:
   """
 
   head: str = "rp_dense"
+  head_options: Mapping[str, Any] = dataclasses.field(default_factory=dict)
   preset: str = "paper"
   seed: int = 0
   num_seeds: int = 1
@@ -102,6 +106,7 @@ class TrainConfig:
     d["env"] = dict(self.env)
     d["backbone_overrides"] = dict(self.backbone_overrides)
     d["collect_overrides"] = dict(self.collect_overrides)
+    d["head_options"] = dict(self.head_options)
     return d
 
   @classmethod
@@ -153,6 +158,12 @@ def validate(c: TrainConfig) -> None:
   for name in _MAPPING_FIELDS:
     if not isinstance(getattr(c, name), Mapping):
       raise ValueError(f"config field {name!r} must be a mapping, got {getattr(c, name)!r}")
+  if c.head_options:
+    from dense6d_jax import heads  # checks the option names and values now, before any data is collected
+    try:
+      heads.get(c.head, **dict(c.head_options))
+    except (TypeError, ValueError) as e:
+      raise ValueError(f"config field 'head_options' {dict(c.head_options)}: {e}") from None
 
 
 # ---------------------------------------------------------------------------------------------- presets
@@ -163,9 +174,9 @@ def _paper() -> TrainConfig:
 
 def _quick() -> TrainConfig:
   return TrainConfig(
-      preset="quick", lr=1e-3, batch_size=16, epochs=40, num_demos=8, num_test_demos=2, num_points=256,
+      preset="quick", lr=1e-3, batch_size=16, epochs=20, num_demos=16, num_test_demos=2, num_points=256,
       env={"water_dim_range": (4, 4), "num_particles": 256}, backbone="small",
-      collect_overrides={"eval_demonstrator": False}, eval_every=0, num_eval=25, num_steps=100,
+      collect_overrides={"eval_demonstrator": False, "batch_size": 6}, eval_every=0, num_eval=25, num_steps=100,
       ckpt_every=5, log_every=1)
 
 
@@ -221,8 +232,8 @@ def apply_overrides(config: TrainConfig, overrides: Sequence[str] | Mapping[str,
   """Returns `config` with `key=value` overrides applied.
 
   `overrides` is a sequence of "key=value" strings (values parsed as Python literals, else taken as
-  strings) or a mapping. Keys are config fields; `env.<name>` and `backbone_overrides.<name>` set one
-  entry of those mappings. Unknown fields -> ValueError listing the valid ones.
+  strings) or a mapping. Keys are config fields; `env.<name>`, `backbone_overrides.<name>`,
+  `collect_overrides.<name>` and `head_options.<name>` set one entry of those mappings. Unknown fields -> ValueError listing the valid ones.
   """
   if isinstance(overrides, Mapping):
     items = list(overrides.items())
