@@ -134,6 +134,27 @@ def test_bad_head_options_name_the_problem(overrides, message):
     config_lib.apply_overrides(config_lib.get_preset("test"), overrides)
 
 
+def test_cosine_schedule_follows_the_formula_and_pins_epochs():
+  lr, k = 1e-3, 10
+  tx = step_lib.make_optimizer(lr, "cosine", k)
+  params = {"w": jnp.zeros(3)}
+  opt_state = tx.init(params)
+  got = []
+  for _ in range(k + 3):  # a constant gradient: Adam's m_hat / sqrt(v_hat) = 1 / (1 + eps), so |update| = lr_t
+    updates, opt_state = tx.update({"w": jnp.ones(3)}, opt_state, params)
+    got.append(-float(updates["w"][0]))
+  t = np.minimum(np.arange(k + 3, dtype=np.float64), k)
+  want = lr * (0.01 + 0.99 * 0.5 * (1 + np.cos(np.pi * t / k)))
+  # float32 bias correction 1 - 0.999^t cancels: relative error ~ 6e-8 / 0.002 = 3e-5 at t = 2
+  np.testing.assert_allclose(got, want, rtol=1e-4)
+  with pytest.raises(ValueError, match="lr_schedule' must be one of constant, cosine"):
+    config_lib.apply_overrides(config_lib.get_preset("test"), ["lr_schedule=linear"])
+  const = config_lib.get_preset("test")
+  cos = config_lib.apply_overrides(const, ["lr_schedule=cosine"])
+  assert config_lib.diff(const, config_lib.apply_overrides(const, ["epochs=9"])) == {}  # a longer run resumes
+  assert set(config_lib.diff(cos, config_lib.apply_overrides(cos, ["epochs=9"]))) == {"epochs"}  # not here
+
+
 def test_unknown_preset_lists_presets():
   with pytest.raises(ValueError, match="valid presets: paper, quick, test"):
     config_lib.get_preset("huge")

@@ -140,7 +140,7 @@ class Policy:
 def abstract_state(model: Model, config: TrainConfig):
   """The stacked TrainState's shapes and dtypes for `config` (no computation)."""
   from dense6d_jax.train import step as step_lib
-  tx = step_lib.make_optimizer(config.lr)
+  tx = step_lib.make_optimizer(config.lr, config.lr_schedule)  # structure only: decay_steps does not matter
   return jax.eval_shape(lambda: step_lib.init_state(model, tx, config.seeds, config.num_points))
 
 

@@ -24,6 +24,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 HEAD_NAMES = ("flow", "sfp_single", "rp_dense", "sfp_dense", "lwp_dense")
+LR_SCHEDULES = ("constant", "cosine")
 
 # Fields that may differ when a run is resumed on an existing work directory: they change how long or how
 # often things happen, not what one training step computes.
@@ -43,7 +44,9 @@ class TrainConfig:
     preset: name of the preset this config was built from (informational).
     seed: first training seed (network init, shuffling, dropout, evaluation noise).
     num_seeds: seeds `seed, seed+1, ...` trained together in one job (`jax.vmap` over seeds).
-    lr: Adam learning rate (constant, as ToolFlowNet).
+    lr: Adam learning rate (the peak one under a schedule).
+    lr_schedule: "constant" (ToolFlowNet's) or "cosine" (cosine decay from `lr` to 1% of it over the
+      whole run, `epochs` x updates per epoch; such a run can only be resumed with the same `epochs`).
     batch_size: minibatch size (per seed; sharded over the local devices, so it must divide by them).
     epochs: passes over the training split; an epoch is floor(M / batch_size) minibatches of a fresh
       permutation (the remainder is dropped so every step has the same shape).
@@ -74,6 +77,7 @@ class TrainConfig:
   num_seeds: int = 1
   # Optimisation.
   lr: float = 1e-4
+  lr_schedule: str = "constant"
   batch_size: int = 16
   epochs: int = 500
   # Data.
@@ -153,6 +157,8 @@ def validate(c: TrainConfig) -> None:
       raise ValueError(f"config field {name!r} must be a non-negative integer, got {v!r}")
   if not (isinstance(c.lr, (int, float)) and c.lr > 0):
     raise ValueError(f"config field 'lr' must be a positive number, got {c.lr!r}")
+  if c.lr_schedule not in LR_SCHEDULES:
+    raise ValueError(f"config field 'lr_schedule' must be one of {', '.join(LR_SCHEDULES)}, got {c.lr_schedule!r}")
   if c.num_points < 2:
     raise ValueError(f"config field 'num_points' must be >= 2 (point 0 is the pivot), got {c.num_points}")
   for name in _MAPPING_FIELDS:
@@ -268,7 +274,12 @@ def apply_overrides(config: TrainConfig, overrides: Sequence[str] | Mapping[str,
 
 
 def diff(a: TrainConfig, b: TrainConfig, ignore: frozenset[str] = RESUMABLE_FIELDS) -> dict[str, tuple]:
-  """Fields (not in `ignore`) whose values differ: {name: (a's value, b's value)}."""
+  """Fields (not in `ignore`) whose values differ: {name: (a's value, b's value)}.
+
+  Under a learning-rate schedule `epochs` sets the schedule's length, so it is compared too.
+  """
+  if a.lr_schedule != "constant" or b.lr_schedule != "constant":
+    ignore = ignore - {"epochs"}
   da, db = a.to_dict(), b.to_dict()
   out = {}
   for k in da:

@@ -193,7 +193,9 @@ def train_and_evaluate(config: TrainConfig, workdir: str | os.PathLike,
       f"PointNet++ indices precomputed in {time.perf_counter() - t0:.1f}s")
 
   # ---- model, optimiser, checkpoint (auto-resume)
-  tx = step_lib.make_optimizer(config.lr)
+  steps_per_epoch = num_samples // config.batch_size
+  decay_steps = max(config.epochs * steps_per_epoch, 1)  # the schedule's length (unused when constant)
+  tx = step_lib.make_optimizer(config.lr, config.lr_schedule, decay_steps)
   state = step_lib.init_state(model, tx, config.seeds, config.num_points)
   ckpt = ckpt_lib.Checkpointer(workdir, config.max_to_keep)
   metrics = MetricsLog(workdir)
@@ -205,8 +207,8 @@ def train_and_evaluate(config: TrainConfig, workdir: str | os.PathLike,
   state = jax.device_put(state, repl)
 
   # ---- compile (timed apart)
-  epoch_fn = step_lib.jitted_train_epoch(model, config.lr, num_samples, config.batch_size, mesh)
-  steps_per_epoch = num_samples // config.batch_size
+  epoch_fn = step_lib.jitted_train_epoch(model, config.lr, num_samples, config.batch_size, mesh,
+                                         config.lr_schedule, decay_steps)
   compile_s = 0.0
   if start < config.epochs:
     t0 = time.perf_counter()

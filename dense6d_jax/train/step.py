@@ -43,11 +43,25 @@ class TrainState:
   bad_step: jax.Array
 
 
+def make_optimizer(lr: float, schedule: str = "constant", decay_steps: int = 1) -> optax.GradientTransformation:
+  """Adam (ToolFlowNet's optimiser) at a constant rate `lr`, or with `schedule="cosine"`: cosine decay from
+  `lr` to `0.01 lr` over `decay_steps` updates (then held). Memoised so equal settings give the same
+  (hashable) object (`decay_steps` is ignored when constant). The optimiser state's structure does not
+  depend on `decay_steps`."""
+  if schedule == "constant":
+    return _optimizer(float(lr), "constant", 1)
+  if schedule == "cosine":
+    if decay_steps < 1:
+      raise ValueError(f"cosine schedule: decay_steps must be >= 1, got {decay_steps}")
+    return _optimizer(float(lr), "cosine", int(decay_steps))
+  raise ValueError(f"unknown learning-rate schedule {schedule!r}; valid: constant, cosine")
+
+
 @functools.lru_cache(maxsize=16)
-def make_optimizer(lr: float) -> optax.GradientTransformation:
-  """Adam with a constant learning rate (ToolFlowNet's optimiser); memoised so equal rates give the same
-  (hashable) object."""
-  return optax.adam(lr)
+def _optimizer(lr: float, schedule: str, decay_steps: int) -> optax.GradientTransformation:
+  if schedule == "constant":
+    return optax.adam(lr)
+  return optax.adam(optax.cosine_decay_schedule(lr, decay_steps, alpha=0.01))
 
 
 def init_state(model: Model, tx: optax.GradientTransformation, seeds, num_points: int) -> TrainState:
@@ -158,13 +172,19 @@ def make_train_epoch(model: Model, tx: optax.GradientTransformation, *, num_samp
   return epoch
 
 
-@functools.lru_cache(maxsize=16)
 def jitted_train_epoch(model: Model, lr: float, num_samples: int, batch_size: int,
-                       mesh: Mesh | None = None) -> Callable:
+                       mesh: Mesh | None = None, schedule: str = "constant", decay_steps: int = 1) -> Callable:
   """`jax.jit(make_train_epoch(...))` with the state donated, memoised on its (hashable) arguments.
 
   Runs of the same model and shapes in one process (a table of seeds, tests, a resumed run) reuse the
   jitted function, so XLA compiles it once.
   """
-  fn = make_train_epoch(model, make_optimizer(lr), num_samples=num_samples, batch_size=batch_size, mesh=mesh)
+  return _jitted_train_epoch(model, float(lr), num_samples, batch_size, mesh, schedule,
+                             int(decay_steps) if schedule != "constant" else 1)
+
+
+@functools.lru_cache(maxsize=16)
+def _jitted_train_epoch(model, lr, num_samples, batch_size, mesh, schedule, decay_steps):
+  fn = make_train_epoch(model, make_optimizer(lr, schedule, decay_steps), num_samples=num_samples,
+                        batch_size=batch_size, mesh=mesh)
   return jax.jit(fn, donate_argnums=0)
