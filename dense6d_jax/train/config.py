@@ -180,8 +180,9 @@ def _paper() -> TrainConfig:
 
 def _quick() -> TrainConfig:
   return TrainConfig(
-      preset="quick", lr=1e-3, batch_size=16, epochs=20, num_demos=16, num_test_demos=2, num_points=256,
-      env={"water_dim_range": (4, 4), "num_particles": 256}, backbone="small",
+      preset="quick", lr=1e-3, lr_schedule="cosine", batch_size=16, epochs=40, num_demos=16, num_test_demos=2,
+      num_points=256, env={"water_dim_range": (4, 4), "num_particles": 256}, backbone="small",
+      backbone_overrides={"dropout": 0.1},
       collect_overrides={"eval_demonstrator": False, "batch_size": 6}, eval_every=0, num_eval=25, num_steps=100,
       ckpt_every=5, log_every=1)
 
