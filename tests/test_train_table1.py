@@ -22,6 +22,7 @@ def test_table_and_figure_are_written(tmp_path):
   md = (tmp_path / "results" / "table1.md").read_text()
   assert "| RP-Dense |" in md and "| 0.68 | 0.77 |" in md  # the paper's success / percentage beside ours
   assert "command: `python -m experiments.table1 --preset=test" in md and "jax " in md
+  assert "NOT the paper's protocol" in md and "Not finished" not in md
   png = (tmp_path / "results" / "fig4.png").read_bytes()
   assert png[:8] == b"\x89PNG\r\n\x1a\n"
   assert not [p for p in (tmp_path / "results").iterdir() if p.name.startswith(".")]  # no temp files left
@@ -30,3 +31,13 @@ def test_table_and_figure_are_written(tmp_path):
 def test_unknown_head_is_refused(capsys):
   assert table1.main(["--heads=flow,cnn"]) == 1
   assert "unknown head(s) ['cnn']" in capsys.readouterr().err
+
+
+def test_an_unfinished_table_lists_the_pending_heads():
+  hw = {"devices": ["cpu"], "backend": "cpu", "num_devices": 1, "cpu": "x", "cpu_count": 2, "jax": "0"}
+  s = {"train_loss": [0.5, 0.7], "test_loss": [0.6, 0.8], "success": [0.2, 0.4], "performance": [0.3, 0.5],
+       "seeds": [0, 1], "epoch": 3}
+  md = table1.render_table({"flow": s}, "cmd", hw, "cfg", pending=["rp_dense", "lwp_dense"])
+  m, se = table1.mean_se([0.2, 0.4])
+  assert f"| ToolFlowNet | 0.6000 ± 0.1000 | 0.7000 ± 0.1000 | {m:.2f} ± {se:.2f} |" in md
+  assert "Not finished (yet): rp_dense, lwp_dense." in md and "RP-Dense" not in md
