@@ -11,6 +11,7 @@ from flax import struct
 
 from dense6d_jax import geometry
 from dense6d_jax.data import collect, dataset, observation
+from dense6d_jax.sim import Walls
 from experiments import collect_demos
 
 
@@ -31,13 +32,7 @@ class _State:
   metrics: dict
 
 
-@struct.dataclass
-class _Walls:
-  center: jax.Array
-  rot: jax.Array
-  half_size: jax.Array
-  owner: jax.Array
-  valid: jax.Array
+_Walls = Walls  # the simulator's collider type, as the real env returns it
 
 
 @dataclasses.dataclass(frozen=True)

@@ -16,6 +16,7 @@ from flax import struct
 from dense6d_jax.data import dataset
 from dense6d_jax.train import _inputs, config as config_lib, evaluate as eval_lib
 from dense6d_jax.train._model import build_model
+from dense6d_jax.sim import Walls
 from test_train import N, synthetic_config, synthetic_dataset
 
 
@@ -31,13 +32,7 @@ class _State:
   metrics: dict
 
 
-@struct.dataclass
-class _Walls:
-  center: jax.Array
-  rot: jax.Array
-  half_size: jax.Array
-  owner: jax.Array
-  valid: jax.Array
+_Walls = Walls  # the simulator's collider type, as the real env returns it
 
 
 class _ToyEnv:

@@ -13,15 +13,10 @@ import pytest
 from flax import struct
 
 from dense6d_jax.data import observation
+from dense6d_jax.sim import Walls
 
 
-@struct.dataclass
-class _Walls:
-  center: jax.Array
-  rot: jax.Array
-  half_size: jax.Array
-  owner: jax.Array
-  valid: jax.Array
+_Walls = Walls  # the simulator's collider type, as the real env returns it
 
 
 @struct.dataclass
