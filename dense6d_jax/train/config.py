@@ -9,8 +9,9 @@ Presets:
   * ``paper``: the seed paper / ToolFlowNet protocol (REFERENCE.md §2): Adam lr 1e-4, batch 16, 500 epochs,
     100 demos, N = 2000 points, evaluation on 25 held-out configurations every 25 epochs, ToolFlowNet's
     PointNet++ sizes, the full pour-water env.
-  * ``quick``: a few hundred particles, 512 points, a handful of demos and epochs, a small backbone: the
-    README's main-job command, end to end in <= 15 minutes on a 2-core CPU.
+  * ``quick``: 256 particles, 256 points, 16 demos, 40 epochs (cosine-decayed Adam 1e-3), the small
+    backbone with dropout 0.1: the README's main-job command, end to end in <= 15 minutes on a 2-core CPU
+    (BUILD_NOTES "Quick preset" has the measurements and why dropout 0.1).
   * ``test``: tiny everything, for unit tests (seconds).
 """
 
