@@ -146,7 +146,8 @@ def main(argv: list[str] | None = None) -> int:
   root = Path(args.workdir or f"runs/table1_{args.preset}")
   hw = loop.hardware()
   config_line = (f"preset {base.preset}, {base.num_demos} demos, N = {base.num_points}, {base.epochs} epochs, "
-                 f"batch {base.batch_size}, lr {base.lr:g}, backbone {base.backbone}, env overrides "
+                 f"batch {base.batch_size}, lr {base.lr:g} ({base.lr_schedule}), backbone {base.backbone} "
+                 f"{dict(base.backbone_overrides)}, head options {dict(base.head_options)}, env overrides "
                  f"{dict(base.env)}, {base.num_eval} held-out configurations x {base.num_steps} steps")
   if base.preset != "paper":
     config_line += (f" -- the {base.preset} scale (small, CPU-sized), NOT the paper's protocol "
