@@ -85,15 +85,17 @@ def render_table(summaries: dict[str, dict], command: str, hardware: dict, confi
   return "\n".join(lines)
 
 
-def plot_fig4(summaries: dict[str, dict], path: Path) -> None:
-  """Bar chart of success per method (ours with SE error bars, the paper's beside), written atomically."""
+def plot_fig4(summaries: dict[str, dict], path: Path, caption: str = "") -> None:
+  """Bar chart of success per method (ours with SE error bars, the paper's beside), written atomically.
+
+  `caption` (command, hardware, preset, jax version, date) is printed under the chart."""
   import matplotlib
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
   heads = list(summaries)
   x = np.arange(len(heads))
   ours = [mean_se(summaries[h].get("success", [0.0])) for h in heads]  # no rollouts (num_eval=0): 0
-  fig, ax = plt.subplots(figsize=(7, 3.6), dpi=120)
+  fig, ax = plt.subplots(figsize=(7, 4.2 if caption else 3.6), dpi=120)
   ax.bar(x - 0.2, [m for m, _ in ours], 0.4, yerr=[0 if not np.isfinite(se) else se for _, se in ours],
          capsize=3, label="ours (mean ± SE over seeds)", color="tab:blue")
   ax.bar(x + 0.2, [PAPER[h][3] for h in heads], 0.4, label="seed paper (Table I)", color="tab:gray")
@@ -102,7 +104,11 @@ def plot_fig4(summaries: dict[str, dict], path: Path) -> None:
   ax.set_ylim(0, 1)
   ax.legend(loc="upper right", fontsize=8)
   ax.set_title("PourWater: success per method")
-  fig.tight_layout()
+  if caption:
+    fig.text(0.01, 0.01, caption, fontsize=6, va="bottom", ha="left", wrap=True)
+    fig.tight_layout(rect=(0, 0.14, 1, 1))
+  else:
+    fig.tight_layout()
   path.parent.mkdir(parents=True, exist_ok=True)
   fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
   os.close(fd)
@@ -113,6 +119,15 @@ def plot_fig4(summaries: dict[str, dict], path: Path) -> None:
     plt.close(fig)
     if os.path.exists(tmp):
       os.remove(tmp)
+
+
+def fig_caption(command: str, hardware: dict, base) -> str:
+  """The figure's provenance line: command, hardware, preset and scale, jax version, date."""
+  scale = "the paper's protocol" if base.preset == "paper" else f"{base.preset} scale, NOT the paper's protocol"
+  date = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+  return (f"{command}\n{hardware['backend']} / host CPU {hardware['cpu']} ({hardware['cpu_count']} cores); "
+          f"preset {base.preset} ({scale}: {base.num_demos} demos, N = {base.num_points}, {base.epochs} epochs, "
+          f"{base.num_eval} held-out configs); jax {hardware['jax']}; {date}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -167,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     # Rewritten after every head, so an interrupted table keeps the methods that finished.
     pending = [h for h in heads if h not in summaries]
     write_text_atomic(results / "table1.md", render_table(summaries, command.strip(), hw, config_line, pending))
-    plot_fig4(summaries, results / "fig4.png")
+    plot_fig4(summaries, results / "fig4.png", fig_caption(command.strip(), hw, base))
     print(f"wrote {results / 'table1.md'} and {results / 'fig4.png'} ({len(summaries)}/{len(heads)} methods)",
           flush=True)
   return 0
