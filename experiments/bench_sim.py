@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dense6d_jax import envs, sim
+from dense6d_jax.sim import _reference
 from dense6d_jax.envs.pour_water import demonstrator
 
 
@@ -58,6 +59,7 @@ class BenchConfig:
   max_env_particles: int = 0        # skip batches with batch x P above this (0: no cap)
   warmup: bool = True               # one untimed call after compiling
   env_overrides: tuple[tuple[str, object], ...] = ()
+  searches: tuple[str, ...] = ("auto",)  # neighbour_search modes measured side by side ("auto": env's)
 
 
 PRESETS = {
@@ -67,7 +69,8 @@ PRESETS = {
                        settle_steps=10, max_env_particles=25 * 864, warmup=False),
     # The issue's sweep on one GPU: 1, 25, 256, 1024 envs at ~1000 and 4000 particles.
     "gpu": BenchConfig(batches=(1, 25, 256, 1024), dims=(6, 10), policy_steps=10, repeats=3,
-                       loop_envs=4, loop_max_batch=1024, settle_steps=None, breakdown=True),
+                       loop_envs=4, loop_max_batch=1024, settle_steps=None, breakdown=True,
+                       searches=("grid", "all_pairs")),
     # Tests: seconds of run time (compiles dominate).
     "smoke": BenchConfig(batches=(1, 2), dims=(2,), policy_steps=1, repeats=1, loop_envs=1,
                          settle_steps=0, warmup=False),
@@ -92,35 +95,50 @@ def cost_model(config, num_walls: int) -> dict:
   - XSPH, per slot: pair terms (22) + 3 velocity differences, products, sums (9): 31 flops; bytes:
     index 4 + mask 1 + 6 gathered floats x 4 = 29.
 
+  With ``neighbour_search = "all_pairs"`` every particle meets all P slots (K = P pair evaluations per
+  pass, the pair mask adds 3 flops each) and there is no search; the partners' x, y, z, lambda (or
+  velocity) are the same P-vectors for every particle of an env, so they stream from cache: bytes count
+  one read and write of the particle's own data per pass (16 B + 12 B).
+
   Returns a dict of per-particle-substep counts: ``flops``, ``bytes`` and the parts, plus
   ``flops_per_iteration`` / ``bytes_per_iteration`` (one density iteration incl. its wall pass).
   """
   c = config
-  k = c.max_neighbours
-  cand = 9 * c.row_capacity
   walls = int(num_walls)
   iters = c.iterations
-  log_p = max(math.log2(max(c.num_particles, 2)), 1.0)
+  if c.neighbour_mode() == "all_pairs":
+    k = c.num_particles
+    cand = 0
+    pair_flops, xsph_flops, pair_bytes, xsph_bytes = 48 * k, 34 * k, 28, 40
+    search_flops, search_bytes = 0.0, 0.0
+  else:
+    k = c.max_neighbours
+    cand = 9 * c.row_capacity
+    log_p = max(math.log2(max(c.num_particles, 2)), 1.0)
+    pair_flops, xsph_flops, pair_bytes, xsph_bytes = 45 * k, 31 * k, 21 * k, 29 * k
+    search_flops = cand * 14 + 18 * log_p * 3
+    search_bytes = cand * 20           # 16 B gathered + 4 B packed write per candidate
   parts_flops = {
-      "density_iterations": iters * 45 * k,
+      "density_iterations": iters * pair_flops,
       "walls": (iters + 1) * walls * 130,
-      "neighbour_search": cand * 14 + 18 * log_p * 3,
-      "xsph": 31 * k,
+      "neighbour_search": search_flops,
+      "xsph": xsph_flops,
   }
   parts_bytes = {
-      "density_iterations": iters * 21 * k,
+      "density_iterations": iters * pair_bytes,
       "walls": (iters + 1) * 24,          # read + write the particle's position per pass
-      "neighbour_search": cand * 20,      # 16 B gathered + 4 B packed write per candidate
-      "xsph": 29 * k,
+      "neighbour_search": search_bytes,
+      "xsph": xsph_bytes,
   }
   return {
       "flops": float(sum(parts_flops.values())),
       "bytes": float(sum(parts_bytes.values())),
-      "flops_per_iteration": float(45 * k + walls * 130),
-      "bytes_per_iteration": float(21 * k + 24),
+      "flops_per_iteration": float(pair_flops + walls * 130),
+      "bytes_per_iteration": float(pair_bytes + 24),
       "parts_flops": parts_flops,
       "parts_bytes": parts_bytes,
       "K": k, "candidates": cand, "walls": walls, "iterations": iters,
+      "search": c.neighbour_mode(),
   }
 
 
@@ -145,9 +163,11 @@ def device_name() -> str:
 # ------------------------------------------------------------------------------------------ helpers
 _LOG = functools.partial(print, flush=True)
 
-def _make_env(cfg: BenchConfig, d: int):
+def _make_env(cfg: BenchConfig, d: int, search: str = "auto"):
   over = dict(cfg.env_overrides)
   over.update(water_dim_range=(d, d), num_particles=4 * d ** 3)
+  if search != "auto":
+    over["neighbour_search"] = search
   if cfg.settle_steps is not None:
     over["settle_steps"] = cfg.settle_steps
   return envs.make("pour_water", **over)
@@ -194,18 +214,20 @@ def _is_oom(err: Exception) -> bool:
 
 
 # ------------------------------------------------------------------------------------------ benchmark
-def bench_dims(cfg: BenchConfig, d: int, log=None) -> tuple[list[dict], list[dict], dict]:
-  """All batch sizes of ``cfg`` at water block ``d``: (rows, one per batch with ``error`` set on an OOM;
-  breakdown rows; the cost model). ``log``: progress lines (default: print, flushed)."""
+def bench_dims(cfg: BenchConfig, d: int, log=None, search: str = "auto"
+               ) -> tuple[list[dict], list[dict], dict]:
+  """All batch sizes of ``cfg`` at water block ``d`` with neighbour search ``search``: (rows, one per
+  batch with ``error`` set on an OOM; breakdown rows; the cost model). ``log``: progress lines."""
   log = log or _LOG
-  env = _make_env(cfg, d)
+  env = _make_env(cfg, d, search)
   c = env.config
   p_cap = c.num_particles
+  mode = c.neighbour_mode()
   sim_steps = cfg.policy_steps * c.action_repeat
   batches = [b for b in cfg.batches if not cfg.max_env_particles or b * p_cap <= cfg.max_env_particles]
   batches = batches or [min(cfg.batches)]
   if len(batches) < len(cfg.batches):
-    log(f"[d={d} P={p_cap}] batches {sorted(set(cfg.batches) - set(batches))} skipped "
+    log(f"[d={d} P={p_cap} {mode}] batches {sorted(set(cfg.batches) - set(batches))} skipped "
         f"(batch x P > max_env_particles={cfg.max_env_particles})")
   b_max = max(batches)
   params = _full_params(env, b_max, cfg.seed + d)
@@ -213,7 +235,7 @@ def bench_dims(cfg: BenchConfig, d: int, log=None) -> tuple[list[dict], list[dic
   t0 = time.perf_counter()
   reset = jax.jit(jax.vmap(env.reset_from_params))
   states = jax.block_until_ready(reset(params))
-  log(f"[d={d} P={p_cap}] reset of {b_max} envs ({c.settle_steps} settle steps) incl. compile: "
+  log(f"[d={d} P={p_cap} {mode}] reset of {b_max} envs ({c.settle_steps} settle steps) incl. compile: "
       f"{time.perf_counter() - t0:.1f} s")
   demo0 = jax.vmap(demonstrator.init)(states)
   model = cost_model(c, env.walls(states).center.shape[1])
@@ -240,7 +262,7 @@ def bench_dims(cfg: BenchConfig, d: int, log=None) -> tuple[list[dict], list[dic
       jax.block_until_ready(loop())
     secs, _ = _timed(loop, repeats=cfg.repeats)
     loop_rate = n_loop * sim_steps / secs
-    log(f"[d={d} P={p_cap}] Python loop over {n_loop} single envs: {loop_rate:,.0f} env-steps/s "
+    log(f"[d={d} P={p_cap} {mode}] Python loop over {n_loop} single envs: {loop_rate:,.0f} env-steps/s "
         f"(compile {loop_compile:.1f} s)")
 
   def rollout(state, demo_state):
@@ -248,7 +270,7 @@ def bench_dims(cfg: BenchConfig, d: int, log=None) -> tuple[list[dict], list[dic
 
   rows = []
   for batch in batches:
-    row = dict(device=device_name(), jax=jax.__version__, batch=batch, particles=p_cap, dims=d,
+    row = dict(device=device_name(), jax=jax.__version__, batch=batch, particles=p_cap, dims=d, search=mode,
                substeps=c.substeps, iterations=c.iterations, action_repeat=c.action_repeat,
                policy_steps=cfg.policy_steps, sim_steps=sim_steps, settle_steps=c.settle_steps,
                K=model["K"], candidates=model["candidates"], walls=model["walls"])
@@ -264,7 +286,7 @@ def bench_dims(cfg: BenchConfig, d: int, log=None) -> tuple[list[dict], list[dic
       if not _is_oom(err):
         raise
       row["error"] = "out of memory"
-      log(f"[d={d} P={p_cap} B={batch}] out of memory")
+      log(f"[d={d} P={p_cap} {mode} B={batch}] out of memory")
       rows.append(row)
       continue
     env_steps = batch * sim_steps / secs
@@ -278,7 +300,7 @@ def bench_dims(cfg: BenchConfig, d: int, log=None) -> tuple[list[dict], list[dic
       row["loop_env_steps_per_s"] = loop_rate
       row["vs_loop"] = env_steps / loop_rate
     rows.append(row)
-    log(f"[d={d} P={p_cap} B={batch}] compile {row['compile_s']:.1f} s, run {secs:.3f} s, "
+    log(f"[d={d} P={p_cap} {mode} B={batch}] compile {row['compile_s']:.1f} s, run {secs:.3f} s, "
         f"{env_steps:,.0f} env-steps/s, {pss:.3g} particle-substeps/s")
   parts = []
   done = [r["batch"] for r in rows if "error" not in r]
@@ -289,9 +311,9 @@ def bench_dims(cfg: BenchConfig, d: int, log=None) -> tuple[list[dict], list[dic
     except Exception as err:  # noqa: BLE001
       if not _is_oom(err):
         raise
-      log(f"[d={d} P={p_cap} B={b}] breakdown: out of memory")
+      log(f"[d={d} P={p_cap} {mode} B={b}] breakdown: out of memory")
     for r in parts:
-      log(f"[d={d} P={p_cap} B={b}] {r['part']}: {r['ms']:.3f} ms ({100 * r['share_of_substep']:.0f}%)")
+      log(f"[d={d} P={p_cap} {mode} B={b}] {r['part']}: {r['ms']:.3f} ms ({100 * r['share_of_substep']:.0f}%)")
   return rows, parts, model
 
 def breakdown(env, states, repeats: int = 3, calls: int = 10) -> list[dict]:
@@ -324,7 +346,15 @@ def breakdown(env, states, repeats: int = 3, calls: int = 10) -> list[dict]:
       ("env.step per substep", jax.jit(jax.vmap(env.step)), (states, actions),
        1.0 / (c.action_repeat * c.substeps)),
   ]
+  if pbf.neighbour_search == "all_pairs":
+    parts = parts[1:]  # no search: the all-pairs mask is fused into the pair passes
   out = []
+  try:  # how much scratch the substep needs: P x P pair arrays materialised would show here
+    mem = jax.jit(jax.vmap(substep)).lower(fluid, walls).compile().memory_analysis()
+    _LOG(f"[breakdown B={batch} P={c.num_particles} {pbf.neighbour_search}] substep XLA temp buffers "
+         f"{mem.temp_size_in_bytes / 2**20:.1f} MiB")
+  except Exception as err:  # noqa: BLE001 -- diagnostics only; not every backend reports it
+    _LOG(f"[breakdown] memory_analysis unavailable: {err}")
   for name, fn, args, scale in parts:
     jax.block_until_ready(fn(*args))
 
@@ -332,11 +362,23 @@ def breakdown(env, states, repeats: int = 3, calls: int = 10) -> list[dict]:
       return [fn(*args) for _ in range(calls)]
 
     secs, _ = _timed(many, repeats=repeats)
-    out.append(dict(part=name, batch=batch, particles=c.num_particles, ms=1e3 * secs / calls * scale))
+    out.append(dict(part=name, batch=batch, particles=c.num_particles, search=pbf.neighbour_search,
+                    ms=1e3 * secs / calls * scale))
+  if pbf.neighbour_search == "all_pairs":
+    out.insert(0, dict(part="neighbour search (none: all pairs)", batch=batch, particles=c.num_particles,
+                       search=pbf.neighbour_search, ms=0.0))
   sub = next(r["ms"] for r in out if r["part"] == "whole substep")
   rest = sub - out[0]["ms"] - (c.iterations + 1) * out[1]["ms"]
   out.insert(3, dict(part=f"density iterations + XSPH (substep - search - {c.iterations + 1} wall passes)",
-                     batch=batch, particles=c.num_particles, ms=rest))
+                     batch=batch, particles=c.num_particles, search=pbf.neighbour_search, ms=rest))
+  # The wall pass as first written (fori_loop, per-wall matmuls), timed in the same run for the ratio.
+  ref = jax.jit(jax.vmap(lambda f, w: _reference.collide(
+      f.pos, f.pos + jnp.array([0.0, 0.0, -1e-3]), w, w, pbf.margin, f.valid)))
+  jax.block_until_ready(ref(fluid, walls))
+  secs, _ = _timed(lambda: [ref(fluid, walls) for _ in range(calls)], repeats=repeats)
+  out.append(dict(part="(reference) one wall pass, fori_loop + matmuls, not part of the substep",
+                  batch=batch, particles=c.num_particles, search=pbf.neighbour_search,
+                  ms=1e3 * secs / calls))
   for r in out:
     r["share_of_substep"] = r["ms"] / sub
   return out
@@ -361,18 +403,22 @@ def run(cfg: BenchConfig, log=None) -> dict:
       raise ValueError(f"water block dims must be >= 2, got {cfg.dims}")
   if cfg.policy_steps < 1 or cfg.repeats < 1 or cfg.loop_envs < 0:
     raise ValueError(f"policy_steps and repeats must be >= 1 and loop_envs >= 0, got {cfg}")
+  for m in cfg.searches:
+    if m not in ("auto", *sim.NEIGHBOUR_SEARCHES):
+      raise ValueError(f"unknown neighbour search {m!r}; valid: {('auto', *sim.NEIGHBOUR_SEARCHES)}")
   out = {"rows": [], "breakdown": [], "cost_models": {}}
   for d in cfg.dims:
-    rows, parts, model = bench_dims(cfg, d, log=log)
-    out["rows"] += rows
-    out["breakdown"] += parts
-    out["cost_models"][d] = model
+    for search in cfg.searches:
+      rows, parts, model = bench_dims(cfg, d, log=log, search=search)
+      out["rows"] += rows
+      out["breakdown"] += parts
+      out["cost_models"][f"{d}/{model['search']}"] = model
   return out
 
 
 # ------------------------------------------------------------------------------------------ output
 _COLUMNS = [
-    ("batch", "batch", "{}"), ("particles", "particles", "{}"),
+    ("batch", "batch", "{}"), ("particles", "particles", "{}"), ("search", "search", "{}"),
     ("substeps x iters", None, None), ("compile s", "compile_s", "{:.1f}"), ("run s", "run_s", "{:.3f}"),
     ("env-steps/s", "env_steps_per_s", "{:,.0f}"),
     ("particle-substeps/s", "particle_substeps_per_s", "{:.3g}"),
@@ -390,7 +436,7 @@ def markdown(rows: list[dict], env_model: dict | None = None) -> str:
       f"device: {r0['device']}; jax {r0['jax']} ({jax.default_backend()}); "
       f"{r0['policy_steps']} policy steps x {r0['action_repeat']} simulator steps timed per call "
       f"(demonstrator actions, vmap + lax.scan); reset settled {r0['settle_steps']} steps; "
-      f"neighbour slots K={r0['K']}, stencil candidates {r0['candidates']}",
+      f"neighbour search {r0['search']}: pair slots K={r0['K']}, stencil candidates {r0['candidates']}",
   ]
   if env_model:
     lines.append(
@@ -434,9 +480,11 @@ def write_atomic(path: str, text: str) -> None:
 def report(results: dict, command: str) -> str:
   """Markdown: the command, then per water block size the table (and the breakdown if measured)."""
   text = [f"`{command}`\n"]
-  for d, model in results["cost_models"].items():
-    text.append(markdown([r for r in results["rows"] if r["dims"] == d], model))
-    parts = [r for r in results["breakdown"] if r["particles"] == 4 * d ** 3]
+  for key, model in results["cost_models"].items():
+    d, search = str(key).split("/")
+    d = int(d)
+    text.append(markdown([r for r in results["rows"] if r["dims"] == d and r["search"] == search], model))
+    parts = [r for r in results["breakdown"] if r["particles"] == 4 * d ** 3 and r["search"] == search]
     if parts:
       text.append("where the time goes:\n\n" + breakdown_markdown(parts))
   return "\n".join(text)
@@ -477,6 +525,8 @@ def define_flags(flag_values=None):
       "breakdown": flags.DEFINE_bool("breakdown", None, "Time the parts of a substep (default: preset's).",
                                      **fv),
       "env": flags.DEFINE_string("env", "", "Env config overrides key=value,... (e.g. iterations=3).", **fv),
+      "searches": flags.DEFINE_list("searches", None, "Neighbour searches measured side by side: "
+                                    "auto, grid, all_pairs (default: preset's).", **fv),
       "out": flags.DEFINE_string("out", None, "Also write the table to FILE.json or FILE.md.", **fv),
   }
 
@@ -492,6 +542,8 @@ def config_from_flags(fl) -> BenchConfig:
                "max_env_particles"):
     if fl[name].value is not None:
       up[name] = fl[name].value
+  if fl["searches"].value:
+    up["searches"] = tuple(fl["searches"].value)
   if fl["env"].value:
     up["env_overrides"] = tuple(parse_overrides(fl["env"].value).items())
   return dataclasses.replace(cfg, **up)

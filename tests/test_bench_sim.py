@@ -20,18 +20,19 @@ def test_main_prints_a_table_and_writes_json(tmp_path, capsys):
   _run_main(["--preset=smoke", "--batches=2", f"--out={out}"])
   text = capsys.readouterr().out
   lines = [ln for ln in text.splitlines() if ln.startswith("| ")]
-  assert lines[0].startswith("| batch | particles | substeps x iters | compile s")
+  assert lines[0].startswith("| batch | particles | search | substeps x iters | compile s")
   assert len(lines) == 2  # header + one batch
   data = json.loads(out.read_text())
   (row,) = data["rows"]
   assert row["batch"] == 2 and row["particles"] == 32 and row["dims"] == 2
+  assert row["search"] == "all_pairs"  # "auto" at 32 particles
   # internal consistency of the reported rates (what each column means)
   sim_steps = row["policy_steps"] * row["action_repeat"]
   assert row["env_steps_per_s"] == pytest.approx(row["batch"] * sim_steps / row["run_s"])
   assert row["particle_substeps_per_s"] == pytest.approx(
       row["env_steps_per_s"] * row["substeps"] * row["particles"])
   assert row["vs_loop"] == pytest.approx(row["env_steps_per_s"] / row["loop_env_steps_per_s"])
-  model = data["cost_models"]["2"]
+  model = data["cost_models"]["2/all_pairs"]
   assert row["gflops"] == pytest.approx(row["particle_substeps_per_s"] * model["flops"] / 1e9)
   assert data["command"].startswith("python -m experiments.bench_sim --preset=smoke")
   assert row["overflow"] >= 0 and row["nan"] == 0 and row["compile_s"] > 0
@@ -40,8 +41,9 @@ def test_main_prints_a_table_and_writes_json(tmp_path, capsys):
 
 def test_cost_model_counts_follow_the_capacities():
   from dense6d_jax import envs
-  base = envs.make("pour_water", water_dim_range=(2, 2), num_particles=32).config
-  wide = envs.make("pour_water", water_dim_range=(2, 2), num_particles=32, max_neighbours=96).config
+  base = envs.make("pour_water", water_dim_range=(2, 2), num_particles=32, neighbour_search="grid").config
+  wide = envs.make("pour_water", water_dim_range=(2, 2), num_particles=32, max_neighbours=96,
+                   neighbour_search="grid").config
   a, b = bench_sim.cost_model(base, 11), bench_sim.cost_model(wide, 11)
   # only the per-neighbour-slot terms grow: iterations x 45 + XSPH 31 flops per extra slot
   assert b["flops"] - a["flops"] == pytest.approx(48 * (base.iterations * 45 + 31))
@@ -54,3 +56,25 @@ def test_bad_flags_are_named(tmp_path):
     _run_main(["--preset=smoke", f"--out={tmp_path / 'x.txt'}"])
   with pytest.raises(ValueError, match="batch sizes must be >= 1"):
     bench_sim.run(bench_sim.PRESETS["smoke"].__class__(batches=(0,), dims=(2,)))
+
+
+def test_cost_model_all_pairs_scales_with_particles():
+  from dense6d_jax import envs
+  small = envs.make("pour_water", water_dim_range=(2, 2), num_particles=32).config
+  big = envs.make("pour_water", water_dim_range=(2, 2), num_particles=64).config
+  assert small.neighbour_mode() == big.neighbour_mode() == "all_pairs"
+  a, b = bench_sim.cost_model(small, 11), bench_sim.cost_model(big, 11)
+  assert a["parts_flops"]["neighbour_search"] == 0 and a["K"] == 32
+  # pair terms grow with P (every particle meets every slot), walls do not
+  assert b["flops"] - a["flops"] == pytest.approx(32 * (small.iterations * 48 + 34))
+  assert a["search"] == "all_pairs"
+
+
+def test_searches_flag_runs_both_side_by_side(tmp_path):
+  out = tmp_path / "bench.json"
+  _run_main(["--preset=smoke", "--batches=1", "--loop_envs=0", "--searches=grid,all_pairs", f"--out={out}"])
+  data = json.loads(out.read_text())
+  assert [r["search"] for r in data["rows"]] == ["grid", "all_pairs"]
+  assert set(data["cost_models"]) == {"2/grid", "2/all_pairs"}
+  with pytest.raises(ValueError, match="unknown neighbour search"):
+    _run_main(["--preset=smoke", "--searches=octree"])

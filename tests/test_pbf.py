@@ -1,11 +1,14 @@
 """PBF core: neighbour grid vs brute force, rest density, swept wall projection, a water drop."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from dense6d_jax import sim
+from dense6d_jax.sim import _reference
 
 PP = sim.PBFParams()
 
@@ -92,16 +95,25 @@ def test_resting_particle_stays_on_rotated_face():
   np.testing.assert_allclose(q_loc, [-e[0], 0.02, 0.01 - 8e-5], atol=2e-6)
 
 
-def test_drop_into_box_stays_and_keeps_energy_bound():
-  s = PP.rest_distance
-  length, height, b = 0.14, 0.1, 0.009
+_BOX = dict(length=0.14, height=0.1, b=0.009)
+
+
+def _box_walls():
+  """A 14 x 14 cm box (floor + 4 walls, 9 mm thick) on a ground slab, axis-aligned."""
+  length, height, b = _BOX["length"], _BOX["height"], _BOX["b"]
   c = [[0, 0, -0.1], [0, 0, b / 2], [-(length + b) / 2, 0, (height + b) / 2], [(length + b) / 2, 0, (height + b) / 2],
        [0, -(length + b) / 2, (height + b) / 2], [0, (length + b) / 2, (height + b) / 2]]
   hs = [[2, 2, 0.1], [length / 2 + b, length / 2 + b, b / 2], [b / 2, length / 2 + b, (height + b) / 2],
         [b / 2, length / 2 + b, (height + b) / 2], [length / 2, b / 2, (height + b) / 2],
         [length / 2, b / 2, (height + b) / 2]]
-  walls = sim.Walls(center=jnp.array(c, jnp.float32), rot=jnp.tile(jnp.eye(3), (6, 1, 1)),
-                    half_size=jnp.array(hs, jnp.float32), owner=jnp.zeros(6, jnp.int32), valid=jnp.ones(6, bool))
+  return sim.Walls(center=jnp.array(c, jnp.float32), rot=jnp.tile(jnp.eye(3), (6, 1, 1)),
+                   half_size=jnp.array(hs, jnp.float32), owner=jnp.zeros(6, jnp.int32), valid=jnp.ones(6, bool))
+
+
+def test_drop_into_box_stays_and_keeps_energy_bound():
+  s = PP.rest_distance
+  length, b = _BOX["length"], _BOX["b"]
+  walls = _box_walls()
   g = np.stack(np.meshgrid(np.arange(4), np.arange(4), np.arange(6), indexing="ij"), -1).reshape(-1, 3) * s
   pos = g + np.array([-0.02, -0.02, 0.25])
   n = len(pos)
@@ -122,3 +134,65 @@ def test_drop_into_box_stays_and_keeps_energy_bound():
   assert inside.all()
   # free fall from <= 0.35 m gives <= 2.6 m/s; the solver must not add energy on impact
   assert float(np.max(speed)) < 1.2 * np.sqrt(2 * 9.8 * 0.35)
+
+
+def _random_walls(rng, n):
+  def rot(axis_angle):
+    th = np.linalg.norm(axis_angle)
+    k = axis_angle / th
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(th) * kx + (1 - np.cos(th)) * kx @ kx
+  c0 = rng.uniform(-0.1, 0.1, (n, 3))
+  r0 = np.stack([rot(rng.normal(size=3)) for _ in range(n)])
+  c1 = c0 + rng.uniform(-0.01, 0.01, (n, 3))
+  r1 = np.stack([r @ rot(0.05 * rng.normal(size=3)) for r in r0])
+  hs = rng.uniform([0.002, 0.02, 0.02], [0.01, 0.1, 0.1], (n, 3))
+  valid = np.arange(n) != 1
+  mk = lambda c, r: sim.Walls(center=jnp.asarray(c), rot=jnp.asarray(r), half_size=jnp.asarray(hs),
+                              owner=jnp.zeros(n, jnp.int32), valid=jnp.asarray(valid))
+  return mk(c0, r0), mk(c1, r1)
+
+
+def test_fused_collide_equals_vectorised_reference_float64():
+  """The component-wise, unrolled `collide` applies exactly the swept-projection rule of the vectorised
+  reference (argmax/argmin tie order included) to every particle of 6 moving, rotated walls; float64 so
+  that summation-order round-off cannot flip a branch."""
+  with jax.enable_x64(True):
+    rng = np.random.default_rng(3)
+    w0, w1 = _random_walls(rng, 6)
+    x = jnp.asarray(rng.uniform(-0.15, 0.15, (4000, 3)))
+    p = x + jnp.asarray(rng.normal(0.0, 0.03, (4000, 3)))
+    active = jnp.asarray(rng.uniform(size=4000) < 0.95)
+    got = np.asarray(jax.jit(sim.collide, static_argnums=4)(x, p, w0, w1, 0.003, active))
+    want = np.asarray(jax.jit(_reference.collide, static_argnums=4)(x, p, w0, w1, 0.003, active))
+    assert np.mean(np.any(got != p, axis=1)) > 0.05  # the walls do act on a good share of particles
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+
+
+def test_all_pairs_equals_grid_substeps():
+  """`neighbour_search="all_pairs"` (no search, every pair) and the grid (no overflow) find the same
+  pairs, so 20 substeps of a water drop into a box agree to float32 round-off; densities agree too."""
+  s = PP.rest_distance
+  walls = _box_walls()
+  g = np.stack(np.meshgrid(np.arange(5), np.arange(4), np.arange(6), indexing="ij"), -1).reshape(-1, 3) * s
+  pos = jnp.asarray(g + np.array([-0.03, -0.02, 0.03]), jnp.float32)
+  valid = jnp.asarray(np.arange(len(g)) % 7 != 3)
+  fluid = sim.Fluid(pos=pos, vel=jnp.zeros_like(pos), valid=valid, overflow=jnp.int32(0))
+  dense = dataclasses.replace(PP, neighbour_search="all_pairs")
+
+  def run(params):
+    def body(f, _):
+      return sim.substep(f, walls, walls, 0.005, params), None
+    return jax.jit(lambda f: jax.lax.scan(body, f, None, length=20)[0])(fluid)
+
+  a, b = run(PP), run(dense)
+  assert int(a.overflow) == 0 and int(b.overflow) == 0
+  np.testing.assert_allclose(np.asarray(b.pos), np.asarray(a.pos), atol=2e-5)
+  np.testing.assert_allclose(np.asarray(sim.density(a.pos, valid, dense)),
+                             np.asarray(sim.density(a.pos, valid, PP)), rtol=1e-5, atol=1e-6)
+  assert float(jnp.max(jnp.abs(a.pos - pos))) > 0.01  # it did move
+
+
+def test_unknown_neighbour_search_is_refused():
+  with pytest.raises(ValueError, match="neighbour_search.*valid"):
+    dataclasses.replace(PP, neighbour_search="octree").validate()

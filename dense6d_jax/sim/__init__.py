@@ -1,10 +1,10 @@
 """Position-based-fluid water: neighbour grid, density constraint, oriented-box walls, XSPH."""
 
-from dense6d_jax.sim.pbf import Fluid, PBFParams, density, rest_density, substep
+from dense6d_jax.sim.pbf import NEIGHBOUR_SEARCHES, Fluid, PBFParams, density, rest_density, substep
 from dense6d_jax.sim.walls import OWNER_GROUND, OWNER_TARGET, OWNER_TOOL, Walls, collide, inside
 from dense6d_jax.sim._grid import find_neighbours, grid_shape
 
 __all__ = [
-    "Fluid", "PBFParams", "density", "rest_density", "substep", "Walls", "collide", "inside",
+    "NEIGHBOUR_SEARCHES", "Fluid", "PBFParams", "density", "rest_density", "substep", "Walls", "collide", "inside",
     "find_neighbours", "grid_shape", "OWNER_TOOL", "OWNER_TARGET", "OWNER_GROUND",
 ]

@@ -22,6 +22,9 @@ from dense6d_jax.sim import _grid
 from dense6d_jax.sim.walls import Walls, collide
 
 
+NEIGHBOUR_SEARCHES = ("grid", "all_pairs")
+
+
 @dataclasses.dataclass(frozen=True)
 class PBFParams:
   """Solver settings (static, hashable). Units: metres, seconds.
@@ -43,6 +46,10 @@ class PBFParams:
   margin_ratio: float = 0.5          # collision radius = margin_ratio * rest_distance
   row_capacity: int = 36             # slots per 3-cell stencil row (12 per cell)
   max_neighbours: int = 48
+  # "grid": uniform grid, K packed neighbour slots per particle (scales to any P; counts overflow).
+  # "all_pairs": every particle against every other, no search, no capacity, exact; P^2 work per pass
+  # but dense and coalesced, so faster on a GPU for small P (BUILD_NOTES "Simulator speed").
+  neighbour_search: str = "grid"
   domain_lo: tuple[float, float, float] = (-1.0, -1.0, -0.05)
   domain_hi: tuple[float, float, float] = (2.5, 1.0, 2.0)
 
@@ -73,11 +80,13 @@ class PBFParams:
         "margin_ratio": self.margin_ratio >= 0,
         "row_capacity": self.row_capacity >= 1,
         "max_neighbours": self.max_neighbours >= 1,
+        "neighbour_search": self.neighbour_search in NEIGHBOUR_SEARCHES,
         "domain_hi": all(h > l for h, l in zip(self.domain_hi, self.domain_lo)),
     }
     for name, ok in checks.items():
       if not ok:
-        raise ValueError(f"PBF setting {name}={getattr(self, name)!r} is out of range")
+        extra = f" (valid: {NEIGHBOUR_SEARCHES})" if name == "neighbour_search" else ""
+        raise ValueError(f"PBF setting {name}={getattr(self, name)!r} is out of range{extra}")
     self.grid  # raises on int32 overflow
 
 
@@ -111,13 +120,29 @@ class Fluid:
 
 def density(pos, valid, params: PBFParams):
   """Normalised density rho/rho0 of each particle, (P,) (brute-force-checkable diagnostic)."""
-  nbr, mask, _ = _grid.find_neighbours(
-      pos, valid, h=params.h, domain_lo=params.domain_lo, shape=params.grid,
-      row_capacity=params.row_capacity, max_neighbours=params.max_neighbours)
+  take, mask, _ = _pairs(pos, valid, params)
   h = params.h
-  r2 = sum((pos[:, a, None] - pos[:, a][nbr]) ** 2 for a in range(3))
+  r2 = sum((pos[:, a, None] - take(pos[:, a])) ** 2 for a in range(3))
   w = jnp.where(mask, _poly6(r2, h), 0.0)
   return (jnp.sum(w, 1) + _poly6(0.0, h)) / rest_density(params)
+
+
+def _pairs(pos, valid, params: PBFParams):
+  """The pair structure of one substep: (take, mask, lost).
+
+  ``take(a)`` maps a per-particle array (P,) to its values at each particle's candidate partners,
+  broadcastable against (P, 1): (P, K) gathered through the grid's neighbour lists, or (1, P) (every
+  particle) for ``all_pairs``. ``mask`` (P, K) or (P, P) marks real partners (valid, not self; the
+  radius test is applied by the caller). ``lost`` () int32 candidates dropped by grid capacity.
+  """
+  if params.neighbour_search == "all_pairs":
+    idx = jnp.arange(pos.shape[0], dtype=jnp.int32)
+    mask = valid[:, None] & valid[None, :] & (idx[:, None] != idx[None, :])
+    return (lambda a: a[None, :]), mask, jnp.int32(0)
+  nbr, mask, lost = _grid.find_neighbours(
+      pos, valid, h=params.h, domain_lo=params.domain_lo, shape=params.grid,
+      row_capacity=params.row_capacity, max_neighbours=params.max_neighbours)
+  return (lambda a: a[nbr]), mask, lost
 
 
 def substep(fluid: Fluid, walls0: Walls, walls1: Walls, dt: float, params: PBFParams) -> Fluid:
@@ -140,14 +165,12 @@ def substep(fluid: Fluid, walls0: Walls, walls1: Walls, dt: float, params: PBFPa
   hi = jnp.asarray(params.domain_hi, x.dtype)
   p = jnp.where(valid[:, None], jnp.clip(collide(x, p, walls0, walls1, params.margin, valid), lo, hi), x)
 
-  nbr, mask, lost = _grid.find_neighbours(
-      p, valid, h=h, domain_lo=params.domain_lo, shape=params.grid,
-      row_capacity=params.row_capacity, max_neighbours=params.max_neighbours)
+  take, mask, lost = _pairs(p, valid, params)
 
   def pair_terms(px, py, pz):
-    dx = px[:, None] - px[nbr]
-    dy = py[:, None] - py[nbr]
-    dz = pz[:, None] - pz[nbr]
+    dx = px[:, None] - take(px)
+    dy = py[:, None] - take(py)
+    dz = pz[:, None] - take(pz)
     r2 = dx * dx + dy * dy + dz * dz
     near = mask & (r2 < h * h)
     r = jnp.sqrt(jnp.maximum(r2, 1e-20))
@@ -166,7 +189,7 @@ def substep(fluid: Fluid, walls0: Walls, walls1: Walls, dt: float, params: PBFPa
     denom = gix * gix + giy * giy + giz * giz + jnp.sum(g * g * r2, 1) + eps
     lam = jnp.where(valid, -c / denom, 0.0)
     scorr = -scorr_k * (w / w_dq) ** params.scorr_n
-    coef = (lam[:, None] + lam[nbr] + scorr) * g
+    coef = (lam[:, None] + take(lam) + scorr) * g
     dp = jnp.stack([jnp.sum(coef * dx, 1), jnp.sum(coef * dy, 1), jnp.sum(coef * dz, 1)], -1)
     q = p + jnp.where(valid[:, None], dp, 0.0)
     q = jnp.clip(collide(x, q, walls0, walls1, params.margin, valid), lo, hi)
@@ -176,6 +199,6 @@ def substep(fluid: Fluid, walls0: Walls, walls1: Walls, dt: float, params: PBFPa
   v = (p - x) / dt
   # XSPH viscosity on the new velocities.
   _, _, _, _, w, _ = pair_terms(p[:, 0], p[:, 1], p[:, 2])
-  dv = jnp.stack([jnp.sum(w * (v[:, a][nbr] - v[:, a][:, None]), 1) for a in range(3)], -1)
+  dv = jnp.stack([jnp.sum(w * (take(v[:, a]) - v[:, a][:, None]), 1) for a in range(3)], -1)
   v = jnp.where(valid[:, None], v + params.xsph_c * dv, 0.0)
   return Fluid(pos=p, vel=v, valid=valid, overflow=fluid.overflow + lost)

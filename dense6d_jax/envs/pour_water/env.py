@@ -46,6 +46,15 @@ class Config:
   tension_cap: float = 0.1
   row_capacity: int = 36
   max_neighbours: int = 48
+  # "grid", "all_pairs" or "auto": all_pairs when num_particles <= all_pairs_max_particles (on a GPU the
+  # dense P x P passes beat the grid's search + gathers there; BUILD_NOTES "Simulator speed").
+  neighbour_search: str = "auto"
+  all_pairs_max_particles: int = 1024
+
+  def neighbour_mode(self) -> str:
+    if self.neighbour_search != "auto":
+      return self.neighbour_search
+    return "all_pairs" if self.num_particles <= self.all_pairs_max_particles else "grid"
 
   def max_water(self) -> int:
     hi = self.water_dim_range[1]
@@ -56,7 +65,8 @@ class Config:
         rest_distance=self.rest_distance, kernel_ratio=self.kernel_ratio, iterations=self.iterations,
         relaxation=self.relaxation, scorr_k=self.scorr_k, xsph_c=self.xsph_c, cohesion=self.cohesion,
         tension_cap=self.tension_cap,
-        row_capacity=self.row_capacity, max_neighbours=self.max_neighbours)
+        row_capacity=self.row_capacity, max_neighbours=self.max_neighbours,
+        neighbour_search=self.neighbour_mode())
 
   def validate(self) -> "Config":
     lo, hi = self.water_dim_range
@@ -74,6 +84,8 @@ class Config:
         "rotation_bound": self.rotation_bound > 0,
         "success_threshold": 0 <= self.success_threshold <= 1,
         "rest_distance": 0.002 <= self.rest_distance <= 0.1,
+        "neighbour_search": self.neighbour_search in ("auto", *sim.NEIGHBOUR_SEARCHES),
+        "all_pairs_max_particles": self.all_pairs_max_particles >= 0,
     }
     for name, ok in checks.items():
       if not ok:
