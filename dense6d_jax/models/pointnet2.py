@@ -41,6 +41,7 @@ import jax
 import jax.numpy as jnp
 
 from dense6d_jax import ops
+from dense6d_jax.models import _fused_mlp
 
 _NORMS = ("layer", "none")
 _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
@@ -92,6 +93,15 @@ class PointNet2Config:
   position_scale: positions are multiplied by this before the network; radii are in those units.
   dtype: activation/compute dtype of the MLPs ("float32" or "bfloat16"); parameters, positions,
     interpolation weights and the output stay float32.
+  fused: if True (and norm == "layer", dtype == "float32"), the two local SA levels run their
+    per-neighbour MLP after the first layer, and the max over neighbours, through
+    `_fused_mlp.grouped_mlp_max`: on a GPU one Pallas (Triton) kernel per direction that keeps the
+    grouped (centres x K, C) activations on chip (the backward recomputes them), elsewhere the
+    same math in XLA. Same parameter tree and initialisation as fused=False (checkpoints load
+    either way); other norm/dtype settings, or widths/K that are not powers of two on the Pallas
+    path, use the unfused layers.
+  fused_impl: grouped_mlp_max's `impl` when fused: "auto" (Pallas on GPU, XLA elsewhere),
+    "xla", "pallas" or "interpret" (Pallas kernels interpreted on the CPU, for tests).
   """
   sa1: SetAbstractionConfig = SetAbstractionConfig(0.5, 0.2, 64, (64, 64, 128))
   sa2: SetAbstractionConfig = SetAbstractionConfig(0.25, 0.4, 64, (128, 128, 256))
@@ -106,6 +116,8 @@ class PointNet2Config:
   norm: str = "layer"
   position_scale: float = 1.0
   dtype: str = "float32"
+  fused: bool = False
+  fused_impl: str = "auto"
 
   def __post_init__(self):
     for name in ("global_mlp", "fp3_mlp", "fp2_mlp", "fp1_mlp"):
@@ -126,6 +138,11 @@ class PointNet2Config:
       raise ValueError(f"PointNet2Config.position_scale must be > 0, got {self.position_scale}")
     if self.dtype not in _DTYPES:
       raise ValueError(f"PointNet2Config.dtype must be one of {tuple(_DTYPES)}, got {self.dtype!r}")
+    if not isinstance(self.fused, bool):
+      raise ValueError(f"PointNet2Config.fused must be a bool, got {self.fused!r}")
+    if self.fused_impl not in _fused_mlp.IMPLS:
+      raise ValueError(f"PointNet2Config.fused_impl must be one of {_fused_mlp.IMPLS}, "
+                       f"got {self.fused_impl!r}")
 
   def replace(self, **changes) -> "PointNet2Config":
     """A copy with fields changed; unknown names raise ValueError naming them."""
@@ -353,11 +370,60 @@ class _MLP(nn.Module):
     return x
 
 
+class _DenseParams(nn.Module):
+  """The params of `nn.Dense(features)` (same names, shapes, initialisers and rng order), returned
+  instead of applied."""
+  features: int
+
+  @nn.compact
+  def __call__(self, in_features: int):
+    kernel = self.param("kernel", nn.initializers.lecun_normal(), (in_features, self.features))
+    bias = self.param("bias", nn.initializers.zeros, (self.features,))
+    return kernel, bias
+
+
+class _LayerNormParams(nn.Module):
+  """The params of `nn.LayerNorm()` on `features` channels (scale then bias, as flax creates them)."""
+
+  @nn.compact
+  def __call__(self, features: int):
+    scale = self.param("scale", nn.initializers.ones, (features,))
+    bias = self.param("bias", nn.initializers.zeros, (features,))
+    return scale, bias
+
+
+class _FusedMLPMax(nn.Module):
+  """`_MLP(widths, "layer", float32, first_done=True)` + `_max_over_neighbors` as one
+  `grouped_mlp_max` call, with _MLP's parameter tree (norm_i, dense_i)."""
+  widths: tuple[int, ...]
+  impl: str
+
+  @nn.compact
+  def __call__(self, h0):
+    """h0 (B, S, K, widths[0]) first-layer pre-activation -> (B, S, widths[-1])."""
+    norms, denses = [], []
+    for i in range(len(self.widths) - 1):
+      norms.append(_LayerNormParams(name=f"norm_{i}")(self.widths[i]))
+      denses.append(_DenseParams(self.widths[i + 1], name=f"dense_{i + 1}")(self.widths[i]))
+    b, s, k, c = h0.shape
+    out = _fused_mlp.grouped_mlp_max(h0.reshape(b * s, k, c), norms, denses, impl=self.impl)
+    return out.reshape(b, s, -1)
+
+
+def _use_fused(cfg: SetAbstractionConfig, norm: str, dtype, fused: bool, impl: str) -> bool:
+  if not (fused and norm == "layer" and dtype == jnp.float32 and len(cfg.mlp) >= 2):
+    return False
+  return _fused_mlp.resolve_impl(impl) == "xla" or _fused_mlp.pallas_supported(
+      cfg.max_neighbors, cfg.mlp)
+
+
 class _SetAbstraction(nn.Module):
   """Local SA: per centre, shared MLP over (neighbour feature, neighbour - centre position), max."""
   cfg: SetAbstractionConfig
   norm: str
   dtype: Any
+  fused: bool = False
+  fused_impl: str = "auto"
 
   @nn.compact
   def __call__(self, feats, pos, centers, neighbors):
@@ -374,6 +440,8 @@ class _SetAbstraction(nn.Module):
       # and apply the first layer as one (B S K, C + 3) x (C + 3, width) matmul.
       h = _SplitDense(width, self.dtype, name="dense_0")(_bgather(feats, neighbors), rel,
                                                          split=False)
+    if _use_fused(self.cfg, self.norm, self.dtype, self.fused, self.fused_impl):
+      return _FusedMLPMax(self.cfg.mlp, self.fused_impl, name="mlp")(h), center_pos
     h = _MLP(self.cfg.mlp, self.norm, self.dtype, first_done=True, name="mlp")(h)
     return _max_over_neighbors(h), center_pos
 
@@ -427,9 +495,9 @@ class PointNet2Seg(nn.Module):
     x0 = jnp.asarray(features, dtype)
 
     # ---- encoder -----------------------------------------------------------------------------
-    x1, p1 = _SetAbstraction(cfg.sa1, cfg.norm, dtype, name="sa1")(
+    x1, p1 = _SetAbstraction(cfg.sa1, cfg.norm, dtype, cfg.fused, cfg.fused_impl, name="sa1")(
         x0, pos, indices.sa1_centers, indices.sa1_neighbors)              # (B, S1, C1), (B, S1, 3)
-    x2, p2 = _SetAbstraction(cfg.sa2, cfg.norm, dtype, name="sa2")(
+    x2, p2 = _SetAbstraction(cfg.sa2, cfg.norm, dtype, cfg.fused, cfg.fused_impl, name="sa2")(
         x1, p1, indices.sa2_centers, indices.sa2_neighbors)               # (B, S2, C2), (B, S2, 3)
     h = _MLP(cfg.global_mlp, cfg.norm, dtype, name="sa3")(
         jnp.concatenate([x2, p2.astype(dtype)], axis=-1))                  # (B, S2, C3)
