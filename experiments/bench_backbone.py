@@ -9,7 +9,8 @@ for the heads' losses (their cost is negligible next to the backbone's).
 
 CPU, small:  python -m experiments.bench_backbone --batch 2 --num_points 256 --preset small
 GPU, full:   python -m experiments.bench_backbone --out results/bench_backbone.json
-             (batch 16, N = 2000, ToolFlowNet sizes; add --dtype bfloat16 --norm none for variants)
+             (batch 16, N = 2000, ToolFlowNet sizes; add --dtype bfloat16 --norm none for variants,
+             --fused for the fused Pallas SA MLP + max kernels, --fused_impl to force an impl)
 """
 
 from __future__ import annotations
@@ -34,6 +35,10 @@ _N = flags.DEFINE_integer("num_points", 2000, "points per cloud")
 _PRESET = flags.DEFINE_enum("preset", "default", list(pointnet2.PRESETS), "network size preset")
 _NORM = flags.DEFINE_string("norm", None, "override config.norm (layer | none)")
 _DTYPE = flags.DEFINE_string("dtype", None, "override config.dtype (float32 | bfloat16)")
+_FUSED = flags.DEFINE_bool("fused", False, "config.fused: SA1/SA2 MLP + max through the fused "
+                           "grouped_mlp_max (Pallas kernels on GPU, XLA reference elsewhere)")
+_FUSED_IMPL = flags.DEFINE_string("fused_impl", None, "override config.fused_impl "
+                                  "(auto | xla | pallas | interpret)")
 _OUT_DIMS = flags.DEFINE_list("out_dims", ["3", "6"], "output widths to measure")
 _MODES = flags.DEFINE_list("modes", ["precomputed", "inside"], "index modes to measure")
 _SCAN = flags.DEFINE_integer("scan", 10, "updates per jitted call (lax.scan over distinct batches)")
@@ -140,6 +145,10 @@ def main(argv):
     cfg = cfg.replace(norm=_NORM.value)
   if _DTYPE.value is not None:
     cfg = cfg.replace(dtype=_DTYPE.value)
+  if _FUSED.value:
+    cfg = cfg.replace(fused=True)
+  if _FUSED_IMPL.value is not None:
+    cfg = cfg.replace(fused_impl=_FUSED_IMPL.value)
   hw = _hardware()
   b, n = _BATCH.value, _N.value
   rows = []
@@ -151,7 +160,8 @@ def main(argv):
       rows.append(r)
       print(f"  done D={d} {mode}: {r['updates_per_s']:.3g} updates/s", flush=True)
   s1, s2 = cfg.sizes(n)
-  print(f"\nPointNet++ ({_PRESET.value}, norm={cfg.norm}, dtype={cfg.dtype}) fwd+bwd+Adam, "
+  print(f"\nPointNet++ ({_PRESET.value}, norm={cfg.norm}, dtype={cfg.dtype}, fused={cfg.fused}"
+        f"{'/' + cfg.fused_impl if cfg.fused else ''}) fwd+bwd+Adam, "
         f"batch {b}, N = {n} (S1 = {s1}, S2 = {s2}, K = {cfg.sa1.max_neighbors}/"
         f"{cfg.sa2.max_neighbors}); device: {hw['device']} ({hw['backend']}), cpu: {hw['cpu']} "
         f"x{hw['cpu_cores']}, jax {hw['jax']}; {_SCAN.value} updates per call, best of "
