@@ -7,8 +7,10 @@ r"""Train a policy by behaviour cloning, evaluate it, and keep everything in a w
 Only `--head`, `--preset` and `--workdir` are flags of their own; every other setting is a field of
 `dense6d_jax.train.TrainConfig`, overridden with `--set key=value` (repeatable) or `--config.key=value`
 (`--set env.water_dim_range=(4,5)` sets one env override). Running the same command again on the same work
-directory resumes from its latest checkpoint; a work directory of another config is refused. Exit status: 0
-on success, 1 on bad input (unknown head, missing or malformed dataset, work directory of another config)
+directory resumes from its latest checkpoint; a work directory of another config is refused. With
+`--set max_train_seconds=S` the run stops cleanly before S seconds with a checkpoint (summary.json
+"complete": false) and says so; the same command again continues it. Exit status: 0 on success (also when
+stopped on the time budget), 1 on bad input (unknown head, missing or malformed dataset, work directory of another config)
 or a diverged (non-finite) loss, with the reason on stderr.
 """
 
@@ -62,6 +64,12 @@ def main(argv: list[str] | None = None) -> int:
   except (ValueError, DatasetError, WorkdirError, loop.TrainingDiverged, FileNotFoundError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 1
+  if not summary.get("complete", True):
+    print(f"STOPPED ON ITS TIME BUDGET (max_train_seconds={summary['max_train_seconds']:g}) at epoch "
+          f"{summary['epoch']}/{summary['epochs']}: checkpoint of epoch {summary['epoch']} saved in {workdir}, "
+          "no final evaluation yet. To resume, run the same command again (same --workdir and settings; "
+          "max_train_seconds may change).", flush=True)
+    return 0
   if "success" in summary:
     print(f"success rate {summary['success']} | performance {summary['performance']} "
           f"({config.num_eval} held-out configs, epoch {summary['epoch']}) | workdir {workdir}")

@@ -1,6 +1,7 @@
 """Checkpoints: round trip to identical actions, resume == uninterrupted, a workdir of another config."""
 
 import dataclasses
+import json
 import os
 import signal
 import subprocess
@@ -72,6 +73,56 @@ def test_resume_equals_uninterrupted(tmp_path):
     np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-6, atol=1e-7)
   epochs = [r["epoch"] for r in loop.MetricsLog(tmp_path / "resumed").read() if r["kind"] == "train"]
   assert epochs == [1, 2, 3]
+
+
+def test_time_budget_stops_off_grid_and_resuming_equals_uninterrupted(tmp_path, capsys):
+  """max_train_seconds: a stop after epoch 1 and one after epoch 2 (both off the ckpt_every=5 grid), each
+  with a checkpoint, no final evaluation and "complete": false; the same command without a budget then
+  finishes exactly as an uninterrupted run."""
+  from experiments import train as train_cli
+  ds_path = synthetic_dataset(tmp_path / "ds")
+  cfg = synthetic_config(ds_path, epochs=4, ckpt_every=5, max_to_keep=5)
+  straight = loop.train_and_evaluate(cfg, tmp_path / "straight", log=quiet)
+  assert straight["complete"] is True and straight["epoch"] == 4
+  work = tmp_path / "chunked"
+  tiny = dataclasses.replace(cfg, max_train_seconds=1e-3)  # already over budget after the first epoch
+  first = loop.train_and_evaluate(tiny, work, log=quiet)
+  assert (first["complete"], first["epoch"], first["epochs"]) == (False, 1, 4)
+  assert "train_loss" not in first and "success" not in first  # the final evaluation was skipped
+  assert json.loads((work / loop.SUMMARY_FILE).read_text())["complete"] is False
+  assert ckpt_lib.Checkpointer(work).all_epochs() == [1]
+  # The CLI says it stopped on its budget and how to resume; the budget is a resumable field.
+  argv = ["--preset=test", f"--workdir={work}", f"--set=dataset={ds_path}", "--set=collect=False",
+          "--set=num_eval=0", f"--set=num_points={N}", "--set=batch_size=4", "--set=epochs=4",
+          "--set=ckpt_every=5", "--set=max_to_keep=5", "--set=max_train_seconds=0.001"]
+  assert train_cli.main(argv) == 0
+  out = capsys.readouterr().out
+  assert "STOPPED ON ITS TIME BUDGET" in out and "at epoch 2/4" in out and "run the same command again" in out
+  assert ckpt_lib.Checkpointer(work).all_epochs() == [1, 2]
+  done = loop.train_and_evaluate(cfg, work, log=quiet)  # no budget: runs to the end
+  assert done["complete"] is True and done["epoch"] == 4
+  _, _, a, _ = ckpt_lib.load_state(tmp_path / "straight")
+  _, _, b, _ = ckpt_lib.load_state(work)
+  for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+    np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-6, atol=1e-7)
+  np.testing.assert_allclose(done["train_loss"], straight["train_loss"], rtol=1e-6)
+  epochs = [r["epoch"] for r in loop.MetricsLog(work).read() if r["kind"] == "train"]
+  assert epochs == [1, 2, 3, 4]
+
+
+def test_resume_on_other_demos_is_refused(tmp_path):
+  ds_path = synthetic_dataset(tmp_path / "ds")
+  cfg = synthetic_config(ds_path, epochs=1)
+  loop.train_and_evaluate(cfg, tmp_path / "run", log=quiet)
+  assert json.loads((tmp_path / "run" / loop.DATASET_FILE).read_text())["sha256"] == \
+      loop.dataset_fingerprint(dataset.load(ds_path))
+  again = synthetic_dataset(tmp_path / "again")  # the same demos written again (another `created` date)
+  assert loop.dataset_fingerprint(dataset.load(again)) == loop.dataset_fingerprint(dataset.load(ds_path))
+  synthetic_dataset(ds_path, seed=1, overwrite=True)  # "re-collected", other demos
+  from dense6d_jax.train._inputs import DataError
+  with pytest.raises(DataError, match=r"is not the one the checkpoints in .* were trained on .*refusing to "
+                                      r"resume from epoch 1"):
+    loop.train_and_evaluate(dataclasses.replace(cfg, epochs=2), tmp_path / "run", log=quiet)
 
 
 def test_workdir_of_another_config_says_what_differs(tmp_path):

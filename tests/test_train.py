@@ -224,6 +224,7 @@ def test_nan_loss_stops_with_the_step_and_keeps_the_last_good_checkpoint(tmp_pat
   work = tmp_path / "run"
   loop.train_and_evaluate(cfg, work, log=quiet)  # a good checkpoint at epoch 1
   synthetic_dataset(tmp_path / "ds", poison=True, overwrite=True)  # the data go bad between runs
+  (work / loop.DATASET_FILE).unlink()  # else the resume is refused first: other demos than epoch 1's
   argv = ["--preset=test", f"--workdir={work}", f"--set=dataset={ds_path}", "--set=collect=False",
           "--set=num_eval=0", f"--set=num_points={N}", "--set=batch_size=4", "--set=epochs=2"]
   assert train_cli.main(argv) == 1

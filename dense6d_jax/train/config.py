@@ -30,7 +30,8 @@ LR_SCHEDULES = ("constant", "cosine")
 # Fields that may differ when a run is resumed on an existing work directory: they change how long or how
 # often things happen, not what one training step computes.
 _MAPPING_FIELDS = ("env", "backbone_overrides", "collect_overrides", "head_options")
-RESUMABLE_FIELDS = frozenset({"epochs", "eval_every", "ckpt_every", "max_to_keep", "log_every", "preset"})
+RESUMABLE_FIELDS = frozenset({"epochs", "eval_every", "ckpt_every", "max_to_keep", "log_every", "preset",
+                              "max_train_seconds"})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,6 +70,12 @@ class TrainConfig:
     ckpt_every: save a checkpoint every this many epochs (and at the end).
     max_to_keep: checkpoints kept in the work directory.
     log_every: print a progress line every this many epochs.
+    max_train_seconds: wall-clock budget of one `train_and_evaluate` call, counted from its start (dataset
+      load or collection, index precompute and compile included); 0 = no limit. The loop stops after the
+      first epoch at which the time elapsed plus the expected cost of one more epoch (its slowest recent
+      epoch, a checkpoint save, and an evaluation if that epoch has one) would exceed it, saves a checkpoint
+      of that epoch (also off the `ckpt_every` grid), skips the final evaluation and writes summary.json
+      with "complete": false. Running the same command again resumes (BUILD_NOTES "Chunked training").
   """
 
   head: str = "rp_dense"
@@ -101,6 +108,7 @@ class TrainConfig:
   ckpt_every: int = 25
   max_to_keep: int = 2
   log_every: int = 1
+  max_train_seconds: float = 0.0
 
   def __post_init__(self):
     validate(self)
@@ -158,6 +166,10 @@ def validate(c: TrainConfig) -> None:
       raise ValueError(f"config field {name!r} must be a non-negative integer, got {v!r}")
   if not (isinstance(c.lr, (int, float)) and c.lr > 0):
     raise ValueError(f"config field 'lr' must be a positive number, got {c.lr!r}")
+  if (not isinstance(c.max_train_seconds, (int, float)) or isinstance(c.max_train_seconds, bool)
+      or not c.max_train_seconds >= 0):
+    raise ValueError(f"config field 'max_train_seconds' must be a non-negative number (0 = no limit), got "
+                     f"{c.max_train_seconds!r}")
   if c.lr_schedule not in LR_SCHEDULES:
     raise ValueError(f"config field 'lr_schedule' must be one of {', '.join(LR_SCHEDULES)}, got {c.lr_schedule!r}")
   if c.num_points < 2:

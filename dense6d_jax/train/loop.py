@@ -2,14 +2,15 @@
 
 mesh -> input (load or collect the demos, precompute PointNet++ indices, place on device) -> model and
 optimiser -> checkpoint (auto-resume) -> compile (timed apart) -> loop over epochs (progress line,
-metrics.jsonl, checkpoint every `ckpt_every`, evaluation every `eval_every`) -> final evaluation
-(summary.json).
+metrics.jsonl, checkpoint every `ckpt_every`, evaluation every `eval_every`, stop early on the
+`max_train_seconds` budget) -> final evaluation (summary.json).
 """
 
 from __future__ import annotations
 
 import datetime
 import functools
+import hashlib
 import json
 import os
 import platform
@@ -29,6 +30,9 @@ from dense6d_jax.train.config import TrainConfig
 
 METRICS_FILE = "metrics.jsonl"
 SUMMARY_FILE = "summary.json"
+DATASET_FILE = "dataset.json"  # the fingerprint of the demos the work directory was trained on
+# A checkpoint save's expected cost before one has been timed in this process (paper scale: < 1 s).
+DEFAULT_SAVE_S = 5.0
 
 
 class TrainingDiverged(RuntimeError):
@@ -104,6 +108,60 @@ def get_dataset(config: TrainConfig, log: Callable[[str], None] = print):
   return dataset_lib.load(path)
 
 
+def dataset_fingerprint(ds) -> str:
+  """sha256 of a loaded dataset's content: every stored array of both splits (name, dtype, shape, bytes),
+  the evaluation configurations and the data-shaping meta fields (not the creation date or the package
+  version), so a re-collection of the same demos gives the same fingerprint."""
+  from dense6d_jax.data import dataset as dataset_lib
+  h = hashlib.sha256()
+
+  def add(name: str, a) -> None:
+    a = np.ascontiguousarray(np.asarray(a))
+    h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
+    h.update(memoryview(a).cast("B") if a.size else b"")
+
+  derived = {"classes", "mask"}  # expanded from class_id by dataset.load
+  for split in dataset_lib.SPLITS:
+    arrays = getattr(ds, split)
+    for k in sorted(set(arrays) - derived):
+      add(f"{split}/{k}", arrays[k])
+  for k in sorted(ds.eval_params_arrays):
+    add(f"eval/{k}", ds.eval_params_arrays[k])
+  meta = {k: ds.meta.get(k) for k in ("num_points", "num_steps", "env_name", "env_config", "seeds")}
+  h.update(json.dumps(meta, sort_keys=True, default=str).encode())
+  return h.hexdigest()
+
+
+def check_dataset_fingerprint(workdir: Path, ds, fingerprint: str, resumed_epoch: int,
+                              log: Callable[[str], None] = print) -> None:
+  """Records the dataset's fingerprint in `WORKDIR/dataset.json` or, when resuming (`resumed_epoch` > 0),
+  checks it against the recorded one: a resumed run must train on the very same demos.
+
+  Raises:
+    DataError: the dataset differs from the one the work directory's checkpoints were trained on.
+  """
+  f = workdir / DATASET_FILE
+  record = {"sha256": fingerprint, "path": str(ds.path), "train_samples": int(len(ds.train["action"])),
+            "test_samples": int(len(ds.test["action"])),
+            "train_episodes": int(len(ds.train["episode_seed"])) if "episode_seed" in ds.train else None,
+            "created": ds.meta.get("created"), "package_version": ds.meta.get("package_version")}
+  if resumed_epoch and f.is_file():
+    stored = json.loads(f.read_text())
+    if stored.get("sha256") != fingerprint:
+      raise _inputs.DataError(
+          f"the dataset {ds.path} (sha256 {fingerprint[:16]}..., {record['train_samples']} train samples) is "
+          f"not the one the checkpoints in {workdir} were trained on (sha256 {str(stored.get('sha256'))[:16]}..., "
+          f"{stored.get('train_samples')} train samples, recorded in {f}); refusing to resume from epoch "
+          f"{resumed_epoch}. Re-collected demos differ when the simulator, demonstrator or collection code or "
+          "settings changed (or the collection is not deterministic on this machine): use the original "
+          "dataset (--set dataset=PATH) or a new --workdir")
+    return
+  if resumed_epoch:
+    log(f"{f} is absent (a work directory from before fingerprints): recording the current dataset's; "
+        f"it cannot be checked against the data of epochs 1-{resumed_epoch}")
+  ckpt_lib.write_text_atomic(f, json.dumps(record, indent=2) + "\n")
+
+
 def collect_dataset(config: TrainConfig, path: Path, log: Callable[[str], None] = print) -> None:
   """Collects `config.num_demos` demos (+ test demos and the held-out configurations) into `path`."""
   from dense6d_jax.data import collect as collect_lib
@@ -168,6 +226,7 @@ def train_and_evaluate(config: TrainConfig, workdir: str | os.PathLike,
     ValueError (unknown head, bad config), DataError / DatasetError (missing or malformed dataset),
     WorkdirError (workdir of another config), TrainingDiverged (non-finite loss).
   """
+  t_start = time.perf_counter()  # max_train_seconds counts from here
   workdir = Path(workdir)
   model = build_model(config)
   ckpt_lib.claim_workdir(workdir, config)
@@ -182,6 +241,7 @@ def train_and_evaluate(config: TrainConfig, workdir: str | os.PathLike,
   # ---- input
   ds = get_dataset(config, log)
   _inputs.check_dataset(ds, config)
+  fingerprint = dataset_fingerprint(ds)
   from dense6d_jax import envs
   env = envs.make("pour_water", **dict(config.env))
   eval_params = _inputs.check_eval_params(ds.eval_params, config.num_eval) if config.num_eval else None
@@ -200,10 +260,13 @@ def train_and_evaluate(config: TrainConfig, workdir: str | os.PathLike,
   ckpt = ckpt_lib.Checkpointer(workdir, config.max_to_keep)
   metrics = MetricsLog(workdir)
   start = ckpt.latest_epoch() or 0
+  check_dataset_fingerprint(workdir, ds, fingerprint, start, log)  # before anything is restored or trained
   if start:
     state, _ = ckpt.restore(start, state)
     log(f"resumed from the checkpoint of epoch {start}")
   metrics.truncate_after(start)
+  # Expected evaluation cost for the time budget: the slowest evaluation recorded so far (any process).
+  eval_times = [float(r["eval_s"]) for r in metrics.read() if r.get("kind") == "eval" and "eval_s" in r]
   state = jax.device_put(state, repl)
 
   # ---- compile (timed apart)
@@ -221,7 +284,19 @@ def train_and_evaluate(config: TrainConfig, workdir: str | os.PathLike,
                         ds.meta.get("points_per_wall"))
   last_good = start
   epoch_times: list[float] = []
+  save_times: list[float] = []
   result: dict | None = None
+  budget = float(config.max_train_seconds)
+  stopped: dict | None = None  # set when the time budget ends the run early
+
+  def save(epoch: int) -> None:
+    t0 = time.perf_counter()
+    ckpt.save(epoch, state, config)
+    save_times.append(time.perf_counter() - t0)
+
+  def is_eval_epoch(e: int) -> bool:
+    return bool(config.eval_every and e % config.eval_every == 0) or e == config.epochs
+
   for epoch in range(start + 1, config.epochs + 1):
     t0 = time.perf_counter()
     state, m = compiled(state, train_data)
@@ -245,22 +320,45 @@ def train_and_evaluate(config: TrainConfig, workdir: str | os.PathLike,
       log(f"epoch {epoch}/{config.epochs} | loss {loss.mean():.5f} | {ups:.1f} updates/s | "
           f"epoch {dt:.1f}s | ETA {_fmt_time(eta)}")
     if epoch % config.ckpt_every == 0 or epoch == config.epochs:
-      ckpt.save(epoch, state, config)
+      save(epoch)
       last_good = epoch
-    if (config.eval_every and epoch % config.eval_every == 0) or epoch == config.epochs:
+    if is_eval_epoch(epoch):
       ev = evaluator(state)
       metrics.append({"kind": "eval", "epoch": epoch, **ev})
+      eval_times.append(float(ev["eval_s"]))
       log(_eval_line(epoch, ev))
       result = ev
+    if budget and epoch < config.epochs:
+      # Would one more epoch (the slowest of the last few), its checkpoint save and its evaluation, if it
+      # has one, still end inside the budget? If not, stop here with a checkpoint of this epoch.
+      elapsed = time.perf_counter() - t_start
+      need = (max(epoch_times[-3:]) + (max(save_times) if save_times else DEFAULT_SAVE_S)
+              + (max(eval_times) if is_eval_epoch(epoch + 1) and eval_times else 0.0))
+      if elapsed + need > budget:
+        if last_good != epoch:
+          save(epoch)  # off the ckpt_every grid
+          last_good = epoch
+        stopped = {"elapsed_s": time.perf_counter() - t_start, "next_epoch_s": need}
+        log(f"stopped on the time budget (max_train_seconds={budget:g}) after epoch {epoch}/{config.epochs}: "
+            f"{elapsed:.1f}s elapsed + ~{need:.1f}s for one more epoch would exceed it; checkpoint of epoch "
+            f"{epoch} saved in {workdir}; run the same command again to resume")
+        break
   ckpt.close()
 
+  common = {"compile_s": compile_s, "train_s": float(np.sum(epoch_times)), "dataset_sha256": fingerprint,
+            "hardware": hardware(),
+            "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+  if stopped is not None:  # no final evaluation: the run goes on in a later call
+    summary = {"head": config.head, "preset": config.preset, "epoch": last_good, "epochs": config.epochs,
+               "complete": False, "stopped_by": "max_train_seconds", "max_train_seconds": budget,
+               "seeds": list(config.seeds), **stopped, **common}
+    ckpt_lib.write_text_atomic(workdir / SUMMARY_FILE, json.dumps(summary, indent=2, default=_jsonable) + "\n")
+    return summary
   final_epoch = max(start, config.epochs)
   if result is None:  # nothing left to train: the run had finished; evaluate the final checkpoint again
     result = evaluator(state)
-  summary = {"head": config.head, "preset": config.preset, "epoch": final_epoch,
-             "seeds": list(config.seeds), **result, "compile_s": compile_s,
-             "train_s": float(np.sum(epoch_times)), "hardware": hardware(),
-             "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+  summary = {"head": config.head, "preset": config.preset, "epoch": final_epoch, "epochs": config.epochs,
+             "complete": True, "seeds": list(config.seeds), **result, **common}
   ckpt_lib.write_text_atomic(workdir / SUMMARY_FILE, json.dumps(summary, indent=2, default=_jsonable) + "\n")
   log(f"final (epoch {final_epoch}): " + _eval_line(final_epoch, result).split(": ", 1)[1])
   return summary

@@ -1,0 +1,338 @@
+r"""Carry a training work directory between device calls as a few small files (issue #6, chunked training).
+
+  python -m experiments.chunk pack --workdir=runs/table1_paper/rp_dense --out=$OUT/ckpt_rp_dense
+  python -m experiments.chunk unpack --src=carry/ckpt_rp_dense --workdir=runs/table1_paper/rp_dense
+
+`pack` writes the work directory's latest checkpoint (`checkpoints/<epoch>/`, only that one: orbax keeps
+several) and its top-level files (config.json, metrics.jsonl, summary.json, dataset.json, eval_*.json) as one
+tar stream cut into parts of at most 15 MiB, `<name>.tar.part000, ...`, flat in `--out`, plus
+`<name>.manifest.json` (epoch, part sizes and sha256s, the sha256 of the whole stream). `<name>` is the work
+directory's base name. It refuses, saying how big the stream is, when that would take more than `--max_files`
+files (parts + manifest; default 8) or `--max_mib` MiB (default 64): the limits on what comes back from a
+device call.
+
+`unpack` checks every part and the whole stream against the manifest, extracts into a temporary directory
+beside `--workdir` and renames it into place (nothing half-written), refusing to replace a work directory
+that already holds a newer epoch. Exit status 0, or 1 with the reason on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import hashlib
+import io
+import json
+import os
+import re
+import shutil
+import sys
+import tarfile
+import uuid
+from pathlib import Path
+
+MiB = 1 << 20
+PART_BYTES = 15 * MiB
+MAX_FILES = 8
+MAX_BYTES = 64 * MiB
+FORMAT = "dense6d_jax.chunk"
+_MANIFEST_RESERVE = 16 * 1024  # bytes counted for the manifest when checking the total
+_NAME_OK = re.compile(r"^[A-Za-z0-9._-]+$")
+
+
+class ChunkError(ValueError):
+  """Packing or unpacking a work directory failed (too big, corrupted, newer epoch in place, ...)."""
+
+
+# -------------------------------------------------------------------------------------------- helpers
+
+def checkpoint_epochs(workdir: str | os.PathLike) -> list[int]:
+  """Epochs of the complete checkpoints in `workdir/checkpoints` (orbax renames a checkpoint's temporary
+  directory to `<epoch>` only once it is complete)."""
+  d = Path(workdir) / "checkpoints"
+  if not d.is_dir():
+    return []
+  return sorted(int(p.name) for p in d.iterdir() if p.is_dir() and p.name.isdigit())
+
+
+def _members(workdir: Path) -> tuple[int, list[Path]]:
+  """(latest epoch, files to pack relative to `workdir`, sorted)."""
+  if not workdir.is_dir():
+    raise ChunkError(f"work directory {workdir} does not exist")
+  epochs = checkpoint_epochs(workdir)
+  if not epochs:
+    raise ChunkError(f"work directory {workdir} holds no checkpoint to pack")
+  epoch = epochs[-1]
+  files = [p.relative_to(workdir) for p in sorted(workdir.iterdir())
+           if p.is_file() and not p.name.startswith(".") and not p.name.endswith(".tmp")]
+  ck = workdir / "checkpoints" / str(epoch)
+  files += [p.relative_to(workdir) for p in sorted(ck.rglob("*")) if p.is_file()]
+  return epoch, files
+
+
+class _PartWriter:
+  """A write-only stream cut into parts of `part_bytes`; hashes the whole and each part. `open_part(i)`
+  returns a binary file for part i (None: count and hash only)."""
+
+  def __init__(self, part_bytes: int, open_part=None):
+    self.part_bytes, self.open_part = part_bytes, open_part
+    self.size, self.sha = 0, hashlib.sha256()
+    self.parts: list[dict] = []  # {"bytes", "sha256"} as they are written
+    self._file, self._hash, self._n = None, None, part_bytes
+
+  def write(self, data) -> int:
+    data = memoryview(data).cast("B")
+    n = len(data)
+    self.sha.update(data)
+    self.size += n
+    while len(data):
+      if self._n == self.part_bytes:
+        self._next()
+      k = min(len(data), self.part_bytes - self._n)
+      if self._file is not None:
+        self._file.write(data[:k])
+      self._hash.update(data[:k])
+      self._n += k
+      data = data[k:]
+    return n
+
+  def _next(self) -> None:
+    self._finish()
+    self._file = self.open_part(len(self.parts)) if self.open_part else None
+    self._hash, self._n = hashlib.sha256(), 0
+    self.parts.append({})
+
+  def _finish(self) -> None:
+    if self._hash is not None:
+      self.parts[-1].update(bytes=self._n, sha256=self._hash.hexdigest())
+      if self._file is not None:
+        self._file.close()
+    self._file, self._hash = None, None
+
+  def close(self) -> None:
+    self._finish()
+
+
+def _write_tar(workdir: Path, files: list[Path], sink) -> None:
+  def clean(info: tarfile.TarInfo) -> tarfile.TarInfo:
+    info.uid = info.gid = 0
+    info.uname = info.gname = ""
+    return info
+  with tarfile.open(fileobj=sink, mode="w|", format=tarfile.PAX_FORMAT) as tar:
+    for rel in files:
+      tar.add(workdir / rel, arcname=rel.as_posix(), recursive=False, filter=clean)
+
+
+def _part_name(name: str, i: int) -> str:
+  return f"{name}.tar.part{i:03d}"
+
+
+# ----------------------------------------------------------------------------------------------- pack
+
+def pack(workdir: str | os.PathLike, out: str | os.PathLike, *, name: str | None = None,
+         part_bytes: int = PART_BYTES, max_files: int = MAX_FILES, max_bytes: int = MAX_BYTES) -> dict:
+  """Packs `workdir`'s latest checkpoint and top-level files into `out`; returns the manifest.
+
+  Raises:
+    ChunkError: no checkpoint, a bad name, or the stream would need more than `max_files` files (parts +
+      manifest) or `max_bytes` bytes in all (the message says how big it is).
+  """
+  workdir, out = Path(workdir), Path(out)
+  name = name or workdir.resolve().name
+  if not _NAME_OK.match(name):
+    raise ChunkError(f"name {name!r} may hold only letters, digits, '.', '_' and '-' (pass --name)")
+  epoch, files = _members(workdir)
+  counter = _PartWriter(part_bytes)  # first pass: the exact stream size, before anything is written
+  _write_tar(workdir, files, counter)
+  counter.close()
+  n_files, total = len(counter.parts) + 1, counter.size + _MANIFEST_RESERVE
+  if n_files > max_files or total > max_bytes:
+    raise ChunkError(
+        f"packing {workdir} (checkpoint of epoch {epoch}, {len(files)} files) gives a {counter.size / MiB:.1f} "
+        f"MiB stream = {len(counter.parts)} part(s) of <= {part_bytes / MiB:.4g} MiB + a manifest = {n_files} files; "
+        f"the limit is {max_files} files and {max_bytes / MiB:.4g} MiB in all (what a device call can return). "
+        "Train fewer seeds per work directory (a paper-scale seed's checkpoint is ~15 MiB)")
+  out.mkdir(parents=True, exist_ok=True)
+  tag = uuid.uuid4().hex[:8]
+  tmp = lambda i: out / f".{_part_name(name, i)}.{tag}.tmp"
+  writer = _PartWriter(part_bytes, lambda i: open(tmp(i), "wb"))
+  try:
+    _write_tar(workdir, files, writer)
+    writer.close()
+    if writer.sha.hexdigest() != counter.sha.hexdigest():
+      raise ChunkError(f"{workdir} changed while it was being packed; pack it again once training has stopped")
+    for i in range(len(writer.parts)):
+      os.replace(tmp(i), out / _part_name(name, i))
+  finally:
+    writer.close()
+    for i in range(len(writer.parts)):
+      if tmp(i).exists():
+        tmp(i).unlink()
+  keep = {_part_name(name, i) for i in range(len(writer.parts))}
+  for stale in out.glob(f"{name}.tar.part*"):  # parts of an earlier, longer pack of the same name
+    if stale.name not in keep:
+      stale.unlink()
+  summary = {}
+  if (workdir / "summary.json").is_file():
+    try:
+      summary = json.loads((workdir / "summary.json").read_text())
+    except json.JSONDecodeError:
+      summary = {}
+  manifest = {
+      "format": FORMAT, "version": 1, "name": name, "workdir": str(workdir), "epoch": epoch,
+      "complete": summary.get("complete") if summary.get("epoch") == epoch else None,
+      "epochs": summary.get("epochs"), "bytes": writer.size, "sha256": writer.sha.hexdigest(),
+      "parts": [{"file": _part_name(name, i), **p} for i, p in enumerate(writer.parts)],
+      "members": [f.as_posix() for f in files],
+      "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+  }
+  _write_json_atomic(out / f"{name}.manifest.json", manifest)
+  return manifest
+
+
+def _write_json_atomic(path: Path, obj) -> None:
+  tmp = path.parent / f".{path.name}.{uuid.uuid4().hex[:8]}.tmp"
+  tmp.write_text(json.dumps(obj, indent=1) + "\n")
+  os.replace(tmp, path)
+
+
+# --------------------------------------------------------------------------------------------- unpack
+
+class _PartReader(io.RawIOBase):
+  """The parts read back as one stream."""
+
+  def __init__(self, paths: list[Path]):
+    self._paths, self._i, self._f = list(paths), 0, None
+
+  def readable(self) -> bool:
+    return True
+
+  def readinto(self, b) -> int:
+    while self._i < len(self._paths):
+      if self._f is None:
+        self._f = open(self._paths[self._i], "rb")
+      n = self._f.readinto(b)
+      if n:
+        return n
+      self._f.close()
+      self._f, self._i = None, self._i + 1
+    return 0
+
+  def close(self) -> None:
+    if self._f is not None:
+      self._f.close()
+    super().close()
+
+
+def find_manifest(src: Path, name: str | None = None) -> Path:
+  if name:
+    m = src / f"{name}.manifest.json"
+    if not m.is_file():
+      raise ChunkError(f"{src} holds no manifest {m.name}")
+    return m
+  found = sorted(src.glob("*.manifest.json")) if src.is_dir() else []
+  if len(found) != 1:
+    raise ChunkError(f"{src} holds {len(found)} manifests ({', '.join(p.name for p in found) or 'none'}); "
+                     "expected exactly one (pass --name)" if src.is_dir() else f"{src} is not a directory")
+  return found[0]
+
+
+def verify(src: str | os.PathLike, name: str | None = None) -> dict:
+  """The manifest in `src`, after checking every part's size and sha256 and the whole stream's sha256."""
+  src = Path(src)
+  mpath = find_manifest(src, name)
+  try:
+    manifest = json.loads(mpath.read_text())
+  except json.JSONDecodeError as e:
+    raise ChunkError(f"{mpath} cannot be parsed: {e}") from None
+  if manifest.get("format") != FORMAT:
+    raise ChunkError(f"{mpath} is not a {FORMAT} manifest")
+  whole = hashlib.sha256()
+  for part in manifest["parts"]:
+    p = src / part["file"]
+    if not p.is_file():
+      raise ChunkError(f"part {p} is missing (the manifest lists {len(manifest['parts'])} parts)")
+    data = p.read_bytes()
+    if len(data) != part["bytes"]:
+      raise ChunkError(f"part {p} is {len(data)} bytes, the manifest says {part['bytes']}: truncated or "
+                       "corrupted; fetch the files again")
+    if hashlib.sha256(data).hexdigest() != part["sha256"]:
+      raise ChunkError(f"part {p} fails its sha256 check (corrupted); fetch the files again")
+    whole.update(data)
+  if whole.hexdigest() != manifest["sha256"]:
+    raise ChunkError(f"the stream of {mpath.name}'s parts fails its sha256 check (parts mixed from different "
+                     "packs?); fetch the files again")
+  return manifest
+
+
+def unpack(src: str | os.PathLike, workdir: str | os.PathLike, *, name: str | None = None) -> dict:
+  """Verifies and extracts a pack from `src` into `workdir` (atomically); returns the manifest.
+
+  Raises:
+    ChunkError: a missing, truncated or corrupted part, or `workdir` already holds a newer epoch.
+  """
+  src, workdir = Path(src), Path(workdir)
+  manifest = verify(src, name)
+  epoch = int(manifest["epoch"])
+  have = checkpoint_epochs(workdir)
+  if have and have[-1] > epoch:
+    raise ChunkError(f"work directory {workdir} holds the checkpoint of epoch {have[-1]}, newer than the packed "
+                     f"epoch {epoch}: not replaced (move it away, or unpack into another --workdir)")
+  workdir.parent.mkdir(parents=True, exist_ok=True)
+  tmp = workdir.parent / f".{workdir.name}.unpack-{uuid.uuid4().hex[:8]}"
+  tmp.mkdir()
+  try:
+    reader = _PartReader([src / p["file"] for p in manifest["parts"]])
+    with tarfile.open(fileobj=io.BufferedReader(reader, 1 << 20), mode="r|") as tar:
+      tar.extractall(tmp, filter="data")  # refuses absolute paths, '..', links out of tmp
+    if checkpoint_epochs(tmp) != [epoch]:
+      raise ChunkError(f"the pack in {src} holds checkpoints {checkpoint_epochs(tmp)}, its manifest says epoch "
+                       f"{epoch}")
+    if workdir.exists():
+      old = workdir.parent / f".{workdir.name}.old-{uuid.uuid4().hex[:8]}"
+      os.rename(workdir, old)
+      os.rename(tmp, workdir)
+      shutil.rmtree(old)
+    else:
+      os.rename(tmp, workdir)
+  finally:
+    if tmp.exists():
+      shutil.rmtree(tmp, ignore_errors=True)
+  return manifest
+
+
+# ------------------------------------------------------------------------------------------------ CLI
+
+def main(argv: list[str] | None = None) -> int:
+  p = argparse.ArgumentParser(prog="python -m experiments.chunk", description=__doc__.split("\n\n")[0],
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  sub = p.add_subparsers(dest="cmd", required=True)
+  pk = sub.add_parser("pack", help="work directory -> tar parts + manifest")
+  pk.add_argument("--workdir", required=True)
+  pk.add_argument("--out", required=True, help="directory for the parts and the manifest (flat)")
+  pk.add_argument("--name", default=None, help="file name stem (default: the work directory's base name)")
+  pk.add_argument("--part_mib", type=float, default=PART_BYTES / MiB, help="largest part, MiB (default 15)")
+  pk.add_argument("--max_files", type=int, default=MAX_FILES, help="most files, parts + manifest (default 8)")
+  pk.add_argument("--max_mib", type=float, default=MAX_BYTES / MiB, help="most bytes in all, MiB (default 64)")
+  up = sub.add_parser("unpack", help="tar parts + manifest -> work directory")
+  up.add_argument("--src", required=True, help="directory holding the parts and the manifest")
+  up.add_argument("--workdir", required=True)
+  up.add_argument("--name", default=None, help="which manifest, when --src holds several")
+  args = p.parse_args(argv)
+  try:
+    if args.cmd == "pack":
+      m = pack(args.workdir, args.out, name=args.name, part_bytes=int(args.part_mib * MiB),
+               max_files=args.max_files, max_bytes=int(args.max_mib * MiB))
+      print(f"packed epoch {m['epoch']} of {args.workdir} (complete: {m['complete']}) into {args.out}: "
+            f"{len(m['parts'])} part(s), {m['bytes'] / MiB:.1f} MiB, sha256 {m['sha256'][:16]}...")
+    else:
+      m = unpack(args.src, args.workdir, name=args.name)
+      print(f"unpacked epoch {m['epoch']} (sha256 {m['sha256'][:16]}... verified) into {args.workdir}")
+  except (ChunkError, OSError, tarfile.TarError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 1
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

@@ -1,0 +1,84 @@
+#!/usr/bin/env bash
+# One chunk of paper-scale training on a borrowed GPU, as ONE device command (issue #6, BUILD_NOTES
+# "Chunked training"):
+#
+#   bash experiments/gpu_chunk.sh HEAD SEEDS BUDGET_S [FIRST_SEED] [--set key=value ...]
+#
+# e.g. `bash experiments/gpu_chunk.sh rp_dense 1 480` (head rp_dense, 1 seed, stop training within 480 s).
+# Steps: install the carried wheels (.whl/) -> unpack carry/ckpt_<tag>/ into the work directory if it is
+# there -> `python -m experiments.train --preset=paper --head=HEAD --set num_seeds=SEEDS --set seed=FIRST_SEED
+# --set max_train_seconds=BUDGET_S` (re-collects the demos from the same seeds, ~30 s, and refuses to resume
+# if they differ from the checkpoint's) -> pack the latest checkpoint into $OUT/ckpt_<tag>/ -> log to
+# $OUT/<tag>.log. <tag> is HEAD, or HEAD_s<FIRST_SEED> when FIRST_SEED is not 0; the work directory is
+# runs/table1_paper/<tag>. Training is hard-stopped (SIGINT) at BUDGET_S + 60 s, and the pack runs anyway,
+# so keep BUDGET_S <= ~500 for the 600 s command limit (pip ~10 s, imports ~10 s, pack ~2 s).
+#
+# Bringing the checkpoint back for the next call (lead's machine, in the repo root):
+#   once:        mkdir -p carry && echo /carry/ >> .git/info/exclude
+#   after a call (the reply's files lie read-only under its files_at folder, F below):
+#                rm -rf carry/ckpt_rp_dense && cp -r F/ckpt_rp_dense carry/ && chmod -R u+w carry/ckpt_rp_dense
+#                python -m experiments.chunk unpack --src=carry/ckpt_rp_dense --workdir=runs/table1_paper/rp_dense
+#                (the last line is optional: a local copy to evaluate or inspect; `carry/` stays as it is)
+#   next call:   the same command again, with carry [".whl", "carry/ckpt_rp_dense"]
+# Sizes: the working tree that travels must stay under 64 MiB, and .whl/ is ~32 MB of it, so carry one
+# pack per call; a paper-scale seed's checkpoint packs to ~15 MiB, three seeds to ~45 MiB (too big to carry
+# beside .whl/: train one seed per work directory, FIRST_SEED = 0, 1, 2). What comes back from $OUT is at
+# most 8 files: the pack may use 7 (parts of <= 15 MiB + manifest), the log is the 8th.
+# Stop when the log's last line says "complete: True": then the final evaluation is in
+# runs/table1_paper/<tag>/summary.json (also inside the pack).
+
+set -uo pipefail
+if [ $# -lt 3 ]; then
+  echo "usage: bash experiments/gpu_chunk.sh HEAD SEEDS BUDGET_S [FIRST_SEED] [--set key=value ...]" >&2
+  exit 2
+fi
+HEAD=$1 SEEDS=$2 BUDGET=$3
+SEED=${4:-0}
+shift $(( $# < 4 ? $# : 4 ))
+TAG=$HEAD
+[ "$SEED" != 0 ] && TAG=${HEAD}_s${SEED}
+PRESET=${PRESET:-paper}  # PRESET, PY and NO_WHEELS=1: for a local smoke test only (e.g. PRESET=test)
+PY=${PY:-python3}
+WORKDIR=${WORKROOT:-runs/table1_$PRESET}/$TAG
+OUTROOT=${OUT:-out}
+mkdir -p "$OUTROOT"
+LOG=$OUTROOT/$TAG.log
+HARD=$(( ${BUDGET%.*} + 60 ))
+
+chunk() {
+  echo "== gpu_chunk preset=$PRESET $HEAD seeds=$SEEDS first_seed=$SEED budget=${BUDGET}s tag=$TAG workdir=$WORKDIR $(date -u +%FT%TZ)"
+  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null || true
+  if [ -z "${NO_WHEELS:-}" ]; then
+    python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$PWD/.site" .whl/*.whl && export PYTHONPATH="$PWD/.site:$PWD" || exit 1
+  else
+    export PYTHONPATH="$PWD"
+  fi
+  export PYTHONUNBUFFERED=1
+  if [ -d "carry/ckpt_$TAG" ]; then
+    "$PY" -m experiments.chunk unpack --src="carry/ckpt_$TAG" --workdir="$WORKDIR" || exit 1
+  else
+    echo "no carry/ckpt_$TAG: starting $WORKDIR from scratch"
+  fi
+  local t0=$SECONDS
+  timeout --signal=INT --kill-after=20 "$HARD" "$PY" -m experiments.train --preset="$PRESET" --head="$HEAD" \
+      --workdir="$WORKDIR" --set num_seeds="$SEEDS" --set seed="$SEED" --set max_train_seconds="$BUDGET" "$@"
+  local rc=$?
+  echo "== experiments.train exit status $rc after $(( SECONDS - t0 ))s"
+  "$PY" -m experiments.chunk pack --workdir="$WORKDIR" --out="$OUTROOT/ckpt_$TAG" --name="$TAG" --max_files=7 || exit 1
+  "$PY" - "$WORKDIR" "$OUTROOT/ckpt_$TAG" <<'EOF'
+import json, pathlib, sys
+w, o = pathlib.Path(sys.argv[1]), pathlib.Path(sys.argv[2])
+s = json.loads((w / "summary.json").read_text()) if (w / "summary.json").is_file() else {}
+m = json.loads(next(o.glob("*.manifest.json")).read_text())
+mib = m["bytes"] / 2**20
+whl = sum(p.stat().st_size for p in pathlib.Path(".whl").glob("*.whl")) / 2**20
+print(f"== chunk result: epoch {m['epoch']}/{s.get('epochs', '?')} | complete: {s.get('complete')} | pack "
+      f"{mib:.1f} MiB in {len(m['parts'])} part(s) -> bring {o.name}/ back into carry/ for the next call")
+if mib + whl + 4 > 64:
+  print(f"WARNING: this pack ({mib:.1f} MiB) + .whl ({whl:.1f} MiB) + the repo exceed the 64 MiB working tree "
+        "a call can carry: train fewer seeds per work directory")
+EOF
+  return $rc
+}
+
+chunk "$@" 2>&1 | tee "$LOG"

@@ -1,0 +1,101 @@
+"""experiments.chunk: a work directory through pack/unpack, resumed on the other side == uninterrupted
+training; corrupted or truncated parts and too-big packs are refused with a clear error.
+
+Trains the `test` preset on the synthetic dataset of test_train (real orbax checkpoints, no simulator).
+"""
+
+import dataclasses
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from dense6d_jax.train import checkpoint as ckpt_lib, loop
+from experiments import chunk
+from test_train import quiet, synthetic_config, synthetic_dataset
+
+
+@pytest.fixture(scope="module")
+def chunked(tmp_path_factory):
+  """(config, the straight run's workdir, a workdir stopped twice on its time budget at epoch 2 of 3, with
+  checkpoints 1 and 2)."""
+  root = tmp_path_factory.mktemp("chunk")
+  cfg = synthetic_config(synthetic_dataset(root / "ds"), epochs=3, ckpt_every=1, max_to_keep=3)
+  loop.train_and_evaluate(cfg, root / "straight", log=quiet)
+  work = root / "gpu" / "rp_dense"
+  tiny = dataclasses.replace(cfg, max_train_seconds=1e-3)  # over budget after every epoch
+  for want in (1, 2):
+    s = loop.train_and_evaluate(tiny, work, log=quiet)
+    assert (s["complete"], s["epoch"]) == (False, want)
+  assert ckpt_lib.Checkpointer(work).all_epochs() == [1, 2]
+  return cfg, root / "straight", work
+
+
+def test_round_trip_then_resume_equals_uninterrupted(chunked, tmp_path):
+  cfg, straight, work = chunked
+  out = tmp_path / "OUT" / "ckpt_rp_dense"
+  assert chunk.main(["pack", f"--workdir={work}", f"--out={out}"]) == 0
+  files = sorted(p.name for p in out.iterdir())
+  assert files == ["rp_dense.manifest.json", "rp_dense.tar.part000"]
+  manifest = json.loads((out / "rp_dense.manifest.json").read_text())
+  assert (manifest["epoch"], manifest["complete"], manifest["epochs"]) == (2, False, 3)
+  members = manifest["members"]
+  assert {"config.json", "metrics.jsonl", "summary.json", loop.DATASET_FILE} <= set(members)
+  assert all(m.startswith("checkpoints/2/") for m in members if m.startswith("checkpoints/"))  # latest only
+
+  # "The next call": a fresh machine with nothing but the carried files.
+  fresh = tmp_path / "next" / "runs" / "rp_dense"
+  assert chunk.main(["unpack", f"--src={out}", f"--workdir={fresh}"]) == 0
+  assert ckpt_lib.Checkpointer(fresh).all_epochs() == [2]
+  assert not [p for p in fresh.parent.iterdir() if p.name.startswith(".")]  # no temporary left behind
+  logs = []
+  done = loop.train_and_evaluate(cfg, fresh, log=logs.append)
+  assert any("resumed from the checkpoint of epoch 2" in line for line in logs)
+  assert done["complete"] is True and done["epoch"] == 3
+  _, _, a, _ = ckpt_lib.load_state(straight)
+  _, _, b, _ = ckpt_lib.load_state(fresh)
+  for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+    np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-6, atol=1e-7)
+  assert [r["epoch"] for r in loop.MetricsLog(fresh).read() if r["kind"] == "train"] == [1, 2, 3]
+
+  # A workdir already at a newer epoch is not replaced; one at the same epoch is (idempotent).
+  with pytest.raises(chunk.ChunkError, match=r"holds the checkpoint of epoch 3, newer than the packed epoch 2"):
+    chunk.unpack(out, fresh)
+  assert ckpt_lib.Checkpointer(fresh).all_epochs()[-1] == 3
+  chunk.unpack(out, work)
+  assert ckpt_lib.Checkpointer(work).all_epochs() == [2]
+
+
+def test_corrupted_or_truncated_part_is_refused(chunked, tmp_path, capsys):
+  _, _, work = chunked
+  out = tmp_path / "out"
+  chunk.pack(work, out, name="w", part_bytes=256 * 1024)  # several parts
+  parts = sorted(out.glob("w.tar.part*"))
+  assert len(parts) >= 2 and all(p.stat().st_size <= 256 * 1024 for p in parts)
+  data = bytearray(parts[1].read_bytes())
+  data[100] ^= 0xFF
+  parts[1].write_bytes(bytes(data))
+  target = tmp_path / "runs" / "w"
+  assert chunk.main(["unpack", f"--src={out}", f"--workdir={target}"]) == 1
+  assert f"part {parts[1]} fails its sha256 check (corrupted)" in capsys.readouterr().err
+  assert not (tmp_path / "runs").exists()  # verified before anything was extracted
+  parts[1].write_bytes(bytes(data[:-10]))
+  with pytest.raises(chunk.ChunkError, match=r"is \d+ bytes, the manifest says \d+: truncated"):
+    chunk.unpack(out, target)
+  parts[1].unlink()
+  with pytest.raises(chunk.ChunkError, match="is missing"):
+    chunk.unpack(out, target)
+
+
+def test_too_big_a_pack_is_refused_saying_how_big(chunked, tmp_path, capsys):
+  _, _, work = chunked
+  with pytest.raises(chunk.ChunkError, match=r"MiB stream = \d+ part\(s\) of <= 0.0625 MiB \+ a manifest = "
+                                             r"\d+ files; the limit is 8 files"):
+    chunk.pack(work, tmp_path / "a", part_bytes=64 * 1024)
+  assert not (tmp_path / "a").exists()  # refused before anything was written
+  assert chunk.main(["pack", f"--workdir={work}", f"--out={tmp_path}/b", "--max_mib=0.1"]) == 1
+  err = capsys.readouterr().err
+  assert "the limit is 8 files and 0.1 MiB in all" in err and "MiB stream" in err
+  with pytest.raises(chunk.ChunkError, match="holds no checkpoint"):
+    chunk.pack(tmp_path, tmp_path / "c")
