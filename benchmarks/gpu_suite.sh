@@ -1,0 +1,33 @@
+#!/usr/bin/env bash
+# One device call that measures the simulator and the backbone side by side (issues #2, #3, #6).
+#   device run:  bash benchmarks/gpu_suite.sh        (carry: .whl [mujoco wheels], .old [optional])
+# Writes at most 7 logs (the device returns 8 files at most) under $OUT (default ./gpu_out). Each part has its own timeout so one slow or
+# failing part cannot eat the whole call; each prints rc=<status>. `.old/` (optional) holds an earlier
+# tree of dense6d_jax + experiments (`git archive <rev> dense6d_jax experiments | tar -x -C .old`) whose
+# simulator is timed in the same call as the baseline of the speed-up.
+set -u
+OUT=${OUT:-./gpu_out}; mkdir -p "$OUT"; OUT=$(cd "$OUT" && pwd)
+export PYTHONUNBUFFERED=1
+if [ -z "${NO_WHEELS:-}" ] && ls .whl/*.whl >/dev/null 2>&1; then
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$PWD/.site" .whl/*.whl || exit 1
+  export PYTHONPATH="$PWD/.site:$PWD"
+fi
+nvidia-smi -L > "$OUT/gpu.txt" 2>&1; python -c "import jax; print(jax.__version__, jax.devices())" >> "$OUT/gpu.txt" 2>&1
+part() {  # part NAME TIMEOUT_S CMD...
+  local name=$1 t=$2; shift 2
+  local t0=$SECONDS
+  timeout "$t" "$@" > "$OUT/$name.log" 2>&1
+  echo "[$name] rc=$? ${SECONDS}s total, part $((SECONDS - t0))s"
+}
+part sim6 ${SIM_T:-210} python -m experiments.bench_sim --preset=gpu --dims=6 --repeats=2
+if [ -d .old/dense6d_jax ]; then
+  (cd .old && PYTHONPATH="$PWD/../.site:$PWD" part sim6_old ${OLD_T:-60} python -m experiments.bench_sim --preset=gpu \
+     --dims=6 --batches=1024 --loop_envs=0 --nobreakdown)
+fi
+part fused_check ${FUSED_T:-75} python -m experiments.check_fused_gpu --nosweep --repeats=10
+part bb_xla ${BB_T:-65} python -m experiments.bench_backbone --modes precomputed --out_dims 3
+part bb_fused ${BB_T:-65} python -m experiments.bench_backbone --modes precomputed --out_dims 3 --fused
+part torch ${BB_T:-65} python -m benchmarks.torch_pointnet2 --tf32 --precompute --out_dims 3
+grep -h "env-steps/s\|temp buf" "$OUT"/sim6*.log | cut -c1-160
+grep -v "^I1\|^W1\|Warning" "$OUT/fused_check.log" | tail -25
+grep -h "^|" "$OUT"/bb_*.log "$OUT/torch.log"
