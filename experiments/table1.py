@@ -175,10 +175,20 @@ def main(argv: list[str] | None = None) -> int:
     cfg = config_lib.apply_overrides(base, [f"head={head}"])
     print(f"===== {head}: {args.seeds} seed(s) in {root / head}", flush=True)
     try:
-      summaries[head] = loop.train_and_evaluate(cfg, root / head)
+      summary = loop.train_and_evaluate(cfg, root / head)
     except (ValueError, DatasetError, WorkdirError, loop.TrainingDiverged) as e:
       print(f"error ({head}): {e}", file=sys.stderr)
       return 1
+    if not summary.get("complete", True):  # stopped on --set max_train_seconds: resume in a later call
+      pending = [f"{head} (stopped on its time budget at epoch {summary['epoch']}/{summary['epochs']})"]
+      pending += [h for h in heads if h not in summaries and h != head]
+      if summaries:
+        write_text_atomic(results / "table1.md",
+                          render_table(summaries, command.strip(), hw, config_line, pending))
+      print(f"{head} stopped on its time budget at epoch {summary['epoch']}/{summary['epochs']}; run the same "
+            "command again to resume it (finished heads are re-evaluated, not retrained)", flush=True)
+      return 0
+    summaries[head] = summary
     # Rewritten after every head, so an interrupted table keeps the methods that finished.
     pending = [h for h in heads if h not in summaries]
     write_text_atomic(results / "table1.md", render_table(summaries, command.strip(), hw, config_line, pending))

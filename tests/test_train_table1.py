@@ -41,3 +41,19 @@ def test_an_unfinished_table_lists_the_pending_heads():
   m, se = table1.mean_se([0.2, 0.4])
   assert f"| ToolFlowNet | 0.6000 ± 0.1000 | 0.7000 ± 0.1000 | {m:.2f} ± {se:.2f} |" in md
   assert "Not finished (yet): rp_dense, lwp_dense." in md and "RP-Dense" not in md
+
+
+def test_a_head_stopped_on_its_time_budget_ends_the_call_and_resumes(tmp_path, capsys):
+  """With max_train_seconds, a head that stops early ends table1's call (exit 0, nothing claimed for it);
+  the same command again resumes it and then writes the table."""
+  ds = synthetic_dataset(tmp_path / "ds")
+  base = ["--preset=test", "--heads=rp_dense", "--seeds=1", f"--workdir={tmp_path}/runs",
+          f"--results={tmp_path}/results", f"--set=dataset={ds}", "--set=collect=False", "--set=num_eval=0",
+          f"--set=num_points={N}", "--set=batch_size=4", "--set=epochs=3"]
+  assert table1.main(base + ["--set=max_train_seconds=1e-3"]) == 0
+  out = capsys.readouterr().out
+  assert "rp_dense stopped on its time budget at epoch 1/3" in out
+  assert not (tmp_path / "results" / "table1.md").exists()  # no finished head: no table
+  assert table1.main(base) == 0
+  md = (tmp_path / "results" / "table1.md").read_text()
+  assert "| RP-Dense |" in md and "Not finished" not in md and "'rp_dense': 3" in md
