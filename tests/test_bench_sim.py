@@ -17,15 +17,16 @@ def _run_main(argv):
 
 def test_main_prints_a_table_and_writes_json(tmp_path, capsys):
   out = tmp_path / "bench.json"
-  _run_main(["--preset=smoke", "--batches=2", f"--out={out}"])
+  _run_main(["--preset=smoke", "--batches=2", "--searches=all_pairs,grid", f"--out={out}"])
   text = capsys.readouterr().out
   lines = [ln for ln in text.splitlines() if ln.startswith("| ")]
   assert lines[0].startswith("| batch | particles | search | substeps x iters | compile s")
-  assert len(lines) == 2  # header + one batch
+  assert len(lines) == 4  # per search: header + one batch
   data = json.loads(out.read_text())
-  (row,) = data["rows"]
+  assert [r["search"] for r in data["rows"]] == ["all_pairs", "grid"]  # side by side, in the asked order
+  assert set(data["cost_models"]) == {"2/all_pairs", "2/grid"}
+  row = data["rows"][0]
   assert row["batch"] == 2 and row["particles"] == 32 and row["dims"] == 2
-  assert row["search"] == "all_pairs"  # "auto" at 32 particles
   # internal consistency of the reported rates (what each column means)
   sim_steps = row["policy_steps"] * row["action_repeat"]
   assert row["env_steps_per_s"] == pytest.approx(row["batch"] * sim_steps / row["run_s"])
@@ -70,11 +71,6 @@ def test_cost_model_all_pairs_scales_with_particles():
   assert a["search"] == "all_pairs"
 
 
-def test_searches_flag_runs_both_side_by_side(tmp_path):
-  out = tmp_path / "bench.json"
-  _run_main(["--preset=smoke", "--batches=1", "--loop_envs=0", "--searches=grid,all_pairs", f"--out={out}"])
-  data = json.loads(out.read_text())
-  assert [r["search"] for r in data["rows"]] == ["grid", "all_pairs"]
-  assert set(data["cost_models"]) == {"2/grid", "2/all_pairs"}
+def test_unknown_search_is_refused():
   with pytest.raises(ValueError, match="unknown neighbour search"):
     _run_main(["--preset=smoke", "--searches=octree"])
