@@ -61,8 +61,8 @@ def test_bad_flags_are_named(tmp_path):
 
 def test_cost_model_all_pairs_scales_with_particles():
   from dense6d_jax import envs
-  small = envs.make("pour_water", water_dim_range=(2, 2), num_particles=32).config
-  big = envs.make("pour_water", water_dim_range=(2, 2), num_particles=64).config
+  small = envs.make("pour_water", water_dim_range=(2, 2), num_particles=32, neighbour_search="auto").config
+  big = envs.make("pour_water", water_dim_range=(2, 2), num_particles=64, neighbour_search="auto").config
   assert small.neighbour_mode() == big.neighbour_mode() == "all_pairs"
   a, b = bench_sim.cost_model(small, 11), bench_sim.cost_model(big, 11)
   assert a["parts_flops"]["neighbour_search"] == 0 and a["K"] == 32

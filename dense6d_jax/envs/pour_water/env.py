@@ -46,9 +46,10 @@ class Config:
   tension_cap: float = 0.1
   row_capacity: int = 36
   max_neighbours: int = 48
-  # "grid", "all_pairs" or "auto": all_pairs when num_particles <= all_pairs_max_particles (on a GPU the
-  # dense P x P passes beat the grid's search + gathers there; BUILD_NOTES "Simulator speed").
-  neighbour_search: str = "auto"
+  # "grid", "all_pairs" or "auto" (all_pairs when num_particles <= all_pairs_max_particles). The default
+  # stays "grid" until a GPU benchmark shows all-pairs faster there (BUILD_NOTES "Simulator speed"); on
+  # the 2-core CPU at 256 particles it was 1.35x faster at 25 envs and 0.8x at 1 env.
+  neighbour_search: str = "grid"
   all_pairs_max_particles: int = 1024
 
   def neighbour_mode(self) -> str:
