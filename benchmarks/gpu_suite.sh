@@ -19,10 +19,10 @@ part() {  # part NAME TIMEOUT_S CMD...
   timeout "$t" "$@" > "$OUT/$name.log" 2>&1
   echo "[$name] rc=$? ${SECONDS}s total, part $((SECONDS - t0))s"
 }
-part sim6 ${SIM_T:-210} python -m experiments.bench_sim --preset=gpu --dims=6 --repeats=2
+part sim6 ${SIM_T:-210} python -m experiments.bench_sim --preset=gpu --dims=6 --repeats=2 ${SIM_ARGS:-}
 if [ -d .old/dense6d_jax ]; then
   (cd .old && PYTHONPATH="$PWD/../.site:$PWD" part sim6_old ${OLD_T:-60} python -m experiments.bench_sim --preset=gpu \
-     --dims=6 --batches=1024 --loop_envs=0 --nobreakdown)
+     --dims=6 --batches=1024 --loop_envs=0 --nobreakdown ${SIM_ARGS:-})
 fi
 part fused_check ${FUSED_T:-75} python -m experiments.check_fused_gpu --nosweep --repeats=10
 part bb_xla ${BB_T:-65} python -m experiments.bench_backbone --modes precomputed --out_dims 3
