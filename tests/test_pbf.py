@@ -153,7 +153,8 @@ def _random_walls(rng, n):
   return mk(c0, r0), mk(c1, r1)
 
 
-def test_fused_collide_equals_vectorised_reference_float64():
+@pytest.mark.parametrize("unroll", [True, False])
+def test_fused_collide_equals_vectorised_reference_float64(unroll):
   """The component-wise, unrolled `collide` applies exactly the swept-projection rule of the vectorised
   reference (argmax/argmin tie order included) to every particle of 6 moving, rotated walls; float64 so
   that summation-order round-off cannot flip a branch."""
@@ -163,7 +164,7 @@ def test_fused_collide_equals_vectorised_reference_float64():
     x = jnp.asarray(rng.uniform(-0.15, 0.15, (4000, 3)))
     p = x + jnp.asarray(rng.normal(0.0, 0.03, (4000, 3)))
     active = jnp.asarray(rng.uniform(size=4000) < 0.95)
-    got = np.asarray(jax.jit(sim.collide, static_argnums=4)(x, p, w0, w1, 0.003, active))
+    got = np.asarray(jax.jit(sim.collide, static_argnums=(4, 6))(x, p, w0, w1, 0.003, active, unroll))
     want = np.asarray(jax.jit(_reference.collide, static_argnums=4)(x, p, w0, w1, 0.003, active))
     assert np.mean(np.any(got != p, axis=1)) > 0.05  # the walls do act on a good share of particles
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
@@ -196,3 +197,15 @@ def test_all_pairs_equals_grid_substeps():
 def test_unknown_neighbour_search_is_refused():
   with pytest.raises(ValueError, match="neighbour_search.*valid"):
     dataclasses.replace(PP, neighbour_search="octree").validate()
+
+
+def test_unrolled_and_looped_walls_agree_bitwise_float32():
+  rng = np.random.default_rng(5)
+  w0, w1 = _random_walls(rng, 5)
+  w0, w1 = (jax.tree.map(lambda a: a.astype(jnp.float32) if a.dtype == jnp.float64 else a, w) for w in (w0, w1))
+  x = jnp.asarray(rng.uniform(-0.15, 0.15, (2000, 3)), jnp.float32)
+  p = x + jnp.asarray(rng.normal(0.0, 0.03, (2000, 3)), jnp.float32)
+  act = jnp.ones(2000, bool)
+  a = jax.jit(sim.collide, static_argnums=(4, 6))(x, p, w0, w1, 0.003, act, True)
+  b = jax.jit(sim.collide, static_argnums=(4, 6))(x, p, w0, w1, 0.003, act, False)
+  np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -50,6 +50,8 @@ class PBFParams:
   # "all_pairs": every particle against every other, no search, no capacity, exact; P^2 work per pass
   # but dense and coalesced, so faster on a GPU for small P (BUILD_NOTES "Simulator speed").
   neighbour_search: str = "grid"
+  # Walls: unrolled (faster on a GPU at small batches, BUILD_NOTES) or a fori_loop (~2x shorter compile).
+  unroll_walls: bool = True
   domain_lo: tuple[float, float, float] = (-1.0, -1.0, -0.05)
   domain_hi: tuple[float, float, float] = (2.5, 1.0, 2.0)
 
@@ -163,7 +165,8 @@ def substep(fluid: Fluid, walls0: Walls, walls1: Walls, dt: float, params: PBFPa
   p = x + v * dt
   lo = jnp.asarray(params.domain_lo, x.dtype)
   hi = jnp.asarray(params.domain_hi, x.dtype)
-  p = jnp.where(valid[:, None], jnp.clip(collide(x, p, walls0, walls1, params.margin, valid), lo, hi), x)
+  p = collide(x, p, walls0, walls1, params.margin, valid, params.unroll_walls)
+  p = jnp.where(valid[:, None], jnp.clip(p, lo, hi), x)
 
   take, mask, lost = _pairs(p, valid, params)
 
@@ -192,7 +195,7 @@ def substep(fluid: Fluid, walls0: Walls, walls1: Walls, dt: float, params: PBFPa
     coef = (lam[:, None] + take(lam) + scorr) * g
     dp = jnp.stack([jnp.sum(coef * dx, 1), jnp.sum(coef * dy, 1), jnp.sum(coef * dz, 1)], -1)
     q = p + jnp.where(valid[:, None], dp, 0.0)
-    q = jnp.clip(collide(x, q, walls0, walls1, params.margin, valid), lo, hi)
+    q = jnp.clip(collide(x, q, walls0, walls1, params.margin, valid, params.unroll_walls), lo, hi)
     return jnp.where(valid[:, None], q, x)
 
   p = jax.lax.fori_loop(0, params.iterations, iteration, p)

@@ -100,7 +100,7 @@ def _to_world(q, c, r):
 
 
 def collide(x: jax.Array, p: jax.Array, walls0: Walls, walls1: Walls, margin: float,
-            active: jax.Array) -> jax.Array:
+            active: jax.Array, unroll: bool = True) -> jax.Array:
   """Project predicted positions out of every wall, one wall after the other.
 
   Args:
@@ -110,26 +110,40 @@ def collide(x: jax.Array, p: jax.Array, walls0: Walls, walls1: Walls, margin: fl
     margin: particle collision radius (m); boxes are inflated by it.
     active: (P,) bool; inactive particles are returned unchanged.
 
-  Returns: (P, 3) projected positions. The loop over the W walls is unrolled (W is static and small:
-  11 in PourWater) and every wall is elementwise, so a whole pass is one fused kernel on a GPU; a
-  ``fori_loop`` here cost a dozen kernels and three batched 3x3 matmuls per wall (BUILD_NOTES).
+    unroll: True: the loop over the W walls is unrolled (W is static and small: 11 in PourWater) and
+      every wall is elementwise, so a whole pass can be one fused kernel on a GPU (the first version, a
+      ``fori_loop`` of batched 3x3 matmuls, cost a dozen kernels per wall); False: a ``fori_loop`` over
+      the walls with the same elementwise body (one kernel per wall; on the CPU a 2-3x shorter
+      compile, BUILD_NOTES). Both give bit-identical results.
+
+  Returns: (P, 3) projected positions.
   """
   xs = [x[:, 0], x[:, 1], x[:, 2]]
   ps = [p[:, 0], p[:, 1], p[:, 2]]
-  for w in range(walls1.center.shape[0]):
-    c0, r0, c1, r1 = walls0.center[w], walls0.rot[w], walls1.center[w], walls1.rot[w]
-    e = [walls1.half_size[w, k] + margin for k in range(3)]
-    x_loc = _to_local(xs, c0, r0)
-    p_loc = _to_local(ps, c1, r1)
-    q_loc = _project(x_loc, p_loc, e)
-    q = _to_world(q_loc, c1, r1)
-    # Only particles the wall moved are written back: the round trip world -> box -> world is not the
-    # identity in float32 (nor for a slightly non-orthonormal rot), and 11 walls x 5 passes of that
-    # drifted all water toward the moving box at ~0.25 m/s when its poses were blended linearly.
-    moved = ((q_loc[0] != p_loc[0]) | (q_loc[1] != p_loc[1]) | (q_loc[2] != p_loc[2])) & active
-    moved = moved & walls1.valid[w]
-    ps = [jnp.where(moved, q[k], ps[k]) for k in range(3)]
+  num = walls1.center.shape[0]
+  if not unroll:
+    def body(w, ps):
+      return tuple(_collide_one(xs, list(ps), walls0, walls1, w, margin, active))
+    return jnp.stack(jax.lax.fori_loop(0, num, body, tuple(ps)), axis=-1)
+  for w in range(num):
+    ps = _collide_one(xs, ps, walls0, walls1, w, margin, active)
   return jnp.stack(ps, axis=-1)
+
+
+def _collide_one(xs, ps, walls0: Walls, walls1: Walls, w, margin: float, active):
+  """One wall ``w`` (a Python int or a traced index) of ``collide``; xs, ps: triples of (P,) arrays."""
+  c0, r0, c1, r1 = walls0.center[w], walls0.rot[w], walls1.center[w], walls1.rot[w]
+  e = [walls1.half_size[w, k] + margin for k in range(3)]
+  x_loc = _to_local(xs, c0, r0)
+  p_loc = _to_local(ps, c1, r1)
+  q_loc = _project(x_loc, p_loc, e)
+  q = _to_world(q_loc, c1, r1)
+  # Only particles the wall moved are written back: the round trip world -> box -> world is not the
+  # identity in float32 (nor for a slightly non-orthonormal rot), and 11 walls x 5 passes of that
+  # drifted all water toward the moving box at ~0.25 m/s when its poses were blended linearly.
+  moved = ((q_loc[0] != p_loc[0]) | (q_loc[1] != p_loc[1]) | (q_loc[2] != p_loc[2])) & active
+  moved = moved & walls1.valid[w]
+  return [jnp.where(moved, q[k], ps[k]) for k in range(3)]
 
 
 def inside(points: jax.Array, walls: Walls, margin: float = 0.0) -> jax.Array:

@@ -51,6 +51,7 @@ class Config:
   # the 2-core CPU at 256 particles it was 1.35x faster at 25 envs and 0.8x at 1 env.
   neighbour_search: str = "grid"
   all_pairs_max_particles: int = 1024
+  unroll_walls: bool = True          # False: fori_loop over walls, same results, ~2x shorter CPU compile
 
   def neighbour_mode(self) -> str:
     if self.neighbour_search != "auto":
@@ -67,7 +68,7 @@ class Config:
         relaxation=self.relaxation, scorr_k=self.scorr_k, xsph_c=self.xsph_c, cohesion=self.cohesion,
         tension_cap=self.tension_cap,
         row_capacity=self.row_capacity, max_neighbours=self.max_neighbours,
-        neighbour_search=self.neighbour_mode())
+        neighbour_search=self.neighbour_mode(), unroll_walls=self.unroll_walls)
 
   def validate(self) -> "Config":
     lo, hi = self.water_dim_range
