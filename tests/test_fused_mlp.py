@@ -213,6 +213,9 @@ def test_config_validation():
   assert not pointnet2._use_fused(cfg.sa1, "none", jnp.float32, True, "pallas")
   assert not pointnet2._use_fused(cfg.sa1, "layer", jnp.bfloat16, True, "pallas")
   assert pointnet2._use_fused(cfg.sa1, "layer", jnp.float32, True, "pallas")
+  # SA2's 256-wide backward does not fit in an H200's shared memory: kept unfused on the Pallas path.
+  assert not pointnet2._use_fused(cfg.sa2, "layer", jnp.float32, True, "pallas")
+  assert pointnet2._use_fused(cfg.sa2, "layer", jnp.float32, True, "xla")
 
 
 # ----------------------------------------------------------------------------- CUDA lowering

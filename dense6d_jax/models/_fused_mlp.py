@@ -342,6 +342,12 @@ def _pow2(n):
   return n >= 1 and n & (n - 1) == 0
 
 
+# Widest layer the network routes through the kernels. Measured on an NVIDIA H200 (jax 0.11.2): SA1's
+# 64 -> 64 -> 128 compiles and runs; SA2's 128 -> 128 -> 256 backward asks for 416 KiB of shared memory
+# (227 KiB available) and fails to compile, so PointNet2Seg keeps such levels unfused.
+MAX_NETWORK_WIDTH = 128
+
+
 def pallas_supported(k: int, widths: Sequence[int]) -> bool:
   """Whether the Pallas kernels take K neighbours and these widths (powers of two, >= 2 layers)."""
   return len(widths) >= 2 and _pow2(k) and all(_pow2(w) for w in widths)

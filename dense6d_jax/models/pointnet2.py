@@ -98,8 +98,9 @@ class PointNet2Config:
     `_fused_mlp.grouped_mlp_max`: on a GPU one Pallas (Triton) kernel per direction that keeps the
     grouped (centres x K, C) activations on chip (the backward recomputes them), elsewhere the
     same math in XLA. Same parameter tree and initialisation as fused=False (checkpoints load
-    either way); other norm/dtype settings, or widths/K that are not powers of two on the Pallas
-    path, use the unfused layers.
+    either way); other norm/dtype settings, or on the Pallas path widths/K that are not powers of two
+    or wider than `_fused_mlp.MAX_NETWORK_WIDTH` (128: SA2's backward does not fit in shared memory
+    on an H200), use the unfused layers. So with ToolFlowNet's sizes only SA1 is fused.
   fused_impl: grouped_mlp_max's `impl` when fused: "auto" (Pallas on GPU, XLA elsewhere),
     "xla", "pallas" or "interpret" (Pallas kernels interpreted on the CPU, for tests).
   """
@@ -413,8 +414,9 @@ class _FusedMLPMax(nn.Module):
 def _use_fused(cfg: SetAbstractionConfig, norm: str, dtype, fused: bool, impl: str) -> bool:
   if not (fused and norm == "layer" and dtype == jnp.float32 and len(cfg.mlp) >= 2):
     return False
-  return _fused_mlp.resolve_impl(impl) == "xla" or _fused_mlp.pallas_supported(
-      cfg.max_neighbors, cfg.mlp)
+  return _fused_mlp.resolve_impl(impl) == "xla" or (
+      _fused_mlp.pallas_supported(cfg.max_neighbors, cfg.mlp)
+      and max(cfg.mlp) <= _fused_mlp.MAX_NETWORK_WIDTH)
 
 
 class _SetAbstraction(nn.Module):
