@@ -38,16 +38,7 @@ SIZES = {"sa1": (16000, 64, (64, 64, 128)), "sa2": (4000, 64, (128, 128, 256))}
 
 
 def _problem(g, k, widths, seed=0):
-  rng = np.random.default_rng(seed)
-  h0 = jnp.asarray(rng.normal(size=(g, k, widths[0])), jnp.float32)
-  norms, denses = [], []
-  for a, b in zip(widths[:-1], widths[1:]):
-    norms.append((jnp.asarray(1 + 0.2 * rng.normal(size=a), jnp.float32),
-                  jnp.asarray(0.2 * rng.normal(size=a), jnp.float32)))
-    denses.append((jnp.asarray(rng.normal(size=(a, b)) / np.sqrt(a), jnp.float32),
-                   jnp.asarray(0.2 * rng.normal(size=b), jnp.float32)))
-  cot = jnp.asarray(rng.normal(size=(g, widths[-1])), jnp.float32)
-  return h0, tuple(norms), tuple(denses), cot
+  return fm.random_problem(g, k, widths, seed)
 
 
 def _k(impl):

@@ -31,6 +31,8 @@ import tarfile
 import uuid
 from pathlib import Path
 
+from dense6d_jax.data.dataset import replace_dir
+
 MiB = 1 << 20
 PART_BYTES = 15 * MiB
 MAX_FILES = 8
@@ -288,13 +290,7 @@ def unpack(src: str | os.PathLike, workdir: str | os.PathLike, *, name: str | No
     if checkpoint_epochs(tmp) != [epoch]:
       raise ChunkError(f"the pack in {src} holds checkpoints {checkpoint_epochs(tmp)}, its manifest says epoch "
                        f"{epoch}")
-    if workdir.exists():
-      old = workdir.parent / f".{workdir.name}.old-{uuid.uuid4().hex[:8]}"
-      os.rename(workdir, old)
-      os.rename(tmp, workdir)
-      shutil.rmtree(old)
-    else:
-      os.rename(tmp, workdir)
+    replace_dir(tmp, workdir)
   finally:
     if tmp.exists():
       shutil.rmtree(tmp, ignore_errors=True)

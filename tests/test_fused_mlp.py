@@ -30,19 +30,8 @@ def _close(a, b, what, rtol=RTOL):
 
 
 def _problem(g, k, widths, seed=0, dup_from=None):
-  """Random h0 and non-trivial LayerNorm/Dense params. dup_from: slots >= dup_from repeat slot 0."""
-  rng = np.random.default_rng(seed)
-  h0 = rng.normal(size=(g, k, widths[0])).astype(np.float32)
-  if dup_from is not None:
-    h0[:, dup_from:] = h0[:, :1]
-  norms, denses = [], []
-  for a, b in zip(widths[:-1], widths[1:]):
-    norms.append((jnp.asarray(1 + 0.2 * rng.normal(size=a), jnp.float32),
-                  jnp.asarray(0.2 * rng.normal(size=a), jnp.float32)))
-    denses.append((jnp.asarray(rng.normal(size=(a, b)) / np.sqrt(a), jnp.float32),
-                   jnp.asarray(0.2 * rng.normal(size=b), jnp.float32)))
-  cot = jnp.asarray(rng.normal(size=(g, widths[-1])), jnp.float32)
-  return jnp.asarray(h0), norms, denses, cot
+  h0, norms, denses, cot = fm.random_problem(g, k, widths, seed, dup_from)
+  return h0, list(norms), list(denses), cot
 
 
 def _flax_unfused(h0, norms, denses, widths):

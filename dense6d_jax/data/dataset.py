@@ -98,6 +98,19 @@ class Dataset:
     return unflatten_params(env, self.eval_params_arrays)
 
 
+
+def replace_dir(tmp: Path, path: Path) -> None:
+  """Puts the finished folder `tmp` at `path` by renames (same filesystem): an existing `path` is moved
+  aside first and removed only after `tmp` is in place, so `path` is never half-written."""
+  tmp, path = Path(tmp), Path(path)
+  if path.exists():
+    old = path.parent / f".{path.name}.old-{uuid.uuid4().hex[:8]}"
+    os.rename(path, old)
+    os.rename(tmp, path)
+    shutil.rmtree(old)
+  else:
+    os.rename(tmp, path)
+
 def flatten_params(params) -> dict[str, np.ndarray]:
   """A (batched) TaskParams pytree as ``{leaf path: np.ndarray}`` (paths from ``jax.tree_util.keystr``)."""
   import jax  # pylint: disable=g-import-not-at-top
@@ -249,13 +262,7 @@ def save(path: str | os.PathLike, train: Mapping[str, np.ndarray], test: Mapping
       np.savez(tmp / f"{s}.npz", **stored[s])
     np.savez(tmp / _EVAL, **eval_params)
     (tmp / _META).write_text(text + "\n")
-    if path.exists():
-      old = path.parent / f".{path.name}.old-{uuid.uuid4().hex[:8]}"
-      os.rename(path, old)
-      os.rename(tmp, path)
-      shutil.rmtree(old)
-    else:
-      os.rename(tmp, path)
+    replace_dir(tmp, path)
   except BaseException:
     shutil.rmtree(tmp, ignore_errors=True)
     raise

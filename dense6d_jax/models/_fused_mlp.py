@@ -353,6 +353,25 @@ def pallas_supported(k: int, widths: Sequence[int]) -> bool:
   return len(widths) >= 2 and _pow2(k) and all(_pow2(w) for w in widths)
 
 
+def random_problem(g: int, k: int, widths: Sequence[int], seed: int = 0, dup_from: int | None = None):
+  """A random `grouped_mlp_max` problem for tests and benchmarks: (h0 (G, K, C0), norms, denses,
+  cotangent (G, C_last)), float32, with non-trivial LayerNorm scales/biases and Dense weights of unit
+  gain. `dup_from`: neighbour slots >= dup_from repeat slot 0 (ties, like PointNet++'s padding)."""
+  import numpy as np
+  rng = np.random.default_rng(seed)
+  h0 = rng.normal(size=(g, k, widths[0])).astype(np.float32)
+  if dup_from is not None:
+    h0[:, dup_from:] = h0[:, :1]
+  norms, denses = [], []
+  for a, b in zip(widths[:-1], widths[1:]):
+    norms.append((jnp.asarray(1 + 0.2 * rng.normal(size=a), jnp.float32),
+                  jnp.asarray(0.2 * rng.normal(size=a), jnp.float32)))
+    denses.append((jnp.asarray(rng.normal(size=(a, b)) / np.sqrt(a), jnp.float32),
+                   jnp.asarray(0.2 * rng.normal(size=b), jnp.float32)))
+  cot = jnp.asarray(rng.normal(size=(g, widths[-1])), jnp.float32)
+  return jnp.asarray(h0), tuple(norms), tuple(denses), cot
+
+
 def lower_for_cuda(fn, *args, device_kind: str = "NVIDIA H100 80GB HBM3"):
   """Lower `jax.jit(fn)(*args)` for CUDA without a GPU (jax.export), Pallas -> Triton IR included.
 
