@@ -42,6 +42,7 @@ import numpy as np
 from dense6d_jax import envs, sim
 from dense6d_jax.sim import _reference
 from dense6d_jax.envs.pour_water import demonstrator
+from experiments._cli import parse_overrides
 
 
 @dataclasses.dataclass(frozen=True)

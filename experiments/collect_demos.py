@@ -11,12 +11,12 @@ for ``--set=num_demos=...``. Values are Python literals (``4``, ``0.5``, ``True`
 
 from __future__ import annotations
 
-import ast
 import dataclasses
 
 from absl import app, flags
 
 from dense6d_jax.data import collect
+from experiments._cli import parse_overrides
 
 
 def define_flags(flag_values=None) -> dict:
@@ -33,36 +33,6 @@ def define_flags(flag_values=None) -> dict:
                                  **fv),
       "overwrite": flags.DEFINE_bool("overwrite", False, "Replace an existing dataset at --out.", **fv),
   }
-
-
-def _split_top_level(text: str) -> list[str]:
-  """Split on commas outside brackets, so ``a=(4,4),b=1`` gives two items."""
-  items, depth, cur = [], 0, []
-  for ch in text:
-    depth += ch in "([{"
-    depth -= ch in ")]}"
-    if ch == "," and depth == 0:
-      items.append("".join(cur))
-      cur = []
-    else:
-      cur.append(ch)
-  items.append("".join(cur))
-  return [s.strip() for s in items if s.strip()]
-
-
-def parse_overrides(text: str) -> dict:
-  """``"a=1,b=x,c=(4,4)"`` -> ``{"a": 1, "b": "x", "c": (4, 4)}``; values are Python literals or bare
-  strings."""
-  out = {}
-  for item in _split_top_level(text):
-    key, sep, value = item.partition("=")
-    if not sep or not key.strip():
-      raise ValueError(f"override {item!r} is not of the form key=value")
-    try:
-      out[key.strip()] = ast.literal_eval(value.strip())
-    except (ValueError, SyntaxError):
-      out[key.strip()] = value.strip()
-  return out
 
 
 def build_config(preset: str, num_demos: int | None, set_text: str, env_text: str) -> collect.CollectConfig:

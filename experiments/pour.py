@@ -8,7 +8,6 @@ Prints per-config performance, the success rate, compile time and run time (apar
 
 from __future__ import annotations
 
-import ast
 import dataclasses
 import json
 import time
@@ -20,24 +19,12 @@ import numpy as np
 
 from dense6d_jax import envs
 from dense6d_jax.envs.pour_water import demonstrator
+from experiments._cli import parse_overrides
 
 _NUM = flags.DEFINE_integer("num_configs", 25, "configs to pour")
 _SEED = flags.DEFINE_integer("seed", 0, "seed of the config sampling")
 _CHUNK = flags.DEFINE_integer("chunk", 0, "configs per vmap batch (0: all at once)")
 _SET = flags.DEFINE_multi_string("set", [], "env config override FIELD=VALUE (python literal; a,b -> tuple)")
-
-
-def parse_overrides(items):
-  out = {}
-  for item in items:
-    if "=" not in item:
-      raise ValueError(f"--set expects FIELD=VALUE, got {item!r}")
-    key, value = item.split("=", 1)
-    try:
-      out[key] = ast.literal_eval(value)
-    except (ValueError, SyntaxError):
-      out[key] = value
-  return out
 
 
 def main(argv):

@@ -20,6 +20,7 @@ import jax
 import numpy as np
 
 from dense6d_jax import envs, viz
+from experiments._cli import parse_overrides
 
 # particle presets: env overrides (P = particle slots)
 PARTICLES = {
@@ -87,25 +88,6 @@ def render(out: str, *, particles: str = "full", seed: int = 0, steps: int | Non
   return dict(frames=len(images), performance=float(rec["performance"][-1]),
               spilled=float(rec["spilled"][-1]), in_tool=float(rec["in_tool"][-1]), record_s=t_rec,
               draw_s=t_draw, still_step=s, particles=n_valid, recording=rec)
-
-def parse_overrides(text: str) -> dict:
-  """``"a=1,b=(4, 4),c=x"`` -> ``{"a": 1, "b": (4, 4), "c": "x"}``: Python literals, or bare strings."""
-  import ast
-  try:
-    call = ast.parse(f"f({text})", mode="eval").body
-  except SyntaxError as err:
-    raise ValueError(f"overrides {text!r} are not of the form key=value,...") from err
-  if not isinstance(call, ast.Call) or call.args or any(k.arg is None for k in call.keywords):
-    raise ValueError(f"overrides {text!r} are not of the form key=value,...")
-  out = {}
-  for k in call.keywords:
-    try:
-      out[k.arg] = ast.literal_eval(k.value)
-    except ValueError:
-      out[k.arg] = ast.get_source_segment(f"f({text})", k.value)
-  return out
-
-
 
 def define_flags(flag_values=None):
   """The CLI's flags, defined on ``flag_values`` (default absl's global FLAGS) only when called: the

@@ -74,3 +74,20 @@ def test_cost_model_all_pairs_scales_with_particles():
 def test_unknown_search_is_refused():
   with pytest.raises(ValueError, match="unknown neighbour search"):
     _run_main(["--preset=smoke", "--searches=octree"])
+
+
+def test_env_overrides_reach_the_env(tmp_path):
+  """--env=key=value,... is parsed (shared experiments._cli) and reaches the env config."""
+  from experiments import _cli
+  assert _cli.parse_overrides("unroll_walls=False,water_dim_range=(2, 2),x=abc") == {
+      "unroll_walls": False, "water_dim_range": (2, 2), "x": "abc"}
+  assert _cli.parse_overrides(["water_dim_range=3,5"]) == {"water_dim_range": (3, 5)}
+  with pytest.raises(ValueError, match="not of the form key=value"):
+    _cli.parse_overrides("settle_steps")
+  fv = flags.FlagValues()
+  fl = bench_sim.define_flags(fv)
+  fv(["bench_sim", "--preset=smoke", "--env=unroll_walls=False,iterations=3"])
+  cfg = bench_sim.config_from_flags(fl)
+  env = bench_sim._make_env(cfg, 2)
+  assert env.config.unroll_walls is False and env.config.iterations == 3
+  assert env.config.pbf().unroll_walls is False
