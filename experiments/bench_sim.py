@@ -334,28 +334,36 @@ def breakdown(env, states, repeats: int = 3, calls: int = 10) -> list[dict]:
                                row_capacity=pbf.row_capacity, max_neighbours=pbf.max_neighbours)
 
   def wall_pass(f, w):
-    return sim.collide(f.pos, f.pos + jnp.array([0.0, 0.0, -1e-3]), w, w, pbf.margin, f.valid)
+    return sim.collide(f.pos, f.pos + jnp.array([0.0, 0.0, -1e-3]), w, w, pbf.margin, f.valid,
+                       pbf.unroll_walls)
+
+  def ref_wall_pass(f, w):  # the wall pass as first written (fori_loop, per-wall matmuls)
+    return _reference.collide(f.pos, f.pos + jnp.array([0.0, 0.0, -1e-3]), w, w, pbf.margin, f.valid)
 
   def substep(f, w):
     return sim.substep(f, w, w, dt, pbf)
 
-  actions = jnp.zeros((batch, 6), jnp.float32)
-  parts = [
-      ("neighbour search", jax.jit(jax.vmap(neighbours)), (fluid,), 1.0),
-      ("one wall pass (all walls)", jax.jit(jax.vmap(wall_pass)), (fluid, walls), 1.0),
-      ("whole substep", jax.jit(jax.vmap(substep)), (fluid, walls), 1.0),
-      ("env.step per substep", jax.jit(jax.vmap(env.step)), (states, actions),
-       1.0 / (c.action_repeat * c.substeps)),
-  ]
-  if pbf.neighbour_search == "all_pairs":
-    parts = parts[1:]  # no search: the all-pairs mask is fused into the pair passes
-  out = []
-  try:  # how much scratch the substep needs: P x P pair arrays materialised would show here
-    mem = jax.jit(jax.vmap(substep)).lower(fluid, walls).compile().memory_analysis()
+  # The substep is compiled once, ahead of time: its memory analysis shows whether P x P pair arrays were
+  # materialised, and the same executable is timed.
+  whole = jax.jit(jax.vmap(substep)).lower(fluid, walls).compile()
+  try:
+    mem = whole.memory_analysis()
     _LOG(f"[breakdown B={batch} P={c.num_particles} {pbf.neighbour_search}] substep XLA temp buffers "
          f"{mem.temp_size_in_bytes / 2**20:.1f} MiB")
   except Exception as err:  # noqa: BLE001 -- diagnostics only; not every backend reports it
     _LOG(f"[breakdown] memory_analysis unavailable: {err}")
+  actions = jnp.zeros((batch, 6), jnp.float32)
+  parts = [
+      ("one wall pass (all walls)", jax.jit(jax.vmap(wall_pass)), (fluid, walls), 1.0),
+      ("whole substep", whole, (fluid, walls), 1.0),
+      ("env.step per substep", jax.jit(jax.vmap(env.step)), (states, actions),
+       1.0 / (c.action_repeat * c.substeps)),
+      ("(reference) one wall pass, fori_loop + matmuls, not part of the substep",
+       jax.jit(jax.vmap(ref_wall_pass)), (fluid, walls), 1.0),
+  ]
+  if pbf.neighbour_search == "grid":
+    parts.insert(0, ("neighbour search", jax.jit(jax.vmap(neighbours)), (fluid,), 1.0))
+  out = []
   for name, fn, args, scale in parts:
     jax.block_until_ready(fn(*args))
 
@@ -365,21 +373,13 @@ def breakdown(env, states, repeats: int = 3, calls: int = 10) -> list[dict]:
     secs, _ = _timed(many, repeats=repeats)
     out.append(dict(part=name, batch=batch, particles=c.num_particles, search=pbf.neighbour_search,
                     ms=1e3 * secs / calls * scale))
-  if pbf.neighbour_search == "all_pairs":
+  if pbf.neighbour_search == "all_pairs":  # no search: the all-pairs mask is fused into the pair passes
     out.insert(0, dict(part="neighbour search (none: all pairs)", batch=batch, particles=c.num_particles,
                        search=pbf.neighbour_search, ms=0.0))
   sub = next(r["ms"] for r in out if r["part"] == "whole substep")
   rest = sub - out[0]["ms"] - (c.iterations + 1) * out[1]["ms"]
   out.insert(3, dict(part=f"density iterations + XSPH (substep - search - {c.iterations + 1} wall passes)",
                      batch=batch, particles=c.num_particles, search=pbf.neighbour_search, ms=rest))
-  # The wall pass as first written (fori_loop, per-wall matmuls), timed in the same run for the ratio.
-  ref = jax.jit(jax.vmap(lambda f, w: _reference.collide(
-      f.pos, f.pos + jnp.array([0.0, 0.0, -1e-3]), w, w, pbf.margin, f.valid)))
-  jax.block_until_ready(ref(fluid, walls))
-  secs, _ = _timed(lambda: [ref(fluid, walls) for _ in range(calls)], repeats=repeats)
-  out.append(dict(part="(reference) one wall pass, fori_loop + matmuls, not part of the substep",
-                  batch=batch, particles=c.num_particles, search=pbf.neighbour_search,
-                  ms=1e3 * secs / calls))
   for r in out:
     r["share_of_substep"] = r["ms"] / sub
   return out

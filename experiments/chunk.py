@@ -32,6 +32,7 @@ import uuid
 from pathlib import Path
 
 from dense6d_jax.data.dataset import replace_dir
+from dense6d_jax.train.checkpoint import write_text_atomic
 
 MiB = 1 << 20
 PART_BYTES = 15 * MiB
@@ -188,14 +189,8 @@ def pack(workdir: str | os.PathLike, out: str | os.PathLike, *, name: str | None
       "members": [f.as_posix() for f in files],
       "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
   }
-  _write_json_atomic(out / f"{name}.manifest.json", manifest)
+  write_text_atomic(out / f"{name}.manifest.json", json.dumps(manifest, indent=1) + "\n")
   return manifest
-
-
-def _write_json_atomic(path: Path, obj) -> None:
-  tmp = path.parent / f".{path.name}.{uuid.uuid4().hex[:8]}.tmp"
-  tmp.write_text(json.dumps(obj, indent=1) + "\n")
-  os.replace(tmp, path)
 
 
 # --------------------------------------------------------------------------------------------- unpack

@@ -5,6 +5,7 @@ from dense6d_jax.sim.walls import OWNER_GROUND, OWNER_TARGET, OWNER_TOOL, Walls,
 from dense6d_jax.sim._grid import find_neighbours, grid_shape
 
 __all__ = [
-    "NEIGHBOUR_SEARCHES", "Fluid", "PBFParams", "density", "rest_density", "substep", "Walls", "collide", "inside",
+    "NEIGHBOUR_SEARCHES", "Fluid", "PBFParams", "density", "rest_density", "substep", "Walls", "collide",
+    "inside",
     "find_neighbours", "grid_shape", "OWNER_TOOL", "OWNER_TARGET", "OWNER_GROUND",
 ]
