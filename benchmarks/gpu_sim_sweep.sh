@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# One device call (session 3): the simulator sweep of issue #2 sized to fit 600 s of a GPU with the
+# session-2 compile times (~20 s per rollout compile). Parts, each with its own timeout:
+#   sim6      d=6 (P=864), batches 1,25,256,1024, grid and all_pairs side by side, breakdown, Python loop
+#   sim6_fori d=6 grid, batches 256,1024, unroll_walls=false (walls as a fori_loop: shorter compile)
+#   sim6_old  session 1's tree (.old) at 1024 envs, same settle steps: the baseline of the speed-up
+#   sim10     d=10 (P=4000, SoftGym's largest), grid, batches 1,25,256,1024
+#   device run:  bash benchmarks/gpu_sim_sweep.sh     (carry: .whl, .old)
+set -u
+OUT=${OUT:-./gpu_out}; mkdir -p "$OUT"; OUT=$(cd "$OUT" && pwd)
+export PYTHONUNBUFFERED=1
+if ls .whl/*.whl >/dev/null 2>&1; then
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$PWD/.site" .whl/*.whl || exit 1
+  export PYTHONPATH="$PWD/.site:$PWD"
+fi
+nvidia-smi -L > "$OUT/gpu.txt" 2>&1; python -c "import jax; print(jax.__version__, jax.devices())" >> "$OUT/gpu.txt" 2>&1
+part() {  # part NAME TIMEOUT_S CMD...
+  local name=$1 t=$2; shift 2
+  local t0=$SECONDS
+  timeout "$t" "$@" > "$OUT/$name.log" 2>&1
+  echo "[$name] rc=$? ${SECONDS}s total, part $((SECONDS - t0))s"
+}
+S=${SETTLE:-40}
+part sim6 ${T6:-290} python -m experiments.bench_sim --preset=gpu --dims=6 --settle_steps=$S --loop_envs=2 \
+  --repeats=2 --out="$OUT/sim6.json"
+part sim6_fori ${TF:-75} python -m experiments.bench_sim --preset=gpu --dims=6 --batches=256,1024 \
+  --searches=grid --settle_steps=$S --loop_envs=0 --repeats=2 --nobreakdown --env=unroll_walls=false
+if [ -d .old/dense6d_jax ]; then
+  (cd .old && PYTHONPATH="$PWD/../.site:$PWD" part sim6_old ${TO:-50} python -m experiments.bench_sim --preset=gpu \
+     --dims=6 --batches=1024 --loop_envs=0 --repeats=2 --nobreakdown --settle_steps=$S)
+fi
+part sim10 ${T10:-150} python -m experiments.bench_sim --preset=gpu --dims=10 --searches=grid \
+  --settle_steps=$S --loop_envs=1 --repeats=2 --nobreakdown
+grep -h "env-steps/s\|temp buf\|ms (" "$OUT"/sim*.log 2>/dev/null | cut -c1-170
