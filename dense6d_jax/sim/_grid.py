@@ -29,6 +29,17 @@ def grid_shape(domain_lo, domain_hi, h: float) -> tuple[int, int, int]:
   return n
 
 
+def cell_ids(pos: jax.Array, valid: jax.Array, *, h: float, domain_lo, shape):
+  """The cell of every particle, (P, 3) int32 (clamped to the grid), and its x-fastest id, (P,) int32;
+  invalid particles get the id gx * gy * gz, above every cell's (arguments as ``find_neighbours``)."""
+  gx, gy, gz = shape
+  lo = jnp.asarray(domain_lo, pos.dtype)
+  cell = jnp.floor((pos - lo) / h).astype(jnp.int32)
+  cell = jnp.clip(cell, 0, jnp.array([gx - 1, gy - 1, gz - 1], jnp.int32))
+  big = jnp.int32(gx * gy * gz)  # sentinel id of invalid particles: never queried
+  return cell, jnp.where(valid, cell[:, 0] + gx * (cell[:, 1] + gy * cell[:, 2]), big)
+
+
 def find_neighbours(pos: jax.Array, valid: jax.Array, *, h: float, domain_lo, shape,
                     row_capacity: int, max_neighbours: int):
   """Neighbours within radius ``h`` of every particle.
@@ -49,12 +60,8 @@ def find_neighbours(pos: jax.Array, valid: jax.Array, *, h: float, domain_lo, sh
   """
   num = pos.shape[0]
   gx, gy, gz = shape
-  lo = jnp.asarray(domain_lo, pos.dtype)
-  cell = jnp.floor((pos - lo) / h).astype(jnp.int32)
-  cell = jnp.clip(cell, 0, jnp.array([gx - 1, gy - 1, gz - 1], jnp.int32))
+  cell, cid = cell_ids(pos, valid, h=h, domain_lo=domain_lo, shape=shape)
   cx, cy, cz = cell[:, 0], cell[:, 1], cell[:, 2]
-  big = jnp.int32(gx * gy * gz)  # sentinel id of invalid particles: never queried
-  cid = jnp.where(valid, cx + gx * (cy + gy * cz), big)
   order = jnp.argsort(cid).astype(jnp.int32)
   sorted_id = cid[order]
 

@@ -18,11 +18,14 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from dense6d_jax.sim import _grid
+from dense6d_jax.sim import _grid, _pallas
 from dense6d_jax.sim.walls import Walls, collide
 
 
 NEIGHBOUR_SEARCHES = ("grid", "all_pairs")
+# "xla": jnp code (the reference; any backend). "pallas": Pallas Triton kernels for the grid search and the
+# neighbour passes (GPU only). "interpret": the same kernels in the Pallas interpreter (CPU tests).
+KERNEL_IMPLS = ("xla", "pallas", "interpret")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,6 +55,10 @@ class PBFParams:
   neighbour_search: str = "grid"
   # Walls: unrolled (faster on a GPU at small batches, BUILD_NOTES) or a fori_loop (~2x shorter compile).
   unroll_walls: bool = True
+  # How the grid search, the density/correction passes and XSPH run (KERNEL_IMPLS; sim/_pallas.py). Only
+  # with neighbour_search="grid": all_pairs is XLA whatever this says.
+  kernels: str = "xla"
+  kernel_config: _pallas.KernelConfig = _pallas.KernelConfig()
   domain_lo: tuple[float, float, float] = (-1.0, -1.0, -0.05)
   domain_hi: tuple[float, float, float] = (2.5, 1.0, 2.0)
 
@@ -83,11 +90,13 @@ class PBFParams:
         "row_capacity": self.row_capacity >= 1,
         "max_neighbours": self.max_neighbours >= 1,
         "neighbour_search": self.neighbour_search in NEIGHBOUR_SEARCHES,
+        "kernels": self.kernels in KERNEL_IMPLS,
         "domain_hi": all(h > l for h, l in zip(self.domain_hi, self.domain_lo)),
     }
+    valid_values = {"neighbour_search": NEIGHBOUR_SEARCHES, "kernels": KERNEL_IMPLS}
     for name, ok in checks.items():
       if not ok:
-        extra = f" (valid: {NEIGHBOUR_SEARCHES})" if name == "neighbour_search" else ""
+        extra = f" (valid: {valid_values[name]})" if name in valid_values else ""
         raise ValueError(f"PBF setting {name}={getattr(self, name)!r} is out of range{extra}")
     self.grid  # raises on int32 overflow
 
@@ -147,18 +156,59 @@ def _pairs(pos, valid, params: PBFParams):
   return (lambda a: a[nbr]), mask, lost
 
 
-def substep(fluid: Fluid, walls0: Walls, walls1: Walls, dt: float, params: PBFParams) -> Fluid:
-  """Advance one PBF substep of length ``dt`` (s); walls move from pose ``walls0`` to ``walls1``."""
+def coefficients(params: PBFParams) -> _pallas.Coefficients:
+  """The substep's kernel constants (float, from the rest density of ``params``)."""
   h = params.h
   rho0 = rest_density(params)
-  w_self = 315.0 / (64.0 * math.pi * h**9) * h**6 / rho0
   c_poly = 315.0 / (64.0 * math.pi * h**9) / rho0
-  c_spiky = -45.0 / (math.pi * h**6) / rho0
-  eps = params.relaxation / (h * h)
-  dq2 = (params.scorr_dq * h) ** 2
-  w_dq = c_poly * (h * h - dq2) ** 3
-  scorr_k = params.scorr_k * h * h
+  return _pallas.Coefficients(
+      h=h, c_poly=c_poly, c_spiky=-45.0 / (math.pi * h**6) / rho0,
+      w_self=315.0 / (64.0 * math.pi * h**9) * h**6 / rho0, eps=params.relaxation / (h * h),
+      w_dq=c_poly * (h * h - (params.scorr_dq * h) ** 2) ** 3, scorr_k=params.scorr_k * h * h,
+      scorr_n=params.scorr_n, cohesion=params.cohesion, tension_cap=params.tension_cap)
 
+
+def _pair_terms(p, take, mask, co: _pallas.Coefficients):
+  """dx, dy, dz (p_i - p_j), r^2, W_ij and g (grad_i W_ij = g * (p_i - p_j)) of every pair, (P, K)."""
+  h = co.h
+  px, py, pz = p[:, 0], p[:, 1], p[:, 2]
+  dx = px[:, None] - take(px)
+  dy = py[:, None] - take(py)
+  dz = pz[:, None] - take(pz)
+  r2 = dx * dx + dy * dy + dz * dz
+  near = mask & (r2 < h * h)
+  r = jnp.sqrt(jnp.maximum(r2, 1e-20))
+  w = jnp.where(near, co.c_poly * (h * h - r2) ** 3, 0.0)
+  g = jnp.where(near, co.c_spiky * (h - r) ** 2 / r, 0.0)
+  return dx, dy, dz, r2, w, g
+
+
+def _xla_correction(p, take, mask, valid, co: _pallas.Coefficients):
+  """One density-constraint projection on positions p (P, 3): (lambda (P,), delta p (P, 3))."""
+  dx, dy, dz, r2, w, g = _pair_terms(p, take, mask, co)
+  rho = jnp.sum(w, 1) + co.w_self
+  # compression fully; tension weakly and capped: uncapped, lone spray particles (rho << 1) pulled
+  # each other together by ~1 cm per iteration and flew off at metres per second.
+  c = jnp.maximum(rho - 1.0, 0.0) + co.cohesion * jnp.clip(rho - 1.0, -co.tension_cap, 0.0)
+  gix, giy, giz = jnp.sum(g * dx, 1), jnp.sum(g * dy, 1), jnp.sum(g * dz, 1)
+  denom = gix * gix + giy * giy + giz * giz + jnp.sum(g * g * r2, 1) + co.eps
+  lam = jnp.where(valid, -c / denom, 0.0)
+  scorr = -co.scorr_k * (w / co.w_dq) ** co.scorr_n
+  coef = (lam[:, None] + take(lam) + scorr) * g
+  return lam, jnp.stack([jnp.sum(coef * dx, 1), jnp.sum(coef * dy, 1), jnp.sum(coef * dz, 1)], -1)
+
+
+def _xla_viscosity(p, v, take, mask, co: _pallas.Coefficients):
+  """XSPH sum_j W_ij (v_j - v_i), (P, 3), at positions p and velocities v (P, 3)."""
+  _, _, _, _, w, _ = _pair_terms(p, take, mask, co)
+  return jnp.stack([jnp.sum(w * (take(v[:, a]) - v[:, a][:, None]), 1) for a in range(3)], -1)
+
+
+def substep(fluid: Fluid, walls0: Walls, walls1: Walls, dt: float, params: PBFParams) -> Fluid:
+  """Advance one PBF substep of length ``dt`` (s); walls move from pose ``walls0`` to ``walls1``."""
+  if params.kernels not in KERNEL_IMPLS:
+    raise ValueError(f"PBF setting kernels={params.kernels!r} is out of range (valid: {KERNEL_IMPLS})")
+  co = coefficients(params)
   valid = fluid.valid
   x = fluid.pos
   v = jnp.where(valid[:, None], fluid.vel + jnp.array([0.0, 0.0, params.gravity], x.dtype) * dt, 0.0)
@@ -168,40 +218,20 @@ def substep(fluid: Fluid, walls0: Walls, walls1: Walls, dt: float, params: PBFPa
   p = collide(x, p, walls0, walls1, params.margin, valid, params.unroll_walls)
   p = jnp.where(valid[:, None], jnp.clip(p, lo, hi), x)
 
-  take, mask, lost = _pairs(p, valid, params)
-
-  def pair_terms(px, py, pz):
-    dx = px[:, None] - take(px)
-    dy = py[:, None] - take(py)
-    dz = pz[:, None] - take(pz)
-    r2 = dx * dx + dy * dy + dz * dz
-    near = mask & (r2 < h * h)
-    r = jnp.sqrt(jnp.maximum(r2, 1e-20))
-    w = jnp.where(near, c_poly * (h * h - r2) ** 3, 0.0)
-    g = jnp.where(near, c_spiky * (h - r) ** 2 / r, 0.0)  # grad_i W_ij = g * (p_i - p_j)
-    return dx, dy, dz, r2, w, g
+  if params.kernels != "xla" and params.neighbour_search == "grid":
+    delta, viscosity, lost = _pallas.passes(p, valid, params, co)
+  else:
+    take, mask, lost = _pairs(p, valid, params)
+    delta = lambda q: _xla_correction(q, take, mask, valid, co)[1]
+    viscosity = lambda q, u: _xla_viscosity(q, u, take, mask, co)
 
   def iteration(_, p):
-    px, py, pz = p[:, 0], p[:, 1], p[:, 2]
-    dx, dy, dz, r2, w, g = pair_terms(px, py, pz)
-    rho = jnp.sum(w, 1) + w_self
-    # compression fully; tension weakly and capped: uncapped, lone spray particles (rho << 1) pulled
-    # each other together by ~1 cm per iteration and flew off at metres per second.
-    c = jnp.maximum(rho - 1.0, 0.0) + params.cohesion * jnp.clip(rho - 1.0, -params.tension_cap, 0.0)
-    gix, giy, giz = jnp.sum(g * dx, 1), jnp.sum(g * dy, 1), jnp.sum(g * dz, 1)
-    denom = gix * gix + giy * giy + giz * giz + jnp.sum(g * g * r2, 1) + eps
-    lam = jnp.where(valid, -c / denom, 0.0)
-    scorr = -scorr_k * (w / w_dq) ** params.scorr_n
-    coef = (lam[:, None] + take(lam) + scorr) * g
-    dp = jnp.stack([jnp.sum(coef * dx, 1), jnp.sum(coef * dy, 1), jnp.sum(coef * dz, 1)], -1)
-    q = p + jnp.where(valid[:, None], dp, 0.0)
+    q = p + jnp.where(valid[:, None], delta(p), 0.0)
     q = jnp.clip(collide(x, q, walls0, walls1, params.margin, valid, params.unroll_walls), lo, hi)
     return jnp.where(valid[:, None], q, x)
 
   p = jax.lax.fori_loop(0, params.iterations, iteration, p)
   v = (p - x) / dt
   # XSPH viscosity on the new velocities.
-  _, _, _, _, w, _ = pair_terms(p[:, 0], p[:, 1], p[:, 2])
-  dv = jnp.stack([jnp.sum(w * (take(v[:, a]) - v[:, a][:, None]), 1) for a in range(3)], -1)
-  v = jnp.where(valid[:, None], v + params.xsph_c * dv, 0.0)
+  v = jnp.where(valid[:, None], v + params.xsph_c * viscosity(p, v), 0.0)
   return Fluid(pos=p, vel=v, valid=valid, overflow=fluid.overflow + lost)

@@ -52,6 +52,7 @@ class Config:
   neighbour_search: str = "grid"
   all_pairs_max_particles: int = 1024
   unroll_walls: bool = True          # False: fori_loop over walls, same results, ~2x shorter CPU compile
+  kernels: str = "xla"               # grid search + neighbour passes: sim.KERNEL_IMPLS ("pallas": GPU)
 
   def neighbour_mode(self) -> str:
     if self.neighbour_search != "auto":
@@ -68,7 +69,8 @@ class Config:
         relaxation=self.relaxation, scorr_k=self.scorr_k, xsph_c=self.xsph_c, cohesion=self.cohesion,
         tension_cap=self.tension_cap,
         row_capacity=self.row_capacity, max_neighbours=self.max_neighbours,
-        neighbour_search=self.neighbour_mode(), unroll_walls=self.unroll_walls)
+        neighbour_search=self.neighbour_mode(), unroll_walls=self.unroll_walls,
+        kernels=self.kernels)
 
   def validate(self) -> "Config":
     lo, hi = self.water_dim_range
