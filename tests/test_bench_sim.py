@@ -17,7 +17,8 @@ def _run_main(argv):
 
 def test_main_prints_a_table_and_writes_json(tmp_path, capsys):
   out = tmp_path / "bench.json"
-  _run_main(["--preset=smoke", "--batches=2", "--searches=all_pairs,grid", f"--out={out}"])
+  _run_main(["--preset=smoke", "--batches=2", "--searches=all_pairs,grid", "--env=unroll_walls=false",
+             f"--out={out}"])
   text = capsys.readouterr().out
   lines = [ln for ln in text.splitlines() if ln.startswith("| ")]
   assert lines[0].startswith("| batch | particles | search | substeps x iters | compile s")

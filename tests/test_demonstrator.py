@@ -9,7 +9,8 @@ from dense6d_jax.envs.pour_water import demonstrator
 
 
 def test_demonstrator_pours_small_configs():
-  env = envs.make("pour_water", water_dim_range=(3, 4), num_particles=256, settle_steps=50)
+  env = envs.make("pour_water", water_dim_range=(3, 4), num_particles=256, settle_steps=50,
+                  unroll_walls=False)
   keys = jax.random.split(jax.random.PRNGKey(0), 3)
 
   def one(key):  # like env.rollout, but also keeps the actions

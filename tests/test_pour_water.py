@@ -13,7 +13,8 @@ from dense6d_jax.envs import pour_water
 
 # One small env (108 particles, 6-DoF so every action component acts) and its jitted reset/step, shared
 # by the tests so each compiles once.
-SMALL = dict(dof=6, water_dim_range=(3, 3), num_particles=108, settle_steps=30)
+# unroll_walls=False: bit-identical to the unrolled default (tests/test_pbf.py), ~2x shorter CPU compile.
+SMALL = dict(dof=6, water_dim_range=(3, 3), num_particles=108, settle_steps=30, unroll_walls=False)
 
 
 @functools.lru_cache(maxsize=None)

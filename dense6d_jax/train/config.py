@@ -203,7 +203,9 @@ def _quick() -> TrainConfig:
 def _test() -> TrainConfig:
   return TrainConfig(
       preset="test", lr=1e-3, batch_size=4, epochs=2, num_demos=2, num_test_demos=1, num_points=64,
-      env={"water_dim_range": (3, 3), "num_particles": 108, "settle_steps": 10}, backbone="small",
+      env={"water_dim_range": (3, 3), "num_particles": 108, "settle_steps": 10,
+           "unroll_walls": False},  # same results as unrolled, ~2x shorter CPU compile
+      backbone="small",
       collect_overrides={"keep_failed": True}, eval_every=0, num_eval=2, num_steps=3, eval_batch_size=8,
       ckpt_every=1, log_every=1)
 
