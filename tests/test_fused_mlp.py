@@ -1,13 +1,22 @@
 """Fused grouped MLP + max (dense6d_jax.models._fused_mlp): the Pallas kernels (interpret mode on the
 CPU) == the XLA reference == the unfused flax `_MLP` + `_max_over_neighbors` path, values and every
-gradient; ties; the network with fused=True; and the Pallas -> Triton lowering for CUDA.
+gradient; ties; other kernel configurations (split / unsplit last-layer gradient, column blocks,
+hoisted weights, program counts); bf16 dot operands; the shared-memory footprint model; the network
+with fused=True; and the Pallas -> Triton lowering for CUDA.
 
-Tolerances. All paths compute the same float32 expressions, in different orders: the unfused and
-XLA paths let XLA fuse / reassociate the LayerNorm sums and matmuls, the kernels sum per tile and
-accumulate the parameter gradients per program before a final sum. Each result is a short chain
-(2 layers) of O(C)-term float32 sums, so the error is a few ulps of the largest term: we compare
+Tolerances. All float32 paths compute the same float32 expressions, in different orders: the
+unfused and XLA paths let XLA fuse / reassociate the LayerNorm sums and matmuls, the kernels sum per
+tile and accumulate the parameter gradients per program before a final sum. Each result is a short
+chain (2 layers) of O(C)-term float32 sums, so the error is a few ulps of the largest term: we compare
 |a - b| <= 2e-5 * max|b| + 1e-6 per array (float32 eps is 1.2e-7; measured errors are ~1e-7 relative
 at these sizes), i.e. far below any real bug (a wrong term is O(1) relative).
+bf16 dot operands (dot_dtype="bfloat16"), SA1 widths, G = 4 (test_bf16_dots): the kernels match the
+XLA reference with the same operand rounding to <= 3.5e-3 max-rel (measured; bound 1e-2: values
+near a bf16 rounding boundary round differently after float32 reassociation). Against float32 the
+forward output differs by 3.9e-3 max-rel (bound 1e-2), the gradients by 5e-2 .. 2.6e-1 max-rel
+(bound 0.5) and 3.7e-2 .. 7.6e-2 relative L2 (bound 0.1): the recomputed pre-activations flip ReLU
+masks (and near-tied argmaxes), which LayerNorm's backward spreads over the row; the bf16 XLA
+reference shows the same errors, so they belong to bf16, not to the kernels.
 """
 
 import jax
@@ -19,6 +28,15 @@ from dense6d_jax.models import _fused_mlp as fm
 from dense6d_jax.models import pointnet2
 
 RTOL = 2e-5
+BF16_SAME_RTOL = 1e-2   # bf16 kernels vs the bf16 XLA reference, max rel
+BF16_OUT_RTOL = 1e-2    # bf16 vs float32: forward values, max rel
+BF16_RTOL = 0.5         # bf16 vs float32: gradients, max rel (mask / argmax flips)
+BF16_L2_RTOL = 0.1      # bf16 vs float32: every array, relative L2
+
+
+def _rel_err(a, b):
+  a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+  return float(np.max(np.abs(a - b)) / max(np.max(np.abs(b)), 1e-30)) if a.size else 0.0
 
 
 def _close(a, b, what, rtol=RTOL):
@@ -50,34 +68,46 @@ def _value_and_grads(fn, h0, norms, denses, cot):
   return out, vjp(cot)
 
 
-def _compare_all(widths, g, k, seed=0, dup_from=None, impls=("xla", "interpret")):
+def _names(nl):
+  return ["out", "dh0"] + [f"{kind}{i}" for i in range(nl) for kind in ("dscale", "dbias")] \
+      + [f"{kind}{i + 1}" for i in range(nl) for kind in ("dW", "db")]
+
+
+def _compare_all(widths, g, k, seed=0, dup_from=None, impls=("xla", "interpret"), kc=None):
   h0, norms, denses, cot = _problem(g, k, widths, seed, dup_from)
   ref = _value_and_grads(jax.jit(lambda h, n, d: _flax_unfused(h, n, d, widths)),
                          h0, norms, denses, cot)
   results = {}
   for impl in impls:
-    fn = jax.jit(lambda h, n, d, impl=impl: fm.grouped_mlp_max(h, n, d, impl=impl))
+    fn = jax.jit(lambda h, n, d, impl=impl: fm.grouped_mlp_max(h, n, d, impl=impl,
+                                                              kernel_config=kc))
     results[impl] = _value_and_grads(fn, h0, norms, denses, cot)
-  for impl, (out, grads) in results.items():
-    _close(out, ref[0], f"{impl} output")
-    names = ["dh0"] + [f"{kind}{i}" for i in range(len(norms)) for kind in ("dscale", "dbias")] \
-        + [f"{kind}{i + 1}" for i in range(len(denses)) for kind in ("dW", "db")]
-    for name, a, b in zip(names, jax.tree.leaves(grads), jax.tree.leaves(ref[1])):
+  for impl, got in results.items():
+    for name, a, b in zip(_names(len(norms)), jax.tree.leaves(got), jax.tree.leaves(ref)):
       _close(a, b, f"{impl} {name}")
   return h0, results
 
 
 def test_small_not_a_tile_multiple():
-  # G = 10 is not a multiple of the default tiles (16 centres at K = 8): padding is sliced off.
+  # G = 10 is not a multiple of the tiles (2 centres at K = 8 here): padding is sliced off.
   _compare_all((16, 16, 32), g=10, k=8)
 
 
-def test_three_layers_after_h0():
-  _compare_all((16, 32, 16, 32), g=5, k=4, seed=1, impls=("interpret",))
+@pytest.mark.parametrize("reload", [False, True])
+def test_three_layers_after_h0(reload):
+  # Two inner Dense layers (their kernel gradients are carried through the tile loop) + the last.
+  kc = fm.default_kernel_config((16, 32, 16, 32), 4).replace(reload_h0=reload, bwd_programs=2)
+  _compare_all((16, 32, 16, 32), g=5, k=4, seed=1, impls=("interpret",), kc=kc)
+
+
+def test_one_layer_after_h0():
+  # LayerNorm -> ReLU -> Dense -> max: no inner layer; the last-layer kernel recomputes LN only.
+  _compare_all((16, 32), g=7, k=8, seed=5, impls=("interpret",))
 
 
 @pytest.mark.parametrize("widths,g", [((128, 128, 256), 3), ((64, 64, 128), 3)])
 def test_real_widths(widths, g):
+  # The default configs of the real levels (SA1: 64 -> 64 -> 128, SA2: 128 -> 128 -> 256).
   _compare_all(widths, g=g, k=64, seed=2, impls=("interpret",) if widths[0] == 64 else
                ("xla", "interpret"))
 
@@ -119,21 +149,113 @@ def test_pallas_path_argument_errors():
     fm.grouped_mlp_max(h0, norms, denses[::-1], impl="xla")
   with pytest.raises(ValueError, match="power of two"):
     fm.KernelConfig(fwd_tile=3)
+  with pytest.raises(ValueError, match="col_block"):
+    fm.KernelConfig(col_block=48)
+  with pytest.raises(ValueError, match="dot_dtype"):
+    fm.KernelConfig(dot_dtype="float16")
   assert fm.resolve_impl("auto") == ("pallas" if jax.default_backend() == "gpu" else "xla")
 
 
+# Every knob of the backward (and the forward's column blocks) on one small problem, G = 13 (not a
+# multiple of any tile), against the XLA reference.
+_CONFIGS = (
+    # 2 tiles / program, h0 re-read, last-layer kernel with its own tile and a single program row
+    fm.KernelConfig(fwd_tile=1, bwd_tile=2, bwd_programs=3, reload_h0=True, wgrad_tile=4,
+                    wgrad_programs=1),
+    # one program, 4 column blocks (forward 2), hoisted weights (split into column blocks on chip)
+    fm.KernelConfig(bwd_tile=1, bwd_programs=1, col_block=8, fwd_col_block=16, hoist_weights=True,
+                    wgrad_warps=8),
+    # one tile per program, dW_last carried in the main kernel, in column blocks
+    fm.KernelConfig(bwd_tile=2, bwd_programs=1000, split_last=False, col_block=16),
+    # dW_last carried whole, hoisted weights
+    fm.KernelConfig(bwd_tile=4, bwd_programs=2, split_last=False, col_block=0, hoist_weights=True),
+)
+
+
 def test_kernel_configs_agree():
-  # Other tile sizes / program counts (the GPU sweep's knobs) give the same values and gradients.
   widths = (16, 16, 32)
   h0, norms, denses, cot = _problem(13, 8, widths, seed=4)
   base = _value_and_grads(lambda h, n, d: fm.grouped_mlp_max(h, n, d, impl="xla"),
                           h0, norms, denses, cot)
-  for kc in (fm.KernelConfig(fwd_tile=1, bwd_tile=2, bwd_programs=3),):
+  for kc in _CONFIGS:
     got = _value_and_grads(
-        lambda h, n, d, kc=kc: fm.grouped_mlp_max(h, n, d, impl="interpret", kernel_config=kc),
+        jax.jit(lambda h, n, d, kc=kc: fm.grouped_mlp_max(h, n, d, impl="interpret",
+                                                          kernel_config=kc)),
         h0, norms, denses, cot)
-    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(base)):
-      _close(a, b, f"{kc}")
+    for name, a, b in zip(_names(2), jax.tree.leaves(got), jax.tree.leaves(base)):
+      _close(a, b, f"{name} {kc}")
+
+
+def test_bf16_dots():
+  # SA1's widths at small G. (1) The kernels with bf16 dot operands == the XLA reference with the
+  # same rounding (impl="xla" honours dot_dtype), values and every gradient. (2) Against float32:
+  # the forward's values move by ~2^-9 relative, and the recomputation flips ReLU masks of
+  # pre-activations within that of zero (and argmaxes of neighbours that close), which LayerNorm's
+  # backward spreads over the row: bound and measured errors are in the module docstring.
+  widths = (64, 64, 128)
+  h0, norms, denses, cot = _problem(4, 64, widths, seed=6)
+  kc16 = fm.default_kernel_config(widths, 64).replace(dot_dtype="bfloat16")
+  res = {}
+  for impl, kc in (("xla", None), ("xla16", kc16), ("interpret", kc16)):
+    fn = jax.jit(lambda h, n, d, i=impl[:3] if impl != "interpret" else impl, kc=kc:
+                 fm.grouped_mlp_max(h, n, d, impl=i, kernel_config=kc))
+    res[impl] = jax.tree.leaves(_value_and_grads(fn, h0, norms, denses, cot))
+  errs16, errs32, l2_32 = {}, {}, {}
+  for i, nm in enumerate(_names(2)):
+    a, b32 = np.asarray(res["interpret"][i], np.float64), np.asarray(res["xla"][i], np.float64)
+    errs16[nm] = _rel_err(a, res["xla16"][i])
+    errs32[nm] = _rel_err(a, b32)
+    l2_32[nm] = float(np.linalg.norm(a - b32) / max(np.linalg.norm(b32), 1e-30))
+  print("bf16 kernel vs bf16 xla, max rel:", {k: f"{v:.1e}" for k, v in errs16.items()})
+  print("bf16 kernel vs f32 xla, max rel: ", {k: f"{v:.1e}" for k, v in errs32.items()})
+  print("bf16 kernel vs f32 xla, L2 rel:  ", {k: f"{v:.1e}" for k, v in l2_32.items()})
+  for nm in errs16:
+    assert errs16[nm] <= BF16_SAME_RTOL, (nm, errs16[nm])
+    assert errs32[nm] <= (BF16_OUT_RTOL if nm == "out" else BF16_RTOL), (nm, errs32[nm])
+    assert l2_32[nm] <= BF16_L2_RTOL, (nm, l2_32[nm])
+  assert errs32["out"] >= 1e-4   # the option really rounds the dots
+
+
+# ----------------------------------------------------------------------------- footprint model
+
+SA1, SA2 = ((64, 64, 128), 64), ((128, 128, 256), 64)
+
+
+@pytest.mark.parametrize("widths,k", [SA1, SA2, ((16, 16, 32), 8), ((128, 256), 32)])
+def test_default_configs_fit(widths, k):
+  kc = fm.default_kernel_config(widths, k)
+  fps = fm.kernel_footprints(widths, k, kc)
+  assert {f.kernel for f in fps} >= {"fwd", "bwd"}
+  for f in fps:
+    assert 0 < f.smem_bytes <= fm.SMEM_BUDGET, f
+  fm.check_fits(widths, k, kc)   # does not raise
+
+
+def test_oversized_config_is_refused_with_sizes():
+  # SA2 with the whole 128 x 256 last layer at once, its gradient carried through the loop and
+  # every weight hoisted: the estimate exceeds the budget, and the error names the sizes.
+  widths, k = SA2
+  kc = fm.KernelConfig(fwd_tile=1, fwd_warps=8, bwd_tile=2, bwd_warps=8, col_block=0,
+                       split_last=False, hoist_weights=True)
+  with pytest.raises(ValueError, match=r"bwd.*KiB.*widths \(128, 128, 256\).*K = 64"):
+    fm.check_fits(widths, k, kc)
+  h0, n, d = _specs(16, k, widths)
+  with pytest.raises(ValueError, match="shared memory"):
+    jax.eval_shape(lambda h, n, d: fm.grouped_mlp_max(h, n, d, impl="pallas", kernel_config=kc),
+                   h0, n, d)
+  # The XLA path and the interpreter do not care.
+  jax.eval_shape(lambda h, n, d: fm.grouped_mlp_max(h, n, d, impl="interpret", kernel_config=kc),
+                 h0, n, d)
+
+
+def test_sweep_candidates():
+  for widths, k in (SA1, SA2):
+    cands = fm.candidate_configs(widths, k)
+    assert cands[0] == fm.default_kernel_config(widths, k)
+    assert len(cands) == len(set(cands)) and 4 <= len(cands) <= 12
+    assert {c.dot_dtype for c in cands} == {"float32", "bfloat16"}
+    for kc in cands:
+      fm.check_fits(widths, k, kc)
 
 
 # ----------------------------------------------------------------------------- network level
@@ -202,7 +324,8 @@ def test_config_validation():
   assert not pointnet2._use_fused(cfg.sa1, "none", jnp.float32, True, "pallas")
   assert not pointnet2._use_fused(cfg.sa1, "layer", jnp.bfloat16, True, "pallas")
   assert pointnet2._use_fused(cfg.sa1, "layer", jnp.float32, True, "pallas")
-  # SA2's 256-wide backward does not fit in an H200's shared memory: kept unfused on the Pallas path.
+  # SA2 stays unfused on the Pallas path until its new backward is timed on a GPU
+  # (MAX_NETWORK_WIDTH); the XLA path takes any width.
   assert not pointnet2._use_fused(cfg.sa2, "layer", jnp.float32, True, "pallas")
   assert pointnet2._use_fused(cfg.sa2, "layer", jnp.float32, True, "xla")
 
@@ -218,26 +341,36 @@ def _specs(g, k, widths):
   return h0, norms, denses
 
 
-def _fwd(h0, n, d):
-  return fm.grouped_mlp_max(h0, n, d, impl="pallas")
+def _fns(kc):
+  def fwd(h0, n, d):
+    return fm.grouped_mlp_max(h0, n, d, impl="pallas", kernel_config=kc)
+
+  def fwd_bwd(h0, n, d):
+    out, vjp = jax.vjp(fwd, h0, n, d)
+    return out, vjp(jnp.ones_like(out))
+
+  return fwd, fwd_bwd
 
 
-def _fwd_bwd(h0, n, d):
-  out, vjp = jax.vjp(_fwd, h0, n, d)
-  return out, vjp(jnp.ones_like(out))
+def _lower_or_skip(fn, *args):
+  try:
+    return fm.lower_for_cuda(fn, *args)
+  except Exception as e:  # noqa: BLE001 - only "this jax cannot target CUDA here" is a skip
+    msg = str(e)
+    if any(s in msg for s in ("Unknown backend", "platform", "No supported GPU",
+                              "not supported for platform")):
+      pytest.skip(f"jax {jax.__version__} cannot lower for cuda on this machine: {msg[:200]}")
+    raise
 
 
-@pytest.mark.parametrize("widths,g", [((16, 16, 32), 10), ((128, 128, 256), 12)])
-def test_pallas_lowers_to_triton_for_cuda(widths, g):
-  for fn, n_calls in ((_fwd, 1), (_fwd_bwd, 2)):
-    try:
-      exp = fm.lower_for_cuda(fn, *_specs(g, 64 if widths[0] == 128 else 8, widths))
-    except Exception as e:  # noqa: BLE001 - only "this jax cannot target CUDA here" is a skip
-      msg = str(e)
-      if any(s in msg for s in ("Unknown backend", "platform", "No supported GPU",
-                                "not supported for platform")):
-        pytest.skip(f"jax {jax.__version__} cannot lower for cuda on this machine: {msg[:200]}")
-      raise
-    text = exp.mlir_module()
-    assert text.count("__gpu$xla.gpu.triton") == n_calls, text[:2000]
+@pytest.mark.parametrize("name,g,k,widths", [("small", 10, 8, (16, 16, 32)),
+                                             ("sa1", 16000, 64, (64, 64, 128)),
+                                             ("sa2", 4000, 64, (128, 128, 256))])
+def test_pallas_lowers_to_triton_for_cuda(name, g, k, widths):
+  # The default config at the real sizes (the sweep's other configs: check_fused_gpu --lower_only).
+  kc = fm.default_kernel_config(widths, k)
+  fwd, fwd_bwd = _fns(kc)
+  for fn, n_calls in ((fwd, 1), (fwd_bwd, 3 if kc.split_last else 2)):
+    text = _lower_or_skip(fn, *_specs(g, k, widths)).mlir_module()
+    assert text.count("__gpu$xla.gpu.triton") == n_calls, (name, text[:2000])
     assert "grouped_mlp_max" in text
