@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# One device call (session 3): the Pallas kernels of the simulator (#2) and of the backbone (#3) against
+# XLA, side by side, and the backbone's updates/s against PyTorch + PyG in the same call. Parts (each its
+# own timeout, in priority order, so a cut-off part loses only itself):
+#   pbf       check_pbf_kernels_gpu at B = 1024, P = 864: substep/search/density, xla vs pallas + block sweep
+#   sim_k     bench_sim rollouts with kernels=pallas at 1024 envs (864, then 4000 particles)
+#   fused     check_fused_gpu: SA1/SA2 fused MLP + max, checks + config sweep, ratio to XLA
+#   bb_xla / bb_fused / torch   bench_backbone (XLA; fused SA levels) and benchmarks.torch_pointnet2
+#   device run:  bash benchmarks/gpu_kernels.sh     (carry: .whl)
+set -u
+OUT=${OUT:-./gpu_out}; mkdir -p "$OUT"; OUT=$(cd "$OUT" && pwd)
+export PYTHONUNBUFFERED=1
+if ls .whl/*.whl >/dev/null 2>&1; then
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$PWD/.site" .whl/*.whl || exit 1
+  export PYTHONPATH="$PWD/.site:$PWD"
+fi
+nvidia-smi -L > "$OUT/gpu.txt" 2>&1; python -c "import jax; print(jax.__version__, jax.devices())" >> "$OUT/gpu.txt" 2>&1
+part() {  # part NAME TIMEOUT_S CMD...
+  local name=$1 t=$2; shift 2
+  local t0=$SECONDS
+  timeout "$t" "$@" > "$OUT/$name.log" 2>&1
+  echo "[$name] rc=$? ${SECONDS}s total, part $((SECONDS - t0))s"
+}
+part pbf ${TP:-120} python -m experiments.check_pbf_kernels_gpu --batches=1024 --repeats=5 \
+  --blocks=32,64 --pair_chunks=0,16 --search_blocks=16,32 --chunks=32 --warps=4
+part sim_k ${TS:-110} python -m experiments.bench_sim --preset=gpu --dims=6,10 --batches=1024 --searches=grid \
+  --settle_steps=40 --loop_envs=0 --repeats=2 --nobreakdown --env=kernels=pallas
+part fused ${TF:-120} python -m experiments.check_fused_gpu --summary --repeats=10 --sweep_budget_s=95
+part bb_xla ${TB:-60} python -m experiments.bench_backbone --modes precomputed --out_dims 3 --repeats 3
+part bb_fused ${TB:-60} python -m experiments.bench_backbone --modes precomputed --out_dims 3 --repeats 3 --fused
+part torch ${TT:-50} python -m benchmarks.torch_pointnet2 --tf32 --precompute --out_dims 3
+grep -h "env-steps/s\|SUMMARY\|BEST\|^|" "$OUT"/*.log 2>/dev/null | cut -c1-170 | head -60
