@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dense6d_jax import envs, sim
-from dense6d_jax.sim import _reference
+from dense6d_jax.sim import _pallas, _reference
 from dense6d_jax.envs.pour_water import demonstrator
 from experiments._cli import parse_overrides
 
@@ -272,6 +272,7 @@ def bench_dims(cfg: BenchConfig, d: int, log=None, search: str = "auto"
   rows = []
   for batch in batches:
     row = dict(device=device_name(), jax=jax.__version__, batch=batch, particles=p_cap, dims=d, search=mode,
+               kernels=sim.resolve_kernels(c.kernels) if mode == "grid" else "xla",
                substeps=c.substeps, iterations=c.iterations, action_repeat=c.action_repeat,
                policy_steps=cfg.policy_steps, sim_steps=sim_steps, settle_steps=c.settle_steps,
                K=model["K"], candidates=model["candidates"], walls=model["walls"])
@@ -329,9 +330,15 @@ def breakdown(env, states, repeats: int = 3, calls: int = 10) -> list[dict]:
   fluid, walls = states.fluid, states.walls
   batch = fluid.pos.shape[0]
 
-  def neighbours(f):
-    return sim.find_neighbours(f.pos, f.valid, h=pbf.h, domain_lo=pbf.domain_lo, shape=pbf.grid,
-                               row_capacity=pbf.row_capacity, max_neighbours=pbf.max_neighbours)
+  kernels = sim.resolve_kernels(pbf.kernels)
+
+  def neighbours(f):  # the search the substep runs: XLA's or the Pallas kernel's
+    kw = dict(h=pbf.h, domain_lo=pbf.domain_lo, shape=pbf.grid, row_capacity=pbf.row_capacity,
+              max_neighbours=pbf.max_neighbours)
+    if kernels == "xla":
+      return sim.find_neighbours(f.pos, f.valid, **kw)
+    return _pallas.neighbour_lists(f.pos, f.valid, config=pbf.kernel_config, interpret=kernels == "interpret",
+                                   **kw)
 
   def wall_pass(f, w):
     return sim.collide(f.pos, f.pos + jnp.array([0.0, 0.0, -1e-3]), w, w, pbf.margin, f.valid,
@@ -362,7 +369,7 @@ def breakdown(env, states, repeats: int = 3, calls: int = 10) -> list[dict]:
        jax.jit(jax.vmap(ref_wall_pass)), (fluid, walls), 1.0),
   ]
   if pbf.neighbour_search == "grid":
-    parts.insert(0, ("neighbour search", jax.jit(jax.vmap(neighbours)), (fluid,), 1.0))
+    parts.insert(0, (f"neighbour search ({kernels})", jax.jit(jax.vmap(neighbours)), (fluid,), 1.0))
   out = []
   for name, fn, args, scale in parts:
     jax.block_until_ready(fn(*args))
@@ -424,7 +431,7 @@ _COLUMNS = [
     ("env-steps/s", "env_steps_per_s", "{:,.0f}"),
     ("particle-substeps/s", "particle_substeps_per_s", "{:.3g}"),
     ("vs Python loop", "vs_loop", "{:.1f}x"), ("overflow", "overflow", "{}"),
-    ("GFLOP/s", "gflops", "{:.1f}"), ("GB/s", "gbytes", "{:.1f}"),
+    ("GFLOP/s", "gflops", "{:.1f}"), ("GB/s", "gbytes", "{:.1f}"), ("kernels", "kernels", "{}"),
 ]
 
 

@@ -200,7 +200,7 @@ def test_vmapped_substep_lowers_for_cuda():
 
 
 def test_bad_settings_are_refused():
-  with pytest.raises(ValueError, match=r"kernels='cuda'.*valid: \('xla', 'pallas', 'interpret'\)"):
+  with pytest.raises(ValueError, match=r"kernels='cuda'.*valid: \('auto', 'xla', 'pallas', 'interpret'\)"):
     dataclasses.replace(PP, kernels="cuda").validate()
   pos, vel, valid = _block()
   fluid = sim.Fluid(pos=pos, vel=vel, valid=valid, overflow=jnp.int32(0))
@@ -209,6 +209,13 @@ def test_bad_settings_are_refused():
   with pytest.raises(ValueError, match="kernels='gpu'"):
     envs.make("pour_water", kernels="gpu")
   assert envs.make("pour_water", kernels="interpret").config.pbf().kernels == "interpret"
-  assert sim.KERNEL_IMPLS == ("xla", "pallas", "interpret")
+  assert sim.KERNEL_IMPLS == ("auto", "xla", "pallas", "interpret")
+  # the default: Pallas on a GPU backend, XLA elsewhere (this CPU)
+  assert sim.PBFParams().kernels == "auto" and envs.make("pour_water").config.kernels == "auto"
+  expect = "pallas" if jax.default_backend() == "gpu" else "xla"
+  assert sim.resolve_kernels("auto") == expect
+  assert [sim.resolve_kernels(k) for k in ("xla", "pallas", "interpret")] == ["xla", "pallas", "interpret"]
+  with pytest.raises(ValueError, match="kernels='gpu'.*valid"):
+    sim.resolve_kernels("gpu")
   with pytest.raises(ValueError, match="power of two"):
     _pallas.KernelConfig(block=48)

@@ -81,6 +81,7 @@ def test_paper_preset_is_the_paper_protocol():
   assert (c.lr, c.batch_size, c.epochs, c.num_demos, c.num_points, c.eval_every, c.num_eval, c.num_steps) == \
       (1e-4, 16, 500, 100, 2000, 25, 25, 100)
   assert c.backbone == "default" and dict(c.env) == {}
+  assert dict(c.backbone_overrides) == {"fused": True}  # the same network, through the fused SA1 kernels
 
 
 def test_every_preset_is_valid_and_round_trips_through_json():

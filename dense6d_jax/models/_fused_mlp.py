@@ -291,12 +291,14 @@ def candidate_configs(widths: Sequence[int], k: int) -> tuple[KernelConfig, ...]
   cl = widths[-1]
   t = lambda rows: max(1, rows // k)
   if widest <= 128:   # SA1-like (64 -> 64 -> 128)
-    base = KernelConfig(fwd_tile=t(128), fwd_warps=4, bwd_tile=t(64), bwd_warps=8,
-                        col_block=min(128, cl))
+    # Default: the sweep's fastest float32 config on an H100 (session 3, results/gpu/session3/kernels/
+    # fused.log: 2.10x XLA's fwd+bwd at SA1 sizes); the spill-free 8-warp variant second.
+    base = KernelConfig(fwd_tile=t(128), fwd_warps=4, bwd_tile=t(64), bwd_warps=4,
+                        col_block=min(128, cl), reload_h0=True)
     cands = [base,
+             base.replace(bwd_warps=8, reload_h0=False),
              base.replace(col_block=min(64, cl)),
              base.replace(bwd_tile=t(128)),
-             base.replace(bwd_warps=4, reload_h0=True),
              base.replace(dot_dtype="bfloat16"),
              base.replace(bwd_tile=t(128), dot_dtype="bfloat16"),
              base.replace(col_block=min(64, cl), num_stages=2, dot_dtype="bfloat16"),

@@ -71,7 +71,7 @@ class KernelConfig:
   block: int = 32
   search_block: int = 16
   chunk: int = 32
-  pair_chunk: int | None = None
+  pair_chunk: int | None = 16     # H100, B = 1024: density pass 0.23 ms vs 0.43 with None (BUILD_NOTES)
   warps: int = 4
 
   def __post_init__(self):
@@ -148,6 +148,11 @@ def _call(kernel, name, args, out_shapes, block: int, warps: int, interpret: boo
       in_specs=[spec(a.shape, how) for a, how in args],
       out_specs=[spec(s, "rows") for s, _ in out_shapes],
       out_shape=[jax.ShapeDtypeStruct(s, d) for s, d in out_shapes], **params)(*(a for a, _ in args))
+
+
+def available() -> bool:
+  """Whether Pallas Triton imported (the kernels can be built)."""
+  return pl is not None
 
 
 def _require_pallas():
@@ -408,15 +413,15 @@ def xsph_delta(x, y, z, vx, vy, vz, lists: Neighbours, co: Coefficients, config:
                      config.block, config.warps, interpret))
 
 
-def passes(p: jax.Array, valid: jax.Array, params, co: Coefficients):
+def passes(p: jax.Array, valid: jax.Array, params, co: Coefficients, interpret: bool = False):
   """The substep's neighbour-indexed work through the kernels: (delta, viscosity, lost).
 
   Neighbour lists are built once, from the predicted positions ``p`` (P, 3). ``delta(q)`` maps positions
   (P, 3) to the density-constraint correction (P, 3) (lambda pass + correction pass);
   ``viscosity(q, v)`` to the XSPH sum (P, 3); ``lost`` () int32 neighbour overflow. ``params`` is the
-  substep's PBFParams (grid and kernel settings read from it).
+  substep's PBFParams (grid settings and kernel_config read from it); ``interpret``: the Pallas
+  interpreter instead of Triton.
   """
-  interpret = params.kernels == "interpret"
   config = params.kernel_config
   num = p.shape[0]
   pp = padded_size(num, config)

@@ -23,9 +23,21 @@ from dense6d_jax.sim.walls import Walls, collide
 
 
 NEIGHBOUR_SEARCHES = ("grid", "all_pairs")
-# "xla": jnp code (the reference; any backend). "pallas": Pallas Triton kernels for the grid search and the
-# neighbour passes (GPU only). "interpret": the same kernels in the Pallas interpreter (CPU tests).
-KERNEL_IMPLS = ("xla", "pallas", "interpret")
+# "auto": "pallas" when JAX's default backend is a GPU, else "xla" (the default). "xla": jnp code (the
+# reference; any backend). "pallas": Pallas Triton kernels for the grid search and the neighbour passes
+# (GPU only; 3.7x XLA's substep on an H100 at 1024 envs, BUILD_NOTES). "interpret": the same kernels in the
+# Pallas interpreter (CPU tests).
+KERNEL_IMPLS = ("auto", "xla", "pallas", "interpret")
+
+
+def resolve_kernels(kernels: str) -> str:
+  """The implementation ``kernels`` (KERNEL_IMPLS) runs as here: "auto" -> "pallas" on a GPU default
+  backend (jax.default_backend() at trace time), "xla" elsewhere; the others as they are."""
+  if kernels not in KERNEL_IMPLS:
+    raise ValueError(f"PBF setting kernels={kernels!r} is out of range (valid: {KERNEL_IMPLS})")
+  if kernels == "auto":
+    return "pallas" if jax.default_backend() == "gpu" and _pallas.available() else "xla"
+  return kernels
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,7 +69,7 @@ class PBFParams:
   unroll_walls: bool = True
   # How the grid search, the density/correction passes and XSPH run (KERNEL_IMPLS; sim/_pallas.py). Only
   # with neighbour_search="grid": all_pairs is XLA whatever this says.
-  kernels: str = "xla"
+  kernels: str = "auto"
   kernel_config: _pallas.KernelConfig = _pallas.KernelConfig()
   domain_lo: tuple[float, float, float] = (-1.0, -1.0, -0.05)
   domain_hi: tuple[float, float, float] = (2.5, 1.0, 2.0)
@@ -206,8 +218,7 @@ def _xla_viscosity(p, v, take, mask, co: _pallas.Coefficients):
 
 def substep(fluid: Fluid, walls0: Walls, walls1: Walls, dt: float, params: PBFParams) -> Fluid:
   """Advance one PBF substep of length ``dt`` (s); walls move from pose ``walls0`` to ``walls1``."""
-  if params.kernels not in KERNEL_IMPLS:
-    raise ValueError(f"PBF setting kernels={params.kernels!r} is out of range (valid: {KERNEL_IMPLS})")
+  kernels = resolve_kernels(params.kernels)
   co = coefficients(params)
   valid = fluid.valid
   x = fluid.pos
@@ -218,8 +229,8 @@ def substep(fluid: Fluid, walls0: Walls, walls1: Walls, dt: float, params: PBFPa
   p = collide(x, p, walls0, walls1, params.margin, valid, params.unroll_walls)
   p = jnp.where(valid[:, None], jnp.clip(p, lo, hi), x)
 
-  if params.kernels != "xla" and params.neighbour_search == "grid":
-    delta, viscosity, lost = _pallas.passes(p, valid, params, co)
+  if kernels != "xla" and params.neighbour_search == "grid":
+    delta, viscosity, lost = _pallas.passes(p, valid, params, co, interpret=kernels == "interpret")
   else:
     take, mask, lost = _pairs(p, valid, params)
     delta = lambda q: _xla_correction(q, take, mask, valid, co)[1]

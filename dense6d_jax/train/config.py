@@ -188,7 +188,9 @@ def validate(c: TrainConfig) -> None:
 # ---------------------------------------------------------------------------------------------- presets
 
 def _paper() -> TrainConfig:
-  return TrainConfig(preset="paper")
+  # The GPU preset: SA1's MLP + max through the fused Pallas kernels (same params and maths; 132 vs 107
+  # updates/s unfused on an H100, same call, BUILD_NOTES); on a CPU it runs the same maths in XLA.
+  return TrainConfig(preset="paper", backbone_overrides={"fused": True})
 
 
 def _quick() -> TrainConfig:

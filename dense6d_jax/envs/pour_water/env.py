@@ -52,7 +52,7 @@ class Config:
   neighbour_search: str = "grid"
   all_pairs_max_particles: int = 1024
   unroll_walls: bool = True          # False: fori_loop over walls, same results, ~2x shorter CPU compile
-  kernels: str = "xla"               # grid search + neighbour passes: sim.KERNEL_IMPLS ("pallas": GPU)
+  kernels: str = "auto"              # grid search + neighbour passes: sim.KERNEL_IMPLS (auto: pallas on GPU)
 
   def neighbour_mode(self) -> str:
     if self.neighbour_search != "auto":
