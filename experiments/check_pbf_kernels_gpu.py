@@ -4,6 +4,8 @@ r"""One GPU call for the PBF Pallas kernels (dense6d_jax.sim._pallas): agreement
   python -m experiments.check_pbf_kernels_gpu --blocks=32,16,64 --pair_chunks=0,16 \
       --search_blocks=16,8,32 --chunks=32,16 --warps=4,2,8             # + a kernel-only sweep at B = 1024
   python -m experiments.check_pbf_kernels_gpu --impl=interpret --batches=2 --dims=3      # CPU smoke
+  python -m experiments.check_pbf_kernels_gpu --batches=1024 --pallas_walls --wall_blocks=128,64,256 \
+      --wall_warps=4,2,8                                               # + the Pallas wall pass
 
 Per batch size B (envs made as experiments/bench_sim.py makes them: ``envs.make("pour_water",
 water_dim_range=(d, d), num_particles=4 d^3, settle_steps=...)``, reset by ``jax.jit(jax.vmap(
@@ -24,6 +26,12 @@ the substep as the best of --repeats calls, each ending in block_until_ready; th
 substeps. Agreement: max |pos_kernels - pos_xla| after one substep, and the share of particles whose
 neighbour lists (nbr + mask) differ from XLA's (on a GPU, float contraction may flip a pair at distance
 ~h, whose weights are ~0).
+
+--pallas_walls: the kernels' substep also runs its 5 wall passes as the Pallas kernel
+(PBFParams.pallas_walls, sim/_pallas_walls.py, at collide_pallas' default block and warps), and per B one
+wall pass alone is timed (best of --repeats runs of 10 calls,
+per call) on the predicted positions x + dt (v + g dt) of the settled states: XLA (sim.collide) vs
+collide_pallas at every --wall_blocks x --wall_warps, with max |dp| against XLA's.
 
 If any of those flags has several values: a sweep at the largest B of the search alone over
 search_blocks x chunks x warps, and of the density pass alone over blocks x pair_chunks x warps (no
@@ -47,7 +55,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dense6d_jax import envs, sim
-from dense6d_jax.sim import _pallas, pbf
+from dense6d_jax.sim import _pallas, _pallas_walls, pbf
 from experiments.bench_sim import _full_params, device_name
 
 _IMPL = flags.DEFINE_enum("impl", "pallas", ["pallas", "interpret"], "kernels under test")
@@ -62,6 +70,10 @@ _PAIR_CHUNKS = flags.DEFINE_list("pair_chunks", ["0"], "KernelConfig.pair_chunk 
 _WARPS = flags.DEFINE_list("warps", ["4"], "KernelConfig.warps values (Triton num_warps)")
 _TOL = flags.DEFINE_float("tol", 1e-5, "max |dpos| (m) after one substep, kernels vs XLA")
 _MAX_LIST_DIFF = flags.DEFINE_float("max_list_diff", 1e-3, "max share of particles whose lists differ")
+_PALLAS_WALLS = flags.DEFINE_bool("pallas_walls", False, "substep with PBFParams.pallas_walls, and time one "
+                                  "wall pass alone, XLA vs the Pallas kernel")
+_WALL_BLOCKS = flags.DEFINE_list("wall_blocks", ["128"], "--pallas_walls: collide_pallas blocks timed")
+_WALL_WARPS = flags.DEFINE_list("wall_warps", ["4"], "--pallas_walls: collide_pallas Triton warps timed")
 _SEED = flags.DEFINE_integer("seed", 0, "config sampling seed")
 _PART_CALLS = 10  # back-to-back calls per timing of the search / density pass alone
 
@@ -146,6 +158,33 @@ def measure(params, fluid, walls, dt, repeats):
   return row, jax.device_get(out.pos), jax.device_get(jax.jit(comparable)(fluid))
 
 
+def wall_pass(params, fluid, walls, dt, repeats):
+  """One wall pass alone on B envs (walls at rest; the pass costs the same whatever it hits): XLA
+  (sim.collide with params.unroll_walls) vs collide_pallas at every --wall_blocks x --wall_warps.
+  Prints a table; returns (max |dp| (m) of the kernels against XLA, whether all ran)."""
+  interpret = params.kernels == "interpret"
+  p = fluid.pos + dt * (fluid.vel + jnp.asarray([0.0, 0.0, params.gravity]) * dt)
+  args = (fluid.pos, p, walls, fluid.valid)
+  xla = jax.vmap(lambda x, q, w, a: sim.collide(x, q, w, w, params.margin, a, params.unroll_walls))
+  _, xla_s, want = _timed(xla, *args, repeats=repeats, calls=_PART_CALLS)
+  rows, worst, ok = [("xla", xla_s, 0.0)], 0.0, True
+  for block, warps in itertools.product(map(int, _WALL_BLOCKS.value), map(int, _WALL_WARPS.value)):
+    fn = jax.vmap(lambda x, q, w, a, block=block, warps=warps: _pallas_walls.collide_pallas(
+        x, q, w, w, params.margin, a, params.unroll_walls, block=block, warps=warps, interpret=interpret))
+    got = _guard(f"wall pass block={block} warps={warps}", _timed, fn, *args, repeats=repeats,
+                 calls=_PART_CALLS)
+    ok &= got is not None
+    if got is not None:
+      dp = float(jnp.max(jnp.abs(got[2] - want)))
+      worst = max(worst, dp)
+      rows.append((f"pallas block={block} warps={warps}", got[1], dp))
+  print(f"\none wall pass alone, B = {fluid.pos.shape[0]}, W = {walls.center.shape[1]}, unroll_walls = "
+        f"{params.unroll_walls}:\n\n| impl | ms | max abs dp vs xla (m) |\n|---|---|---|")
+  for label, secs, dp in rows:
+    print(f"| {label} | {1e3 * secs:.4f} | {dp:.2e} |")
+  return worst, ok
+
+
 def _list_diff(a, b) -> float:
   """Share of particles whose (nbr, mask) lists differ between two find_neighbours results."""
   (na, ma, _), (nb, mb, _) = a, b
@@ -205,7 +244,8 @@ def main(argv):
                              search_block=int(_SEARCH_BLOCKS.value[0]), chunk=int(_CHUNKS.value[0]),
                              warps=int(_WARPS.value[0]))
   print(f"device: {device_name()} ({jax.default_backend()}), jax {jax.__version__}; P = {p_cap}, "
-        f"kernels under test: {_IMPL.value} ({_config_name(cfg)})", flush=True)
+        f"kernels under test: {_IMPL.value} ({_config_name(cfg)}), pallas_walls={_PALLAS_WALLS.value}",
+        flush=True)
   env = envs.make("pour_water", water_dim_range=(d, d), num_particles=p_cap, settle_steps=_SETTLE.value)
   c = env.config
   dt = c.dt / c.substeps
@@ -214,12 +254,17 @@ def main(argv):
       _full_params(env, max(batches), _SEED.value)))
   print(f"reset of {max(batches)} envs ({c.settle_steps} settle steps, XLA) incl. compile: "
         f"{time.perf_counter() - t0:.1f} s", flush=True)
-  xla_params = c.pbf()
-  kernel_params = dataclasses.replace(xla_params, kernels=_IMPL.value, kernel_config=cfg)
+  xla_params = dataclasses.replace(c.pbf(), kernels="xla")  # the env default "auto" is Pallas on a GPU
+  kernel_params = dataclasses.replace(xla_params, kernels=_IMPL.value, kernel_config=cfg,
+                                      pallas_walls=_PALLAS_WALLS.value)
   failed = False
   rows = []
   for batch in batches:
     fluid, walls = jax.tree.map(lambda a: a[:batch], (states.fluid, states.walls))
+    if _PALLAS_WALLS.value:
+      walls_dp, walls_ok = _guard(f"B={batch} wall pass", wall_pass, kernel_params, fluid, walls, dt,
+                                  _REPEATS.value) or (math.inf, False)
+      failed |= not walls_ok or walls_dp > _TOL.value
     got = {}
     for impl, params in (("xla", xla_params), (_IMPL.value, kernel_params)):
       got[impl] = _guard(f"B={batch} {impl}", measure, params, fluid, walls, dt, _REPEATS.value)

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from dense6d_jax.sim import _grid, _pallas
+from dense6d_jax.sim import _grid, _pallas, _pallas_walls
 from dense6d_jax.sim.walls import Walls, collide
 
 
@@ -71,6 +71,10 @@ class PBFParams:
   # with neighbour_search="grid": all_pairs is XLA whatever this says.
   kernels: str = "auto"
   kernel_config: _pallas.KernelConfig = _pallas.KernelConfig()
+  # True: with kernels resolved to "pallas"/"interpret" (any neighbour_search), the 5 wall passes of a
+  # substep run as one Pallas kernel each (sim/_pallas_walls.py; unroll_walls: walls unrolled in it or a
+  # loop). Opt-in until measured on a GPU.
+  pallas_walls: bool = False
   domain_lo: tuple[float, float, float] = (-1.0, -1.0, -0.05)
   domain_hi: tuple[float, float, float] = (2.5, 1.0, 2.0)
 
@@ -226,7 +230,15 @@ def substep(fluid: Fluid, walls0: Walls, walls1: Walls, dt: float, params: PBFPa
   p = x + v * dt
   lo = jnp.asarray(params.domain_lo, x.dtype)
   hi = jnp.asarray(params.domain_hi, x.dtype)
-  p = collide(x, p, walls0, walls1, params.margin, valid, params.unroll_walls)
+  if params.pallas_walls and kernels != "xla":
+    def wall_pass(q):
+      return _pallas_walls.collide_pallas(x, q, walls0, walls1, params.margin, valid, params.unroll_walls,
+                                          interpret=kernels == "interpret")
+  else:
+    def wall_pass(q):
+      return collide(x, q, walls0, walls1, params.margin, valid, params.unroll_walls)
+
+  p = wall_pass(p)
   p = jnp.where(valid[:, None], jnp.clip(p, lo, hi), x)
 
   if kernels != "xla" and params.neighbour_search == "grid":
@@ -238,7 +250,7 @@ def substep(fluid: Fluid, walls0: Walls, walls1: Walls, dt: float, params: PBFPa
 
   def iteration(_, p):
     q = p + jnp.where(valid[:, None], delta(p), 0.0)
-    q = jnp.clip(collide(x, q, walls0, walls1, params.margin, valid, params.unroll_walls), lo, hi)
+    q = jnp.clip(wall_pass(q), lo, hi)
     return jnp.where(valid[:, None], q, x)
 
   p = jax.lax.fori_loop(0, params.iterations, iteration, p)

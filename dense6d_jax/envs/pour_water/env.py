@@ -53,6 +53,7 @@ class Config:
   all_pairs_max_particles: int = 1024
   unroll_walls: bool = True          # False: fori_loop over walls, same results, ~2x shorter CPU compile
   kernels: str = "auto"              # grid search + neighbour passes: sim.KERNEL_IMPLS (auto: pallas on GPU)
+  pallas_walls: bool = False         # with Pallas kernels: wall passes as a Pallas kernel too (sim.PBFParams)
 
   def neighbour_mode(self) -> str:
     if self.neighbour_search != "auto":
@@ -70,7 +71,7 @@ class Config:
         tension_cap=self.tension_cap,
         row_capacity=self.row_capacity, max_neighbours=self.max_neighbours,
         neighbour_search=self.neighbour_mode(), unroll_walls=self.unroll_walls,
-        kernels=self.kernels)
+        kernels=self.kernels, pallas_walls=self.pallas_walls)
 
   def validate(self) -> "Config":
     lo, hi = self.water_dim_range
