@@ -318,17 +318,24 @@ def _gather(ref, nb, m):
   return plt.load(ref.at[nb], mask=m, other=0.0)
 
 
-def _pair_terms(own, refs, nb, m, co: Coefficients):
-  """dx, dy, dz (p_i - p_j), r2, W and the spiky factor g (grad_i W_ij = g (p_i - p_j)) of a tile
-  (pbf._pair_terms): own = the block's x, y, z (block, 1), refs = the (Pp,) position columns."""
-  dx, dy, dz = (o - _gather(r, nb, m) for o, r in zip(own, refs))
+def kernel_terms(dx, dy, dz, mask, co: Coefficients):
+  """r2, W and the spiky factor g (grad_i W_ij = g (p_i - p_j)) of pairs with offsets dx, dy, dz
+  (p_i - p_j, m) and ``mask`` (real partners; the radius test is applied here). Elementwise jnp, so the
+  XLA path (pbf._pair_terms) and the kernels (_pair_terms) share the exact formula."""
   h = co.h
   r2 = dx * dx + dy * dy + dz * dz
-  near = m & (r2 < h * h)
+  near = mask & (r2 < h * h)
   r = jnp.sqrt(jnp.maximum(r2, 1e-20))
   w = jnp.where(near, co.c_poly * (h * h - r2) ** 3, 0.0)
   g = jnp.where(near, co.c_spiky * (h - r) ** 2 / r, 0.0)
-  return dx, dy, dz, r2, w, g
+  return r2, w, g
+
+
+def _pair_terms(own, refs, nb, m, co: Coefficients):
+  """dx, dy, dz (p_i - p_j), r2, W and g of a tile (pbf._pair_terms): own = the block's x, y, z
+  (block, 1), refs = the (Pp,) position columns."""
+  dx, dy, dz = (o - _gather(r, nb, m) for o, r in zip(own, refs))
+  return (dx, dy, dz) + kernel_terms(dx, dy, dz, m, co)
 
 
 def _own(refs, block):

@@ -186,17 +186,11 @@ def coefficients(params: PBFParams) -> _pallas.Coefficients:
 
 def _pair_terms(p, take, mask, co: _pallas.Coefficients):
   """dx, dy, dz (p_i - p_j), r^2, W_ij and g (grad_i W_ij = g * (p_i - p_j)) of every pair, (P, K)."""
-  h = co.h
   px, py, pz = p[:, 0], p[:, 1], p[:, 2]
   dx = px[:, None] - take(px)
   dy = py[:, None] - take(py)
   dz = pz[:, None] - take(pz)
-  r2 = dx * dx + dy * dy + dz * dz
-  near = mask & (r2 < h * h)
-  r = jnp.sqrt(jnp.maximum(r2, 1e-20))
-  w = jnp.where(near, co.c_poly * (h * h - r2) ** 3, 0.0)
-  g = jnp.where(near, co.c_spiky * (h - r) ** 2 / r, 0.0)
-  return dx, dy, dz, r2, w, g
+  return (dx, dy, dz) + _pallas.kernel_terms(dx, dy, dz, mask, co)
 
 
 def _xla_correction(p, take, mask, valid, co: _pallas.Coefficients):
