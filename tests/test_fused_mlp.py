@@ -352,25 +352,14 @@ def _fns(kc):
   return fwd, fwd_bwd
 
 
-def _lower_or_skip(fn, *args):
-  try:
-    return fm.lower_for_cuda(fn, *args)
-  except Exception as e:  # noqa: BLE001 - only "this jax cannot target CUDA here" is a skip
-    msg = str(e)
-    if any(s in msg for s in ("Unknown backend", "platform", "No supported GPU",
-                              "not supported for platform")):
-      pytest.skip(f"jax {jax.__version__} cannot lower for cuda on this machine: {msg[:200]}")
-    raise
-
-
 @pytest.mark.parametrize("name,g,k,widths", [("small", 10, 8, (16, 16, 32)),
                                              ("sa1", 16000, 64, (64, 64, 128)),
                                              ("sa2", 4000, 64, (128, 128, 256))])
-def test_pallas_lowers_to_triton_for_cuda(name, g, k, widths):
+def test_pallas_lowers_to_triton_for_cuda(name, g, k, widths, lower_for_cuda_or_skip):
   # The default config at the real sizes (the sweep's other configs: check_fused_gpu --lower_only).
   kc = fm.default_kernel_config(widths, k)
   fwd, fwd_bwd = _fns(kc)
   for fn, n_calls in ((fwd, 1), (fwd_bwd, 3 if kc.split_last else 2)):
-    text = _lower_or_skip(fn, *_specs(g, k, widths)).mlir_module()
+    text = lower_for_cuda_or_skip(fn, *_specs(g, k, widths)).mlir_module()
     assert text.count("__gpu$xla.gpu.triton") == n_calls, (name, text[:2000])
     assert "grouped_mlp_max" in text

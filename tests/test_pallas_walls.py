@@ -21,7 +21,6 @@ import numpy as np
 import pytest
 
 from dense6d_jax import envs, sim
-from dense6d_jax.models._fused_mlp import lower_for_cuda
 from dense6d_jax.sim import _pallas_walls
 from test_pbf import _random_walls
 from test_pbf_pallas import _block, _box_walls
@@ -131,19 +130,12 @@ def test_substeps_pallas_walls_equal_xla_walls():
 
 
 @pytest.mark.parametrize("unroll", [True, False])
-def test_vmapped_collide_pallas_lowers_for_cuda(unroll):
+def test_vmapped_collide_pallas_lowers_for_cuda(unroll, lower_for_cuda_or_skip):
   """The Pallas -> Triton lowering (not PTX compilation) of jit(vmap(collide_pallas)) at P = 864, B = 2,
   11 walls."""
   x, p, w0, w1, active = jax.tree.map(lambda *a: jnp.stack(a), _case(4, num=864), _case(5, num=864))
   fn = jax.vmap(lambda x, p, w0, w1, a: _pallas_walls.collide_pallas(x, p, w0, w1, MARGIN, a, unroll))
-  try:
-    text = lower_for_cuda(fn, x, p, w0, w1, active).mlir_module()
-  except Exception as e:  # noqa: BLE001 - only "this jax cannot target CUDA here" is a skip
-    msg = str(e)
-    if any(s in msg for s in ("Unknown backend", "platform", "No supported GPU",
-                              "not supported for platform")):
-      pytest.skip(f"jax {jax.__version__} cannot lower for cuda on this machine: {msg[:200]}")
-    raise
+  text = lower_for_cuda_or_skip(fn, x, p, w0, w1, active).mlir_module()
   assert text.count("__gpu$xla.gpu.triton") + text.count("triton_kernel_call_ffi") == 1
   assert "pbf_walls" in text
 

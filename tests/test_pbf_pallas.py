@@ -18,7 +18,6 @@ import numpy as np
 import pytest
 
 from dense6d_jax import envs, sim
-from dense6d_jax.models._fused_mlp import lower_for_cuda
 from dense6d_jax.sim import _pallas, pbf
 
 PP = dataclasses.replace(sim.PBFParams(), unroll_walls=False)  # walls in a fori_loop: shorter compiles
@@ -175,7 +174,7 @@ def test_vmap_equals_per_env():
     assert int(batched.overflow[b]) == int(one.overflow)
 
 
-def test_vmapped_substep_lowers_for_cuda():
+def test_vmapped_substep_lowers_for_cuda(lower_for_cuda_or_skip):
   """The Pallas -> Triton lowering (not PTX compilation) of jit(vmap(substep)) at P = 864, B = 2."""
   params = dataclasses.replace(sim.PBFParams(), kernels="pallas")
   walls = jax.tree.map(lambda a: jnp.stack([a, a]), _box_walls())
@@ -184,14 +183,7 @@ def test_vmapped_substep_lowers_for_cuda():
   fluid = sim.Fluid(pos=pos, vel=jnp.zeros_like(pos), valid=jnp.ones((2, 864), bool),
                     overflow=jnp.zeros(2, jnp.int32))
   step = jax.vmap(lambda f, w: sim.substep(f, w, w, 0.005, params))
-  try:
-    text = lower_for_cuda(step, fluid, walls).mlir_module()
-  except Exception as e:  # noqa: BLE001 - only "this jax cannot target CUDA here" is a skip
-    msg = str(e)
-    if any(s in msg for s in ("Unknown backend", "platform", "No supported GPU",
-                              "not supported for platform")):
-      pytest.skip(f"jax {jax.__version__} cannot lower for cuda on this machine: {msg[:200]}")
-    raise
+  text = lower_for_cuda_or_skip(step, fluid, walls).mlir_module()
   # search + XSPH + (density, correction) once in the iteration loop's body; the custom call is
   # __gpu$xla.gpu.triton up to jaxlib 0.10.2, triton_kernel_call_ffi after
   assert text.count("__gpu$xla.gpu.triton") + text.count("triton_kernel_call_ffi") == 4
