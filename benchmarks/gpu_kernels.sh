@@ -8,19 +8,7 @@
 #   bb_xla / bb_fused / torch   bench_backbone (XLA; fused SA levels) and benchmarks.torch_pointnet2
 #   device run:  bash benchmarks/gpu_kernels.sh     (carry: .whl)
 set -u
-OUT=${OUT:-./gpu_out}; mkdir -p "$OUT"; OUT=$(cd "$OUT" && pwd)
-export PYTHONUNBUFFERED=1
-if ls .whl/*.whl >/dev/null 2>&1; then
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$PWD/.site" .whl/*.whl || exit 1
-  export PYTHONPATH="$PWD/.site:$PWD"
-fi
-nvidia-smi -L > "$OUT/gpu.txt" 2>&1; python -c "import jax; print(jax.__version__, jax.devices())" >> "$OUT/gpu.txt" 2>&1
-part() {  # part NAME TIMEOUT_S CMD...
-  local name=$1 t=$2; shift 2
-  local t0=$SECONDS
-  timeout "$t" "$@" > "$OUT/$name.log" 2>&1
-  echo "[$name] rc=$? ${SECONDS}s total, part $((SECONDS - t0))s"
-}
+. "$(dirname "$0")/_gpu_common.sh"
 part pbf ${TP:-120} python -m experiments.check_pbf_kernels_gpu --batches=1024 --repeats=5 \
   --blocks=32,64 --pair_chunks=0,16 --search_blocks=16,32 --chunks=32 --warps=4
 part sim_k ${TS:-110} python -m experiments.bench_sim --preset=gpu --dims=6,10 --batches=1024 --searches=grid \

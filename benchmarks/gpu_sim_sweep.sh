@@ -7,19 +7,7 @@
 #   sim10     d=10 (P=4000, SoftGym's largest), grid, batches 1,25,256,1024
 #   device run:  bash benchmarks/gpu_sim_sweep.sh     (carry: .whl, .old)
 set -u
-OUT=${OUT:-./gpu_out}; mkdir -p "$OUT"; OUT=$(cd "$OUT" && pwd)
-export PYTHONUNBUFFERED=1
-if ls .whl/*.whl >/dev/null 2>&1; then
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$PWD/.site" .whl/*.whl || exit 1
-  export PYTHONPATH="$PWD/.site:$PWD"
-fi
-nvidia-smi -L > "$OUT/gpu.txt" 2>&1; python -c "import jax; print(jax.__version__, jax.devices())" >> "$OUT/gpu.txt" 2>&1
-part() {  # part NAME TIMEOUT_S CMD...
-  local name=$1 t=$2; shift 2
-  local t0=$SECONDS
-  timeout "$t" "$@" > "$OUT/$name.log" 2>&1
-  echo "[$name] rc=$? ${SECONDS}s total, part $((SECONDS - t0))s"
-}
+. "$(dirname "$0")/_gpu_common.sh"
 S=${SETTLE:-40}
 part sim6 ${T6:-290} python -m experiments.bench_sim --preset=gpu --dims=6 --settle_steps=$S --loop_envs=2 \
   --repeats=2 --out="$OUT/sim6.json"

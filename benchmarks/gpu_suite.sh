@@ -10,19 +10,7 @@
 # tree of dense6d_jax + experiments (`git archive <rev> dense6d_jax experiments | tar -x -C .old`) whose
 # simulator is timed in the same call as the baseline of the speed-up.
 set -u
-OUT=${OUT:-./gpu_out}; mkdir -p "$OUT"; OUT=$(cd "$OUT" && pwd)
-export PYTHONUNBUFFERED=1
-if [ -z "${NO_WHEELS:-}" ] && ls .whl/*.whl >/dev/null 2>&1; then
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$PWD/.site" .whl/*.whl || exit 1
-  export PYTHONPATH="$PWD/.site:$PWD"
-fi
-nvidia-smi -L > "$OUT/gpu.txt" 2>&1; python -c "import jax; print(jax.__version__, jax.devices())" >> "$OUT/gpu.txt" 2>&1
-part() {  # part NAME TIMEOUT_S CMD...
-  local name=$1 t=$2; shift 2
-  local t0=$SECONDS
-  timeout "$t" "$@" > "$OUT/$name.log" 2>&1
-  echo "[$name] rc=$? ${SECONDS}s total, part $((SECONDS - t0))s"
-}
+. "$(dirname "$0")/_gpu_common.sh"
 PARTS=${PARTS:-sim backbone}
 if [[ " $PARTS " == *" sim "* ]]; then
 part sim6 ${SIM_T:-210} python -m experiments.bench_sim --preset=gpu --dims=6 --repeats=2 ${SIM_ARGS:-}
