@@ -44,6 +44,10 @@ _MODES = flags.DEFINE_list("modes", ["precomputed", "inside"], "index modes to m
 _SCAN = flags.DEFINE_integer("scan", 10, "updates per jitted call (lax.scan over distinct batches)")
 _REPEATS = flags.DEFINE_integer("repeats", 5, "timed calls per configuration (after one warm-up)")
 _OUT = flags.DEFINE_string("out", None, "optional JSON path for the results")
+_PROFILE = flags.DEFINE_string("profile", None, "also trace 2 timed calls of the first configuration with "
+                               "jax.profiler into DIR (perfetto JSON + the compiled HLO, gzipped) and print "
+                               "the device time per kernel")
+_PROFILE_TOP = flags.DEFINE_integer("profile_top", 40, "kernels listed by --profile")
 
 
 def _synthetic_batches(key, num, b, n):
@@ -55,7 +59,102 @@ def _synthetic_batches(key, num, b, n):
   return pts, cls, mask
 
 
-def _bench_one(cfg, out_dim, mode, b, n, scan, repeats):
+def _hlo_groups(hlo_text):
+  """HLO instruction name -> "module fwd|bwd" from the op_name metadata of it and its fused computation."""
+  import collections
+  import re
+  comp_ops: dict = collections.defaultdict(list)
+  inst: dict = {}
+  comp = None
+  for line in hlo_text.splitlines():
+    m = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{\s*$", line)
+    if m and not line.startswith(" "):
+      comp = m.group(1)
+      continue
+    m = re.match(r"^\s+(?:ROOT )?%?([\w.\-]+) = ", line)
+    if not m:
+      continue
+    ops = re.findall(r'op_name="([^"]*)"', line)
+    calls = re.findall(r"calls=%?([\w.\-]+)", line)
+    inst[m.group(1)] = (ops, calls)
+    if comp is not None:
+      comp_ops[comp].extend(ops)
+
+  def group(name):
+    if name not in inst:
+      return None
+    ops, calls = inst[name]
+    ops = list(ops) + [o for c in calls for o in comp_ops.get(c, [])]
+    mods = collections.Counter()
+    bwd = 0
+    for o in ops:
+      m = re.search(r"PointNet2Seg\)/(\w+)", o)
+      mods[m.group(1) if m else "other"] += 1
+      bwd += o.count("transpose(")
+    if not mods:
+      return "other"
+    mods.pop("other", None) if len(mods) > 1 else None
+    return f"{mods.most_common(1)[0][0]} {'bwd' if bwd else 'fwd'}"
+
+  return group
+
+
+def _profile(compiled, state, batches, scan, outdir, top):
+  """Traces two calls of `compiled` and prints device time per kernel and per network module."""
+  import glob
+  import gzip
+  os.makedirs(outdir, exist_ok=True)
+  hlo = compiled.as_text()
+  with gzip.open(os.path.join(outdir, "step_hlo.txt.gz"), "wt") as f:
+    f.write(hlo)
+  group = _hlo_groups(hlo)
+  calls = 2
+  with jax.profiler.trace(outdir, create_perfetto_trace=True):
+    for _ in range(calls):
+      state = jax.block_until_ready(compiled(*state[:3], batches))
+  found = sorted(glob.glob(os.path.join(outdir, "**", "*perfetto_trace.json.gz"), recursive=True),
+                 key=os.path.getmtime)
+  if not found:
+    print(f"--profile: no perfetto trace under {outdir}")
+    return
+  with gzip.open(found[-1], "rt") as f:
+    trace = json.load(f)
+  events = trace["traceEvents"] if isinstance(trace, dict) else trace
+  procs = {e["pid"]: e.get("args", {}).get("name", "") for e in events
+           if e.get("ph") == "M" and e.get("name") == "process_name"}
+  per_proc: dict = {}
+  for e in events:
+    if e.get("ph") != "X" or "dur" not in e:
+      continue
+    args = e.get("args") or {}
+    name = str(args.get("hlo_op") or e.get("name", "?"))
+    d = per_proc.setdefault(procs.get(e.get("pid"), str(e.get("pid"))), {})
+    t = d.setdefault(name, [0.0, 0, e.get("name", "?")])
+    t[0] += float(e["dur"])
+    t[1] += 1
+  updates = calls * scan
+  has_gpu = any("gpu" in p.lower() for p in per_proc)
+  for proc, d in per_proc.items():
+    if has_gpu and "gpu" not in proc.lower():
+      continue
+    total = sum(v[0] for v in d.values())
+    print(f"\n--profile {proc!r}: {total / 1e3 / updates:.3f} ms of events per update "
+          f"({len(d)} names; nested events count twice on a host track)")
+    groups: dict = {}
+    for name, (us, _, _) in d.items():
+      g = group(name) or "unmapped"
+      groups[g] = groups.get(g, 0.0) + us
+    print("| module | ms/update | share |\n|---|---|---|")
+    for g, us in sorted(groups.items(), key=lambda kv: -kv[1]):
+      print(f"| {g} | {us / 1e3 / updates:.4f} | {us / max(total, 1e-9):.1%} |")
+    print(f"\n| ms/update | share | calls/update | module | hlo op | kernel |\n|---|---|---|---|---|---|")
+    for name, (us, cnt, kname) in sorted(d.items(), key=lambda kv: -kv[1][0])[:top]:
+      print(f"| {us / 1e3 / updates:.4f} | {us / max(total, 1e-9):.1%} | {cnt / updates:.1f} | "
+            f"{group(name) or '-'} | {name[:40]} | {kname[:60]} |")
+  print(f"--profile: trace {found[-1]}")
+
+
+def _bench_one(cfg, out_dim, mode, b, n, scan, repeats, profile=None):
   net = pointnet2.PointNet2Seg(config=cfg, out_dim=out_dim)
   pts, cls, mask = _synthetic_batches(jax.random.key(0), scan, b, n)
   target = jax.random.normal(jax.random.key(1), (scan, b, n, out_dim))
@@ -103,6 +202,8 @@ def _bench_one(cfg, out_dim, mode, b, n, scan, repeats):
   if not np.all(np.isfinite(losses)):
     raise RuntimeError(f"non-finite loss in benchmark ({mode}, D={out_dim}): {losses}")
   best = min(times)
+  if profile:
+    _profile(compiled, state, batches, scan, profile, _PROFILE_TOP.value)
   return {
       "out_dim": out_dim, "mode": mode, "compile_s": t_compile,
       "precompute_s": t_pre if mode == "precomputed" else None,
@@ -156,7 +257,8 @@ def main(argv):
     if mode not in ("precomputed", "inside"):
       raise ValueError(f"--modes entries must be 'precomputed' or 'inside', got {mode!r}")
     for d in _OUT_DIMS.value:
-      r = _bench_one(cfg, int(d), mode, b, n, _SCAN.value, _REPEATS.value)
+      r = _bench_one(cfg, int(d), mode, b, n, _SCAN.value, _REPEATS.value,
+                     profile=_PROFILE.value if not rows else None)
       rows.append(r)
       print(f"  done D={d} {mode}: {r['updates_per_s']:.3g} updates/s", flush=True)
   s1, s2 = cfg.sizes(n)
