@@ -137,6 +137,51 @@ def test_ties_duplicated_rows():
   assert float(jnp.max(jnp.abs(dh_fused[:, 3:]))) <= 1e-6 * float(jnp.max(jnp.abs(dh_fused)))
 
 
+def _first_problem(g, k, widths, cx, seed):
+  h0, norms, denses, cot = _problem(g, k, widths, seed)
+  rng = np.random.default_rng(seed + 100)
+  x = jnp.asarray(rng.normal(size=(g, k, cx)), jnp.float32)
+  w0 = jnp.asarray(rng.normal(size=(cx, widths[0])) / np.sqrt(cx), jnp.float32)
+  b0 = jnp.asarray(0.2 * rng.normal(size=widths[0]), jnp.float32)
+  return x, w0, b0, norms, denses, cot
+
+
+@pytest.mark.parametrize("widths,g,k,cx,kc_changes", [
+    ((16, 16, 32), 10, 8, 6, {}),                                    # SA1-like: 6 input channels
+    ((16, 32, 16, 32), 5, 4, 5, {"reload_h0": True, "bwd_programs": 2}),
+    ((16, 16, 32), 6, 8, 17, {"split_last": False, "col_block": 16}),  # 17 -> 32 padded channels
+])
+def test_first_layer_on_chip(widths, g, k, cx, kc_changes):
+  # first=(W0, b0): h0 = x @ W0 + b0 inside the kernels. Against the unfused flax layers applied to
+  # that h0: same output and the same gradients for W0, b0 and every other parameter; x gets none.
+  x, w0, b0, norms, denses, cot = _first_problem(g, k, widths, cx, seed=7)
+  kc = fm.default_kernel_config(widths, k).replace(**kc_changes)
+
+  def ref_fn(x, w0, b0, n, d):
+    return _flax_unfused(jnp.einsum("gkc,cd->gkd", x, w0) + b0, n, d, widths)
+
+  out_ref, vjp = jax.vjp(jax.jit(ref_fn), x, w0, b0, norms, denses)
+  ref = vjp(cot)
+  for impl in ("xla", "interpret"):
+    fn = jax.jit(lambda x, w0, b0, n, d, impl=impl: fm.grouped_mlp_max(
+        x, n, d, first=(w0, b0), impl=impl, kernel_config=kc))
+    out, vjp = jax.vjp(fn, x, w0, b0, norms, denses)
+    got = vjp(cot)
+    _close(out, out_ref, f"{impl} out")
+    assert float(jnp.max(jnp.abs(got[0]))) == 0.0, "x is data: no gradient"
+    names = ["dW0", "db0"] + _names(len(norms))[2:]
+    for name, a, b in zip(names, jax.tree.leaves(got[1:]), jax.tree.leaves(ref[1:])):
+      _close(a, b, f"{impl} {name}")
+
+
+def test_first_layer_argument_errors():
+  x, w0, b0, norms, denses, _ = _first_problem(4, 8, (16, 16, 32), 6, seed=0)
+  with pytest.raises(ValueError, match="first = \\(kernel, bias\\)"):
+    fm.grouped_mlp_max(x, norms, denses, first=(w0[:5], b0), impl="xla")
+  with pytest.raises(ValueError, match="parameter shapes do not chain"):
+    fm.grouped_mlp_max(x, norms, denses, first=(w0[:, :8], b0[:8]), impl="xla")
+
+
 def test_pallas_path_argument_errors():
   h0, norms, denses, _ = _problem(4, 6, (16, 16, 32))   # K = 6: not a power of two
   with pytest.raises(ValueError, match="powers of two"):
@@ -350,6 +395,25 @@ def _fns(kc):
     return out, vjp(jnp.ones_like(out))
 
   return fwd, fwd_bwd
+
+
+def test_first_layer_lowers_to_triton_for_cuda(lower_for_cuda_or_skip):
+  # SA1 at the real size with its first layer on chip: x (16000, 64, 6) padded to 16 channels.
+  g, k, widths = 16000, 64, (64, 64, 128)
+  kc = fm.default_kernel_config(widths, k)
+  _, norms, denses = _specs(g, k, widths)
+  f32 = jnp.float32
+  x = jax.ShapeDtypeStruct((g, k, 6), f32)
+  first = (jax.ShapeDtypeStruct((6, 64), f32), jax.ShapeDtypeStruct((64,), f32))
+
+  def fwd_bwd(x, first, n, d):
+    fn = lambda first, n, d: fm.grouped_mlp_max(x, n, d, first=first, impl="pallas",
+                                               kernel_config=kc)
+    out, vjp = jax.vjp(fn, first, n, d)
+    return out, vjp(jnp.ones_like(out))
+
+  text = lower_for_cuda_or_skip(fwd_bwd, x, first, norms, denses).mlir_module()
+  assert text.count("__gpu$xla.gpu.triton") == 3, text[:2000]
 
 
 @pytest.mark.parametrize("name,g,k,widths", [("small", 10, 8, (16, 16, 32)),

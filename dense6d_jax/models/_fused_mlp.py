@@ -462,13 +462,27 @@ def _maybe_hoist(prm, hoist, dot_dtype):
   return out
 
 
-def _fwd_kernel(*refs, nl, eps, tile, k, with_arg, bn, dot_dtype):
-  h0_ref = refs[0]
-  prm = refs[1:1 + 4 * nl]
-  out_ref = refs[1 + 4 * nl]
-  arg_ref = refs[2 + 4 * nl] if with_arg else None
-  c0 = h0_ref.shape[-1]
-  h = h0_ref[...].reshape(tile * k, c0)
+def _h0_rows(v, first, dot_dtype):
+  """(rows, C) loaded input rows -> the first layer's pre-activation h0: the rows themselves, or,
+  with the first Dense on chip (`first` = its (kernel, bias) refs), rows @ kernel + bias."""
+  if first is None:
+    return v
+  return _dot(v, first[0][...], dtype=dot_dtype) + first[1][...][None, :]
+
+
+def _split_first(refs, first):
+  """(input ref, first-layer refs or None, the remaining refs)."""
+  if first:
+    return refs[0], refs[1:3], refs[3:]
+  return refs[0], None, refs[1:]
+
+
+def _fwd_kernel(*refs, nl, eps, tile, k, with_arg, bn, dot_dtype, first):
+  h0_ref, fprm, refs = _split_first(refs, first)
+  prm = refs[:4 * nl]
+  out_ref = refs[4 * nl]
+  arg_ref = refs[1 + 4 * nl] if with_arg else None
+  h = _h0_rows(h0_ref[...].reshape(tile * k, h0_ref.shape[-1]), fprm, dot_dtype)
   for l in range(nl):
     d, r = _ln_stats(h, eps)
     a = jnp.maximum(_ln_pre(d, r, prm[4 * l][...], prm[4 * l + 1][...]), 0.0)
@@ -487,20 +501,25 @@ def _fwd_kernel(*refs, nl, eps, tile, k, with_arg, bn, dot_dtype):
 
 
 def _bwd_kernel(*refs, nl, eps, tile, k, tiles_per_prog, bn, split_last, dot_dtype, hoist,
-                reload_h0):
+                reload_h0, first):
   """Backward main kernel: dh0 per tile; the LayerNorm and inner Dense bias gradients as per-tile
   rows (vectors are not carried through the loop: a loop-carried (C,) vector in a slice of the MMA
   layout is replicated across threads and costs C/4 registers per thread); the inner Dense kernel
-  gradients and (unless split_last) the last one as per-program partial sums carried in registers."""
+  gradients and (unless split_last) the last one as per-program partial sums carried in registers.
+  With the first Dense on chip (`first`), dh0 is not written: its kernel gradient x^T dh0 is one
+  more carried accumulator and its bias gradient one more per-tile row."""
   h0_ref, g_ref, arg_ref = refs[:3]
+  fprm = refs[3:5] if first else None
+  refs = refs[:3] + refs[5 if first else 3:]
   prm = refs[3:3 + 4 * nl]
   h0b_ref = refs[3 + 4 * nl] if reload_h0 else None   # h0 again (a second operand: not CSE'd)
   refs = refs[:3 + 4 * nl] + refs[3 + 4 * nl + int(reload_h0):]
-  dh0_ref = refs[3 + 4 * nl]
-  n_vec = 2 * nl + (nl - 1)
-  vec_refs = refs[4 + 4 * nl:4 + 4 * nl + n_vec]   # dscale_l, dbias_l (l < nl); db_l (1 <= l < nl)
-  mat_refs = refs[4 + 4 * nl + n_vec:]              # dW_l (1 <= l < nl); [dW_last]
-  c0 = h0_ref.shape[-1]
+  dh0_ref = None if first else refs[3 + 4 * nl]
+  o = 3 + 4 * nl + (0 if first else 1)
+  n_vec = 2 * nl + (nl - 1) + int(first)
+  vec_refs = refs[o:o + n_vec]   # dscale_l, dbias_l (l < nl); db_l (1 <= l < nl); [db_0]
+  mat_refs = refs[o + n_vec:]    # dW_l (1 <= l < nl); [dW_last]; [dW_0]
+  cin = h0_ref.shape[-1]
   rows = tile * k
   bn, nb = _col_blocks(g_ref.shape[1], bn)
   pid = pl.program_id(0)
@@ -509,7 +528,7 @@ def _bwd_kernel(*refs, nl, eps, tile, k, tiles_per_prog, bn, split_last, dot_dty
   def body(t, accs):
     ti = pid * tiles_per_prog + t
     start = ti * tile
-    h = h0_ref[pl.ds(start, tile)].reshape(rows, c0)
+    h = _h0_rows(h0_ref[pl.ds(start, tile)].reshape(rows, cin), fprm, dot_dtype)
     stats = []
     for l in range(nl):   # recompute the forward up to the last LayerNorm
       d, r = _ln_stats(h, eps)
@@ -535,7 +554,8 @@ def _bwd_kernel(*refs, nl, eps, tile, k, tiles_per_prog, bn, split_last, dot_dty
     row = pl.ds(ti, 1)
     for l in reversed(range(nl)):   # back through LayerNorm_l (closed form) and Dense_l
       if l == 1 and stats[0] is None:   # layer 0's statistics, recomputed from h0 re-read
-        stats[0] = _ln_stats(h0b_ref[pl.ds(start, tile)].reshape(rows, c0), eps)
+        stats[0] = _ln_stats(_h0_rows(h0b_ref[pl.ds(start, tile)].reshape(rows, cin), fprm,
+                                      dot_dtype), eps)
       d, r = stats[l]
       s, b = prm[4 * l][...], prm[4 * l + 1][...]
       dy = jnp.where(_ln_pre(d, r, s, b) > 0.0, da, 0.0)
@@ -553,34 +573,45 @@ def _bwd_kernel(*refs, nl, eps, tile, k, tiles_per_prog, bn, split_last, dot_dty
         new[l - 1] = accs[l - 1] + _dot(a_prev, dh, ta=True, dtype=dot_dtype)   # dW_l
         vec_refs[2 * nl + l - 1][row] = jnp.sum(dh, axis=0)[None]              # db_l
         da = _dot(dh, prm[4 * l - 2][...], tb=True, dtype=dot_dtype)
-    dh0_ref[pl.ds(start, tile)] = dh.reshape(tile, k, c0)
+    if first:
+      x = h0_ref[pl.ds(start, tile)].reshape(rows, cin)
+      new[-1] = accs[-1] + _dot(x, dh, ta=True, dtype=dot_dtype)           # dW_0
+      vec_refs[n_vec - 1][row] = jnp.sum(dh, axis=0)[None]                 # db_0
+    else:
+      dh0_ref[pl.ds(start, tile)] = dh.reshape(tile, k, dh.shape[1])
     return tuple(new)
 
   init = [jnp.zeros(prm[4 * l - 2].shape, jnp.float32) for l in range(1, nl)]
   if not split_last:
     init += [jnp.zeros((prm[4 * nl - 2].shape[0], bn), jnp.float32)] * nb
+  if first:
+    init.append(jnp.zeros(fprm[0].shape, jnp.float32))
   accs = lax.fori_loop(0, tiles_per_prog, body, tuple(init))
   for ref, acc in zip(mat_refs, accs[:nl - 1]):
     ref[...] = acc[None]
   if not split_last:
     for j in range(nb):
       mat_refs[nl - 1][:, :, pl.ds(j * bn, bn)] = accs[nl - 1 + j][None]
+  if first:
+    mat_refs[-1][...] = accs[-1][None]
 
 
-def _wgrad_kernel(*refs, nl, eps, tile, k, tiles_per_prog, dot_dtype, hoist):
+def _wgrad_kernel(*refs, nl, eps, tile, k, tiles_per_prog, dot_dtype, hoist, first):
   """The last Dense kernel's gradient, one column block per program column (grid (programs, C/bn)):
   recompute the forward up to the last activation, a_last^T @ (one-hot cotangent block)."""
   h0_ref, g_ref, arg_ref = refs[:3]    # g, arg: (G, bn) column block j
+  fprm = refs[3:5] if first else None
+  refs = refs[:3] + refs[5 if first else 3:]
   prm = refs[3:3 + 4 * nl - 2]         # every parameter but the last Dense's
   out_ref = refs[3 + 4 * nl - 2]       # (1, C_{L-2}, bn)
-  c0 = h0_ref.shape[-1]
+  cin = h0_ref.shape[-1]
   rows = tile * k
   pid = pl.program_id(0)
   prm = _maybe_hoist(prm, hoist, dot_dtype)
 
   def body(t, acc):
     start = (pid * tiles_per_prog + t) * tile
-    h = h0_ref[pl.ds(start, tile)].reshape(rows, c0)
+    h = _h0_rows(h0_ref[pl.ds(start, tile)].reshape(rows, cin), fprm, dot_dtype)
     for l in range(nl):
       d, r = _ln_stats(h, eps)
       a = jnp.maximum(_ln_pre(d, r, prm[4 * l][...], prm[4 * l + 1][...]), 0.0)
@@ -624,13 +655,13 @@ def _dot_dtype(kc):
   return None if kc.dot_dtype == "float32" else jnp.dtype(kc.dot_dtype)
 
 
-def _pallas_fwd(h0, norms, denses, eps, kc: KernelConfig, interpret, with_arg):
+def _pallas_fwd(h0, norms, denses, first, eps, kc: KernelConfig, interpret, with_arg):
   g, k, c0 = h0.shape
   cl = denses[-1][0].shape[1]
   t = kc.fwd_tile
   n_tiles = -(-g // t)
   hp = _pad_rows(h0, n_tiles * t)
-  flat = _flat_params(norms, denses)
+  flat = list(first) + _flat_params(norms, denses)
   in_specs = [pl.BlockSpec(block_shape=(t, k, c0), index_map=lambda i: (i, 0, 0))]
   in_specs += [_full_spec(p.shape) for p in flat]
   out_spec = pl.BlockSpec(block_shape=(t, cl), index_map=lambda i: (i, 0))
@@ -640,7 +671,7 @@ def _pallas_fwd(h0, norms, denses, eps, kc: KernelConfig, interpret, with_arg):
     out_shape.append(jax.ShapeDtypeStruct((n_tiles * t, cl), jnp.int32))
     out_specs.append(out_spec)
   kern = functools.partial(_fwd_kernel, nl=len(denses), eps=eps, tile=t, k=k, with_arg=with_arg,
-                           bn=kc.fwd_col_block, dot_dtype=_dot_dtype(kc))
+                           bn=kc.fwd_col_block, dot_dtype=_dot_dtype(kc), first=bool(first))
   outs = pl.pallas_call(kern, out_shape=out_shape, grid=(n_tiles,), in_specs=in_specs,
                         out_specs=out_specs, interpret=interpret, name="grouped_mlp_max_fwd",
                         **_compiler_params(kc.fwd_warps, kc.num_stages, interpret))(hp, *flat)
@@ -655,7 +686,8 @@ def _programs(n_tiles, target):
   return tpp, -(-n_tiles // tpp)
 
 
-def _pallas_bwd(h0, norms, denses, arg, gout, eps, kc: KernelConfig, interpret):
+def _pallas_bwd(h0, norms, denses, first, arg, gout, eps, kc: KernelConfig, interpret):
+  """-> (dh0 or None with `first`, dnorms, ddenses, dfirst: () or (dW_0, db_0))."""
   g, k, c0 = h0.shape
   nl = len(denses)
   cl = denses[-1][0].shape[1]
@@ -673,23 +705,28 @@ def _pallas_bwd(h0, norms, denses, arg, gout, eps, kc: KernelConfig, interpret):
   gout = gout.astype(jnp.float32)
   hp, argp = _pad_rows(h0, gp), _pad_rows(arg, gp)
   goutp = _pad_rows(gout, gp)   # zero cotangent on padding rows: they contribute nothing
+  first = tuple(first)
   flat = _flat_params(norms, denses)
   dd = _dot_dtype(kc)
   in_specs = [_full_spec(hp.shape), _full_spec(goutp.shape), _full_spec(argp.shape)]
-  in_specs += [_full_spec(p.shape) for p in flat]
-  out_shape = [jax.ShapeDtypeStruct(hp.shape, jnp.float32)]
-  out_specs = [_full_spec(hp.shape)]
+  in_specs += [_full_spec(p.shape) for p in list(first) + flat]
+  out_shape = [] if first else [jax.ShapeDtypeStruct(hp.shape, jnp.float32)]
+  out_specs = [] if first else [_full_spec(hp.shape)]
   n_rows = progs * tpp   # tiles covered by the main kernel (one row of vector partials each)
   vec_shapes = []
   for l in range(nl):
     vec_shapes += [norms[l][0].shape[0], norms[l][1].shape[0]]
   vec_shapes += [denses[l - 1][1].shape[0] for l in range(1, nl)]
+  if first:
+    vec_shapes.append(first[1].shape[0])
   for c in vec_shapes:
     out_shape.append(jax.ShapeDtypeStruct((n_rows, c), jnp.float32))
     out_specs.append(_full_spec((n_rows, c)))
   mat_shapes = [denses[l - 1][0].shape for l in range(1, nl)]
   if not kc.split_last:
     mat_shapes.append(denses[-1][0].shape)
+  if first:
+    mat_shapes.append(first[0].shape)
   for shp in mat_shapes:
     shp = (1,) + tuple(shp)
     out_shape.append(jax.ShapeDtypeStruct((progs,) + shp[1:], jnp.float32))
@@ -700,57 +737,63 @@ def _pallas_bwd(h0, norms, denses, arg, gout, eps, kc: KernelConfig, interpret):
   in_specs += [_full_spec(hp.shape)] * len(extra)
   kern = functools.partial(_bwd_kernel, nl=nl, eps=eps, tile=t, k=k, tiles_per_prog=tpp, bn=bn,
                            split_last=kc.split_last, dot_dtype=dd, hoist=kc.hoist_weights,
-                           reload_h0=reload)
+                           reload_h0=reload, first=bool(first))
   outs = pl.pallas_call(kern, out_shape=out_shape, grid=(progs,), in_specs=in_specs,
                         out_specs=out_specs, interpret=interpret, name="grouped_mlp_max_bwd",
                         **_compiler_params(kc.bwd_warps, kc.num_stages, interpret))(
-                            hp, goutp, argp, *flat, *extra)
-  dh0 = outs[0][:g]
-  vsum = [jnp.sum(p, axis=0) for p in outs[1:1 + len(vec_shapes)]]
-  msum = [jnp.sum(p, axis=0) for p in outs[1 + len(vec_shapes):]]
+                            hp, goutp, argp, *first, *flat, *extra)
+  dh0 = None if first else outs[0][:g]
+  outs = outs[0 if first else 1:]
+  vsum = [jnp.sum(p, axis=0) for p in outs[:len(vec_shapes)]]
+  msum = [jnp.sum(p, axis=0) for p in outs[len(vec_shapes):]]
   dnorms = [(vsum[2 * l], vsum[2 * l + 1]) for l in range(nl)]
   ddenses = [(msum[l], vsum[2 * nl + l]) for l in range(nl - 1)]
+  dfirst = (msum[-1], vsum[-1]) if first else ()
   if kc.split_last:
     c_prev = denses[-1][0].shape[0]
     wflat = flat[:-2]
     w_specs = [_full_spec(hp.shape, 2),
                pl.BlockSpec(block_shape=(gp, bn), index_map=lambda i, j: (0, j)),
                pl.BlockSpec(block_shape=(gp, bn), index_map=lambda i, j: (0, j))]
-    w_specs += [_full_spec(p.shape, 2) for p in wflat]
+    w_specs += [_full_spec(p.shape, 2) for p in list(first) + wflat]
     wkern = functools.partial(_wgrad_kernel, nl=nl, eps=eps, tile=tw, k=k, tiles_per_prog=tpp_w,
-                              dot_dtype=dd, hoist=kc.hoist_weights)
+                              dot_dtype=dd, hoist=kc.hoist_weights, first=bool(first))
     dw_last = pl.pallas_call(
         wkern, out_shape=jax.ShapeDtypeStruct((progs_w, c_prev, cl), jnp.float32),
         grid=(progs_w, nb), in_specs=w_specs,
         out_specs=pl.BlockSpec(block_shape=(1, c_prev, bn), index_map=lambda i, j: (i, 0, j)),
         interpret=interpret, name="grouped_mlp_max_wgrad",
         **_compiler_params(kc.wgrad_warps or kc.bwd_warps, kc.num_stages, interpret))(
-            hp, goutp, argp, *wflat)
+            hp, goutp, argp, *first, *wflat)
     dw_last = jnp.sum(dw_last, axis=0)
   else:
-    dw_last = msum[-1]
+    dw_last = msum[nl - 1]
   # The last Dense bias: every (group, channel) cotangent reaches exactly one row.
   ddenses.append((dw_last, jnp.sum(gout, axis=0)))
-  return dh0, dnorms, ddenses
+  return dh0, dnorms, ddenses, dfirst
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4, 5))
-def _fused(h0, norms, denses, eps, kc, interpret):
-  return _pallas_fwd(h0, norms, denses, eps, kc, interpret, with_arg=False)[0]
+@functools.partial(jax.custom_vjp, nondiff_argnums=(4, 5, 6))
+def _fused(h0, norms, denses, first, eps, kc, interpret):
+  return _pallas_fwd(h0, norms, denses, first, eps, kc, interpret, with_arg=False)[0]
 
 
-def _fused_fwd(h0, norms, denses, eps, kc, interpret):
-  out, arg = _pallas_fwd(h0, norms, denses, eps, kc, interpret, with_arg=True)
-  return out, (h0, norms, denses, arg)
+def _fused_fwd(h0, norms, denses, first, eps, kc, interpret):
+  out, arg = _pallas_fwd(h0, norms, denses, first, eps, kc, interpret, with_arg=True)
+  return out, (h0, norms, denses, first, arg)
 
 
 def _fused_bwd(eps, kc, interpret, res, gout):
-  h0, norms, denses, arg = res
-  dh0, dnorms, ddenses = _pallas_bwd(h0, norms, denses, arg, gout, eps, kc, interpret)
+  h0, norms, denses, first, arg = res
+  dh0, dnorms, ddenses, dfirst = _pallas_bwd(h0, norms, denses, first, arg, gout, eps, kc,
+                                             interpret)
   dnorms = tuple((ds.astype(s.dtype), db.astype(b.dtype)) for (ds, db), (s, b) in zip(dnorms, norms))
   ddenses = tuple((dw.astype(w.dtype), dc.astype(c.dtype))
                   for (dw, dc), (w, c) in zip(ddenses, denses))
-  return dh0.astype(h0.dtype), dnorms, ddenses
+  dfirst = tuple(d.astype(p.dtype) for d, p in zip(dfirst, first))
+  # With the first layer on chip its input is data (grouped_mlp_max stops its gradient): zeros.
+  dh0 = jnp.zeros_like(h0) if first else dh0.astype(h0.dtype)
+  return dh0, dnorms, ddenses, dfirst
 
 
 _fused.defvjp(_fused_fwd, _fused_bwd)
@@ -827,13 +870,23 @@ def resolve_impl(impl: str) -> str:
   return impl
 
 
-def grouped_mlp_max(h0: jax.Array, norms, denses, *, eps: float = 1e-6, impl: str = "auto",
-                    kernel_config: KernelConfig | None = None) -> jax.Array:
+# With the first Dense on chip, its input's channels are zero-padded to a power of two >= this
+# (Triton's dot needs every block dimension >= 16).
+MIN_FIRST_CHANNELS = 16
+
+
+def grouped_mlp_max(h0: jax.Array, norms, denses, *, first=None, eps: float = 1e-6,
+                    impl: str = "auto", kernel_config: KernelConfig | None = None) -> jax.Array:
   """Per-row MLP (LayerNorm -> ReLU -> Dense, repeated) on h0, then max over axis 1.
 
   Args:
     h0: (G, K, C0) float32, the first layer's pre-activation (bias added), one row per
-      (centre, neighbour slot).
+      (centre, neighbour slot). With `first`, instead the first layer's INPUT x (G, K, Cx).
+    first: optional (kernel (Cx, C0), bias (C0,)) of the first Dense layer: h0 = x @ kernel + bias
+      is then computed on chip (never stored: PointNet++'s SA1, whose (G K, 64) pre-activation is
+      the largest array of the step, while its input is 6 channels). x is treated as data: no
+      gradient flows to it (`lax.stop_gradient`; for SA1 it is the input features and the
+      stop-gradient positions), while kernel and bias get theirs.
     norms: sequence of (scale (C_l,), bias (C_l,)) for l = 0 .. L-2 (flax LayerNorm params).
     denses: sequence of (kernel (C_l, C_{l+1}), bias (C_{l+1},)) for l = 0 .. L-2 (the MLP's
       dense_1 .. dense_{L-1}).
@@ -843,15 +896,22 @@ def grouped_mlp_max(h0: jax.Array, norms, denses, *, eps: float = 1e-6, impl: st
 
   Returns:
     (G, C_{L-1}) float32: max over the K rows of the MLP's (linear) last layer. Differentiable
-    w.r.t. h0 and every parameter; the max's cotangent goes to the first argmax over K.
+    w.r.t. h0 (without `first`) and every parameter; the max's cotangent goes to the first argmax
+    over K.
   """
   norms = tuple((jnp.asarray(s), jnp.asarray(b)) for s, b in norms)
   denses = tuple((jnp.asarray(w), jnp.asarray(c)) for w, c in denses)
   if h0.ndim != 3:
-    raise ValueError(f"h0 must have shape (G, K, C0), got {h0.shape}")
+    raise ValueError(f"h0 must have shape (G, K, C0) (or x (G, K, Cx) with first=), got {h0.shape}")
   if len(norms) != len(denses) or not denses:
     raise ValueError(f"need as many norms as denses (>= 1), got {len(norms)} and {len(denses)}")
-  widths = [h0.shape[2]]
+  if first is not None:
+    w0, b0 = (jnp.asarray(first[0]), jnp.asarray(first[1]))
+    if w0.ndim != 2 or w0.shape[0] != h0.shape[2] or b0.shape != (w0.shape[1],):
+      raise ValueError(f"first = (kernel, bias) must have shapes ({h0.shape[2]}, C0) and (C0,) for "
+                       f"x with {h0.shape[2]} channels, got {w0.shape} and {b0.shape}")
+    h0 = lax.stop_gradient(h0)
+  widths = [h0.shape[2] if first is None else w0.shape[1]]
   for (s, b), (w, c) in zip(norms, denses):
     if s.shape != (widths[-1],) or b.shape != (widths[-1],) or w.ndim != 2 \
         or w.shape[0] != widths[-1] or c.shape != (w.shape[1],):
@@ -859,12 +919,16 @@ def grouped_mlp_max(h0: jax.Array, norms, denses, *, eps: float = 1e-6, impl: st
                        f"bias {b.shape}, kernel {w.shape}, dense bias {c.shape}")
     widths.append(w.shape[1])
   impl = resolve_impl(impl)
+  dd = None if kernel_config is None else _dot_dtype(kernel_config)
   if impl == "xla":   # takes any size; honours kernel_config.dot_dtype only
-    return _reference(h0, norms, denses, eps,
-                      None if kernel_config is None else _dot_dtype(kernel_config))
+    if first is not None:
+      h0 = (h0 @ w0 if dd is None else jnp.einsum("gkc,cd->gkd", h0.astype(dd), w0.astype(dd),
+                                                  preferred_element_type=jnp.float32)) + b0
+    return _reference(h0, norms, denses, eps, dd)
   if pl is None:
     raise RuntimeError("jax.experimental.pallas is unavailable; use impl='xla'")
-  if h0.dtype != jnp.float32 or any(p.dtype != jnp.float32 for p in _flat_params(norms, denses)):
+  params = _flat_params(norms, denses) + ([] if first is None else [w0, b0])
+  if h0.dtype != jnp.float32 or any(p.dtype != jnp.float32 for p in params):
     raise ValueError("the Pallas path is float32 only")
   if not pallas_supported(h0.shape[1], widths):
     raise ValueError(f"the Pallas path needs K and every width to be powers of two, got "
@@ -872,4 +936,11 @@ def grouped_mlp_max(h0: jax.Array, norms, denses, *, eps: float = 1e-6, impl: st
   kc = kernel_config or default_kernel_config(widths, h0.shape[1])
   if impl == "pallas":   # the interpreter has no shared memory to run out of
     check_fits(widths, h0.shape[1], kc)
-  return _fused(h0, norms, denses, float(eps), kc, impl == "interpret")
+  fp = ()
+  if first is not None:   # zero-pad x's channels (and the kernel's rows) to a Triton dot size
+    cx = h0.shape[2]
+    cp = max(MIN_FIRST_CHANNELS, 1 << (cx - 1).bit_length())
+    h0 = jnp.pad(h0, ((0, 0), (0, 0), (0, cp - cx)))
+    fp = (jnp.pad(w0, ((0, cp - cx), (0, 0))), b0)
+  out = _fused(h0, norms, denses, fp, float(eps), kc, impl == "interpret")
+  return out

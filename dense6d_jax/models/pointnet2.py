@@ -103,6 +103,11 @@ class PointNet2Config:
     on an H200), use the unfused layers. So with ToolFlowNet's sizes only SA1 is fused.
   fused_impl: grouped_mlp_max's `impl` when fused: "auto" (Pallas on GPU, XLA elsewhere),
     "xla", "pallas" or "interpret" (Pallas kernels interpreted on the CPU, for tests).
+  fused_first_layer: when SA1 is fused, its first Dense layer runs inside the kernels too (its
+    input, the gathered one-hot features and relative positions, has 6 channels; its output, the
+    (B S1 K, 64) pre-activation, would be the largest array of the step, written and read in both
+    directions). Same parameters and math; SA1's path then passes no gradient to `features` (the
+    one-hot classes are data; positions never had one); FP1's use of them still does.
   """
   sa1: SetAbstractionConfig = SetAbstractionConfig(0.5, 0.2, 64, (64, 64, 128))
   sa2: SetAbstractionConfig = SetAbstractionConfig(0.25, 0.4, 64, (128, 128, 256))
@@ -119,6 +124,7 @@ class PointNet2Config:
   dtype: str = "float32"
   fused: bool = False
   fused_impl: str = "auto"
+  fused_first_layer: bool = True
 
   def __post_init__(self):
     for name in ("global_mlp", "fp3_mlp", "fp2_mlp", "fp1_mlp"):
@@ -141,6 +147,9 @@ class PointNet2Config:
       raise ValueError(f"PointNet2Config.dtype must be one of {tuple(_DTYPES)}, got {self.dtype!r}")
     if not isinstance(self.fused, bool):
       raise ValueError(f"PointNet2Config.fused must be a bool, got {self.fused!r}")
+    if not isinstance(self.fused_first_layer, bool):
+      raise ValueError(f"PointNet2Config.fused_first_layer must be a bool, "
+                       f"got {self.fused_first_layer!r}")
     if self.fused_impl not in _fused_mlp.IMPLS:
       raise ValueError(f"PointNet2Config.fused_impl must be one of {_fused_mlp.IMPLS}, "
                        f"got {self.fused_impl!r}")
@@ -400,14 +409,16 @@ class _FusedMLPMax(nn.Module):
   impl: str
 
   @nn.compact
-  def __call__(self, h0):
-    """h0 (B, S, K, widths[0]) first-layer pre-activation -> (B, S, widths[-1])."""
+  def __call__(self, h0, first=None):
+    """h0 (B, S, K, widths[0]) first-layer pre-activation -> (B, S, widths[-1]); or, with `first`
+    = the first Dense's (kernel, bias), h0 is that layer's input (treated as data)."""
     norms, denses = [], []
     for i in range(len(self.widths) - 1):
       norms.append(_LayerNormParams(name=f"norm_{i}")(self.widths[i]))
       denses.append(_DenseParams(self.widths[i + 1], name=f"dense_{i + 1}")(self.widths[i]))
     b, s, k, c = h0.shape
-    out = _fused_mlp.grouped_mlp_max(h0.reshape(b * s, k, c), norms, denses, impl=self.impl)
+    out = _fused_mlp.grouped_mlp_max(h0.reshape(b * s, k, c), norms, denses, first=first,
+                                     impl=self.impl)
     return out.reshape(b, s, -1)
 
 
@@ -426,6 +437,7 @@ class _SetAbstraction(nn.Module):
   dtype: Any
   fused: bool = False
   fused_impl: str = "auto"
+  first_on_chip: bool = False   # fused: the first Dense inside the kernels (inputs must be data)
 
   @nn.compact
   def __call__(self, feats, pos, centers, neighbors):
@@ -433,6 +445,13 @@ class _SetAbstraction(nn.Module):
     center_pos = _bgather(pos, centers)                                  # (B, S, 3)
     rel = _bgather(pos, neighbors) - center_pos[:, :, None, :]            # (B, S, K, 3)
     width = self.cfg.mlp[0]
+    fused = _use_fused(self.cfg, self.norm, self.dtype, self.fused, self.fused_impl)
+    if fused and self.first_on_chip and feats.shape[-1] < width:
+      # The same params as the _SplitDense below ("dense_0": kernel (C + 3, width), bias), applied
+      # by the kernels to the (B, S, K, C + 3) gathered inputs: no (B S K, width) array in HBM.
+      first = _DenseParams(width, name="dense_0")(feats.shape[-1] + 3)
+      x = jnp.concatenate([_bgather(feats, neighbors), rel], axis=-1).astype(jnp.float32)
+      return _FusedMLPMax(self.cfg.mlp, self.fused_impl, name="mlp")(x, first), center_pos
     if feats.shape[-1] >= width:
       # Project the features per point first, then gather: saves a (B S K, C) x (C, width) matmul.
       ya, yb = _SplitDense(width, self.dtype, name="dense_0")(feats, rel, split=True)
@@ -442,7 +461,7 @@ class _SetAbstraction(nn.Module):
       # and apply the first layer as one (B S K, C + 3) x (C + 3, width) matmul.
       h = _SplitDense(width, self.dtype, name="dense_0")(_bgather(feats, neighbors), rel,
                                                          split=False)
-    if _use_fused(self.cfg, self.norm, self.dtype, self.fused, self.fused_impl):
+    if fused:
       return _FusedMLPMax(self.cfg.mlp, self.fused_impl, name="mlp")(h), center_pos
     h = _MLP(self.cfg.mlp, self.norm, self.dtype, first_done=True, name="mlp")(h)
     return _max_over_neighbors(h), center_pos
@@ -497,7 +516,9 @@ class PointNet2Seg(nn.Module):
     x0 = jnp.asarray(features, dtype)
 
     # ---- encoder -----------------------------------------------------------------------------
-    x1, p1 = _SetAbstraction(cfg.sa1, cfg.norm, dtype, cfg.fused, cfg.fused_impl, name="sa1")(
+    # SA1's inputs (one-hot features, positions) are data: its first layer may run on chip.
+    x1, p1 = _SetAbstraction(cfg.sa1, cfg.norm, dtype, cfg.fused, cfg.fused_impl,
+                             first_on_chip=cfg.fused_first_layer, name="sa1")(
         x0, pos, indices.sa1_centers, indices.sa1_neighbors)              # (B, S1, C1), (B, S1, 3)
     x2, p2 = _SetAbstraction(cfg.sa2, cfg.norm, dtype, cfg.fused, cfg.fused_impl, name="sa2")(
         x1, p1, indices.sa2_centers, indices.sa2_neighbors)               # (B, S2, C2), (B, S2, 3)
