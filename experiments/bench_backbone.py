@@ -50,6 +50,11 @@ _PROFILE = flags.DEFINE_string("profile", None, "also trace 2 timed calls of the
                                "jax.profiler into DIR (perfetto JSON + the compiled HLO, gzipped) and print "
                                "the device time per kernel")
 _PROFILE_TOP = flags.DEFINE_integer("profile_top", 40, "kernels listed by --profile")
+_SUMMARIZE = flags.DEFINE_string("summarize_trace", None, "offline: summarise this perfetto trace (from "
+                                 "--profile) and exit; with --summarize_hlo and --summarize_updates")
+_SUMMARIZE_HLO = flags.DEFINE_string("summarize_hlo", "", "the step's HLO text (.txt or .txt.gz)")
+_SUMMARIZE_UPDATES = flags.DEFINE_integer("summarize_updates", 20, "updates the trace holds "
+                                          "(--profile traces 2 calls of --scan updates)")
 
 
 def _synthetic_batches(key, num, b, n):
@@ -90,7 +95,7 @@ def _hlo_groups(hlo_text):
     mods = collections.Counter()
     bwd = 0
     for o in ops:
-      m = re.search(r"PointNet2Seg\)/(\w+)", o)
+      m = re.search(r"PointNet2Seg\)+/(\w+)", o)
       mods[m.group(1) if m else "other"] += 1
       bwd += o.count("transpose(")
     if not mods:
@@ -102,14 +107,13 @@ def _hlo_groups(hlo_text):
 
 
 def _profile(compiled, state, batches, scan, outdir, top):
-  """Traces two calls of `compiled` and prints device time per kernel and per network module."""
+  """Traces two calls of `compiled` into `outdir` (+ the compiled HLO) and prints `summarize_trace`."""
   import glob
   import gzip
   os.makedirs(outdir, exist_ok=True)
   hlo = compiled.as_text()
   with gzip.open(os.path.join(outdir, "step_hlo.txt.gz"), "wt") as f:
     f.write(hlo)
-  group = _hlo_groups(hlo)
   calls = 2
   with jax.profiler.trace(outdir, create_perfetto_trace=True):
     for _ in range(calls):
@@ -119,7 +123,18 @@ def _profile(compiled, state, batches, scan, outdir, top):
   if not found:
     print(f"--profile: no perfetto trace under {outdir}")
     return
-  with gzip.open(found[-1], "rt") as f:
+  summarize_trace(found[-1], hlo, calls * scan, top)
+
+
+def summarize_trace(trace_path, hlo_text, updates, top=40):
+  """Prints device time per network module and per kernel (ms per update) from a perfetto trace
+  (`jax.profiler.trace(..., create_perfetto_trace=True)`) of `updates` updates. Kernels are mapped to
+  modules through the compiled HLO's op_name metadata (`hlo_text`, "" for none): "sa2 bwd" is a kernel
+  whose ops come from PointNet2Seg/sa2 under a transpose (the backward pass)."""
+  import gzip
+  group = _hlo_groups(hlo_text)
+  opener = gzip.open if str(trace_path).endswith(".gz") else open
+  with opener(trace_path, "rt") as f:
     trace = json.load(f)
   events = trace["traceEvents"] if isinstance(trace, dict) else trace
   procs = {e["pid"]: e.get("args", {}).get("name", "") for e in events
@@ -134,7 +149,6 @@ def _profile(compiled, state, batches, scan, outdir, top):
     t = d.setdefault(name, [0.0, 0, e.get("name", "?")])
     t[0] += float(e["dur"])
     t[1] += 1
-  updates = calls * scan
   has_gpu = any("gpu" in p.lower() for p in per_proc)
   for proc, d in per_proc.items():
     if has_gpu and "gpu" not in proc.lower():
@@ -153,7 +167,7 @@ def _profile(compiled, state, batches, scan, outdir, top):
     for name, (us, cnt, kname) in sorted(d.items(), key=lambda kv: -kv[1][0])[:top]:
       print(f"| {us / 1e3 / updates:.4f} | {us / max(total, 1e-9):.1%} | {cnt / updates:.1f} | "
             f"{group(name) or '-'} | {name[:40]} | {kname[:60]} |")
-  print(f"--profile: trace {found[-1]}")
+  print(f"--profile: trace {trace_path}")
 
 
 def _bench_one(cfg, out_dim, mode, b, n, scan, repeats, profile=None):
@@ -243,6 +257,20 @@ def _write_json(path, obj):
 
 def main(argv):
   del argv
+  if _SUMMARIZE.value:
+    import gzip
+    hlo = ""
+    if _SUMMARIZE_HLO.value:
+      opener = gzip.open if _SUMMARIZE_HLO.value.endswith(".gz") else open
+      with opener(_SUMMARIZE_HLO.value, "rt") as f:
+        hlo = f.read()
+    summarize_trace(_SUMMARIZE.value, hlo, _SUMMARIZE_UPDATES.value, _PROFILE_TOP.value)
+    return
+  if _PROFILE.value and "xla_gpu_enable_command_buffer" not in os.environ.get("XLA_FLAGS", ""):
+    # One CUDA graph per step would hide every kernel from the trace: profile without them (the
+    # whole run then measures without command buffers; its updates/s is not the headline figure).
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                               " --xla_gpu_enable_command_buffer=").strip()
   cfg = pointnet2.PRESETS[_PRESET.value]
   if _NORM.value is not None:
     cfg = cfg.replace(norm=_NORM.value)
