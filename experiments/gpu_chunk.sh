@@ -54,6 +54,9 @@ chunk() {
     export PYTHONPATH="$PWD"
   fi
   export PYTHONUNBUFFERED=1
+  # XLA's compiled executables persist in an ignored folder: a second chunk on the same warm machine
+  # (whose ignored data/ and runs/ also stay) then skips the epoch and evaluation compiles.
+  export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$PWD/.jax_cache}
   if [ -d "carry/ckpt_$TAG" ]; then
     "$PY" -m experiments.chunk unpack --src="carry/ckpt_$TAG" --workdir="$WORKDIR" || exit 1
   else
