@@ -8,6 +8,7 @@ r"""One GPU call for the fused SA MLP + max kernels (dense6d_jax.models._fused_m
       [--triton_python=/path/to/python-with-triton]  #   (+ compile it for sm_90 with that Triton:
                                                      #   shared memory / registers / spills)
   CPU smoke test: --kernel_impl=interpret --g_scale=0.001 --repeats=2
+  --first_channels=6: the first Dense layer on chip, as PointNet2Seg's SA1 runs it (x of 6 channels)
 
 (a) pallas vs xla values and every gradient at ToolFlowNet sizes (SA1: G = 16000, K = 64, widths
     64 -> 64 -> 128; SA2: G = 4000, K = 64, 128 -> 128 -> 256), max abs / max rel errors. Both sides
@@ -56,6 +57,9 @@ _KIMPL = flags.DEFINE_string("kernel_impl", "pallas", "impl under test (interpre
 _G_SCALE = flags.DEFINE_float("g_scale", 1.0, "scale the number of centres G (CPU smoke tests)")
 _BUDGET = flags.DEFINE_float("sweep_budget_s", 130.0, "wall-clock budget of the whole sweep")
 _CFG_LIMIT = flags.DEFINE_float("config_limit_s", 12.0, "per-config limit (compile + timing)")
+_FIRST = flags.DEFINE_integer("first_channels", 0, "> 0: the first Dense layer on chip "
+                              "(grouped_mlp_max first=(W0, b0)) with an input of this many channels, "
+                              "as PointNet2Seg's SA1 runs it (6: one-hot classes + relative position)")
 _MAX_CONFIGS = flags.DEFINE_integer("max_configs", 0, "sweep at most this many configs per level "
                                     "(0: all candidates)")
 
@@ -63,7 +67,18 @@ SIZES = {"sa1": (16000, 64, (64, 64, 128)), "sa2": (4000, 64, (128, 128, 256))}
 
 
 def _problem(g, k, widths, seed=0):
-  return fm.random_problem(g, k, widths, seed)
+  """(h0, norms, denses, cotangent); with --first_channels C: (x (G, K, C), norms, (denses, (W0, b0)),
+  cotangent), the first layer's input and params riding in the third argument (so every function
+  below differentiates them too)."""
+  h0, n, d, cot = fm.random_problem(g, k, widths, seed)
+  c = _FIRST.value
+  if not c:
+    return h0, n, d, cot
+  rng = np.random.default_rng(seed + 1)
+  x = jnp.asarray(rng.normal(size=(g, k, c)), jnp.float32)
+  w0 = jnp.asarray(rng.normal(size=(c, widths[0])) / np.sqrt(c), jnp.float32)
+  b0 = jnp.asarray(0.2 * rng.normal(size=widths[0]), jnp.float32)
+  return x, n, (d, (w0, b0)), cot
 
 
 def _k(impl):
@@ -72,6 +87,9 @@ def _k(impl):
 
 def _fns(impl, kc=None):
   def fwd(h0, n, d):
+    if _FIRST.value:
+      d, first = d
+      return fm.grouped_mlp_max(h0, n, d, first=first, impl=impl, kernel_config=kc)
     return fm.grouped_mlp_max(h0, n, d, impl=impl, kernel_config=kc)
 
   def fwd_bwd(h0, n, d, cot):
@@ -132,8 +150,10 @@ def _worst_rel(got, ref):
 
 
 def _names(nl):
-  return (["out", "dh0"] + [f"{k}{i}" for i in range(nl) for k in ("dscale", "dbias")]
-          + [f"{k}{i + 1}" for i in range(nl) for k in ("dW", "db")])
+  first = ["dW0", "db0"] if _FIRST.value else []
+  return (["out", "dx (0: data)" if _FIRST.value else "dh0"]
+          + [f"{k}{i}" for i in range(nl) for k in ("dscale", "dbias")]
+          + [f"{k}{i + 1}" for i in range(nl) for k in ("dW", "db")] + first)
 
 
 def _short(kc: fm.KernelConfig, k: int) -> str:
@@ -343,15 +363,21 @@ def lower_only(name, g, k, widths, triton_python):
     return res
 
   f32 = jnp.float32
-  h0 = jax.ShapeDtypeStruct((g, k, widths[0]), f32)
+  h0 = jax.ShapeDtypeStruct((g, k, _FIRST.value or widths[0]), f32)
   norms = [(jax.ShapeDtypeStruct((a,), f32),) * 2 for a in widths[:-1]]
   denses = [(jax.ShapeDtypeStruct((a, b), f32), jax.ShapeDtypeStruct((b,), f32))
             for a, b in zip(widths[:-1], widths[1:])]
+  if _FIRST.value:
+    denses = (denses, (jax.ShapeDtypeStruct((_FIRST.value, widths[0]), f32),
+                       jax.ShapeDtypeStruct((widths[0],), f32)))
   print(f"\n== {name}: G = {g}, K = {k}, widths {widths}: lowering for CUDA", flush=True)
   tmp = tempfile.mkdtemp(prefix=f"fused_{name}_")
   jobs = []
   for i, kc in enumerate(fm.candidate_configs(widths, k)):
     def fwd(h, n, d, kc=kc):
+      if _FIRST.value:
+        d, first = d
+        return fm.grouped_mlp_max(h, n, d, first=first, impl="pallas", kernel_config=kc)
       return fm.grouped_mlp_max(h, n, d, impl="pallas", kernel_config=kc)
 
     def fwd_bwd(h, n, d):
