@@ -296,6 +296,9 @@ def candidate_configs(widths: Sequence[int], k: int) -> tuple[KernelConfig, ...]
     base = KernelConfig(fwd_tile=t(128), fwd_warps=4, bwd_tile=t(64), bwd_warps=4,
                         col_block=min(128, cl), reload_h0=True)
     cands = [base,
+             # Session 4, Triton 3.9 for sm_90 on the CPU: with the first layer on chip (the network's
+             # SA1) the default's wgrad kernel spills 96 B; with 8 warps none of the kernels spills.
+             base.replace(wgrad_warps=8),
              base.replace(bwd_warps=8, reload_h0=False),
              base.replace(col_block=min(64, cl)),
              base.replace(bwd_tile=t(128)),
