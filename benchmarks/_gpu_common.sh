@@ -1,7 +1,9 @@
 # Sourced by the one-call GPU scripts (gpu_suite.sh, gpu_sim_sweep.sh, gpu_kernels.sh): sets OUT (default
 # ./gpu_out), installs the carried MuJoCo wheels from .whl/ into .site/ (unless NO_WHEELS is set), records
 # the card and jax version in $OUT/gpu.txt, and defines `part NAME TIMEOUT_S CMD...`, which runs CMD with its
-# own timeout, logs it to $OUT/NAME.log and prints its exit status and seconds.
+# own timeout, logs it to $OUT/NAME.log and prints its exit status and seconds, and `pack_out PROFDIR`, which
+# leaves at most a few files in $OUT (what comes back is at most 8): the logs in logs.tgz, and a
+# bench_backbone --profile trace and HLO from PROFDIR as bb_trace.json.gz / bb_step_hlo.txt.gz.
 OUT=${OUT:-./gpu_out}; mkdir -p "$OUT"; OUT=$(cd "$OUT" && pwd)
 export PYTHONUNBUFFERED=1
 if [ -z "${NO_WHEELS:-}" ] && ls .whl/*.whl >/dev/null 2>&1; then
@@ -14,4 +16,10 @@ part() {  # part NAME TIMEOUT_S CMD...
   local t0=$SECONDS
   timeout "$t" "$@" > "$OUT/$name.log" 2>&1
   echo "[$name] rc=$? ${SECONDS}s total, part $((SECONDS - t0))s"
+}
+pack_out() {  # pack_out PROFDIR
+  cp "$1"/plugins/profile/*/*perfetto_trace.json.gz "$OUT/bb_trace.json.gz" 2>/dev/null
+  mv "$1/step_hlo.txt.gz" "$OUT/bb_step_hlo.txt.gz" 2>/dev/null
+  rm -rf "$1"
+  tar czf "$OUT/logs.tgz" -C "$OUT" $(cd "$OUT" && ls *.log gpu.txt) && (cd "$OUT" && rm -f *.log gpu.txt)
 }

@@ -22,9 +22,5 @@ part sim864 ${T5:-130} python -m experiments.bench_sim --preset=gpu --dims=6 --b
   --searches=grid --settle_steps=40 --loop_envs=4 --repeats=2 --nobreakdown
 part walls ${T6:-80} python -m experiments.check_pbf_kernels_gpu --batches=1024 --repeats=5 --pallas_walls \
   --wall_blocks=128,64,256 --wall_warps=4,8
-# What comes back is at most 8 files: the logs in one archive, the trace and the HLO beside it.
-cp "$OUT"/prof/plugins/profile/*/*perfetto_trace.json.gz "$OUT/bb_trace.json.gz" 2>/dev/null
-mv "$OUT/prof/step_hlo.txt.gz" "$OUT/bb_step_hlo.txt.gz" 2>/dev/null
-rm -rf "$OUT/prof"
 grep -h "success rate\|env-steps/s\|SUMMARY\|BEST\|updates/s\|^|" "$OUT"/*.log 2>/dev/null | cut -c1-170 | head -120
-tar czf "$OUT/logs.tgz" -C "$OUT" $(cd "$OUT" && ls *.log gpu.txt) && (cd "$OUT" && rm -f *.log gpu.txt)
+pack_out "$OUT/prof"

@@ -6,8 +6,8 @@
 #   bb_first  bench_backbone --fused (default: SA1's first Dense on chip)
 #   bb_h0     bench_backbone --fused --nofused_first_layer (the session-3 path: h0 in HBM)
 #   torch     benchmarks.torch_pointnet2, same architecture, same call
-#   prof      bench_backbone --fused --profile with XLA's command buffers off, so the trace names each
-#             kernel (with them on, one CUDA graph hides them all); its updates/s is not the headline
+#   prof      bench_backbone --fused --profile (it turns XLA's command buffers off, so the trace names each
+#             kernel: with them on, one CUDA graph hides them all); its updates/s is not the headline
 #   sim1024   bench_sim at 1024 envs x 864 particles, kernels=auto (Pallas), pair_chunk=16 default
 #   chunk1    experiments/gpu_chunk.sh rp_dense, 1 seed, a short budget: demo collection at paper scale,
 #             epoch compile, updates/s inside the trainer, one evaluation of 25 episodes (eval_every=3);
@@ -21,7 +21,7 @@ BB="python -m experiments.bench_backbone --modes precomputed --out_dims 3 --repe
 part bb_first ${T1:-50} $BB
 part bb_h0 ${T2:-50} $BB --nofused_first_layer
 part torch ${T3:-35} python -m benchmarks.torch_pointnet2 --tf32 --precompute --out_dims 3
-XLA_FLAGS="--xla_gpu_enable_command_buffer=" part prof ${T4:-50} $BB --repeats 1 --profile "$OUT/prof" \
+part prof ${T4:-50} $BB --repeats 1 --profile "$OUT/prof" \
   --profile_top 60
 part sim1024 ${T5:-75} python -m experiments.bench_sim --preset=gpu --dims=6 --batches=1024 --searches=grid \
   --settle_steps=40 --loop_envs=0 --repeats=2 --nobreakdown
@@ -32,10 +32,7 @@ part chunk1 ${T6:-180} bash experiments/gpu_chunk.sh rp_dense 1 ${B6:-120} 0 --s
 part train3 ${T7:-125} timeout --signal=INT --kill-after=10 ${T7:-115} python -m experiments.train --preset=paper \
   --head=rp_dense --workdir=runs/probe3 --set num_seeds=3 --set max_train_seconds=${B7:-85} \
   --set eval_every=0 --set log_every=1 "${EXTRA[@]}"
-cp "$OUT"/prof/plugins/profile/*/*perfetto_trace.json.gz "$OUT/bb_trace.json.gz" 2>/dev/null
-mv "$OUT/prof/step_hlo.txt.gz" "$OUT/bb_step_hlo.txt.gz" 2>/dev/null
-rm -rf "$OUT/prof"
 grep -h "env-steps/s\|updates/s\|compiled\|collected\|eval\|chunk result\|^| 3 \|^| [0-9.]* | [0-9.]*% | [a-z]" \
   "$OUT"/*.log 2>/dev/null | cut -c1-190 | head -100
-tar czf "$OUT/logs.tgz" -C "$OUT" $(cd "$OUT" && ls *.log gpu.txt) && (cd "$OUT" && rm -f *.log gpu.txt)
+pack_out "$OUT/prof"
 ls -la "$OUT" "$OUT"/ckpt_* 2>/dev/null

@@ -71,14 +71,18 @@ def _problem(g, k, widths, seed=0):
   cotangent), the first layer's input and params riding in the third argument (so every function
   below differentiates them too)."""
   h0, n, d, cot = fm.random_problem(g, k, widths, seed)
-  c = _FIRST.value
-  if not c:
+  if not _FIRST.value:
     return h0, n, d, cot
-  rng = np.random.default_rng(seed + 1)
-  x = jnp.asarray(rng.normal(size=(g, k, c)), jnp.float32)
-  w0 = jnp.asarray(rng.normal(size=(c, widths[0])) / np.sqrt(c), jnp.float32)
-  b0 = jnp.asarray(0.2 * rng.normal(size=widths[0]), jnp.float32)
+  x, w0, b0 = fm.random_first_layer(g, k, _FIRST.value, widths[0], seed + 1)
   return x, n, (d, (w0, b0)), cot
+
+
+def _grouped(h0, n, d, impl, kc):
+  """grouped_mlp_max on a `_problem`'s arguments (with --first_channels, d = (denses, first))."""
+  if _FIRST.value:
+    d, first = d
+    return fm.grouped_mlp_max(h0, n, d, first=first, impl=impl, kernel_config=kc)
+  return fm.grouped_mlp_max(h0, n, d, impl=impl, kernel_config=kc)
 
 
 def _k(impl):
@@ -87,10 +91,7 @@ def _k(impl):
 
 def _fns(impl, kc=None):
   def fwd(h0, n, d):
-    if _FIRST.value:
-      d, first = d
-      return fm.grouped_mlp_max(h0, n, d, first=first, impl=impl, kernel_config=kc)
-    return fm.grouped_mlp_max(h0, n, d, impl=impl, kernel_config=kc)
+    return _grouped(h0, n, d, impl, kc)
 
   def fwd_bwd(h0, n, d, cot):
     out, vjp = jax.vjp(fwd, h0, n, d)
@@ -375,10 +376,7 @@ def lower_only(name, g, k, widths, triton_python):
   jobs = []
   for i, kc in enumerate(fm.candidate_configs(widths, k)):
     def fwd(h, n, d, kc=kc):
-      if _FIRST.value:
-        d, first = d
-        return fm.grouped_mlp_max(h, n, d, first=first, impl="pallas", kernel_config=kc)
-      return fm.grouped_mlp_max(h, n, d, impl="pallas", kernel_config=kc)
+      return _grouped(h, n, d, "pallas", kc)
 
     def fwd_bwd(h, n, d):
       out, vjp = jax.vjp(fwd, h, n, d)

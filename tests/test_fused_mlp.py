@@ -138,11 +138,8 @@ def test_ties_duplicated_rows():
 
 
 def _first_problem(g, k, widths, cx, seed):
-  h0, norms, denses, cot = _problem(g, k, widths, seed)
-  rng = np.random.default_rng(seed + 100)
-  x = jnp.asarray(rng.normal(size=(g, k, cx)), jnp.float32)
-  w0 = jnp.asarray(rng.normal(size=(cx, widths[0])) / np.sqrt(cx), jnp.float32)
-  b0 = jnp.asarray(0.2 * rng.normal(size=widths[0]), jnp.float32)
+  _, norms, denses, cot = _problem(g, k, widths, seed)
+  x, w0, b0 = fm.random_first_layer(g, k, cx, widths[0], seed + 100)
   return x, w0, b0, norms, denses, cot
 
 

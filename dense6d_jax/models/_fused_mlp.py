@@ -708,7 +708,6 @@ def _pallas_bwd(h0, norms, denses, first, arg, gout, eps, kc: KernelConfig, inte
   gout = gout.astype(jnp.float32)
   hp, argp = _pad_rows(h0, gp), _pad_rows(arg, gp)
   goutp = _pad_rows(gout, gp)   # zero cotangent on padding rows: they contribute nothing
-  first = tuple(first)
   flat = _flat_params(norms, denses)
   dd = _dot_dtype(kc)
   in_specs = [_full_spec(hp.shape), _full_spec(goutp.shape), _full_spec(argp.shape)]
@@ -842,6 +841,17 @@ def random_problem(g: int, k: int, widths: Sequence[int], seed: int = 0, dup_fro
   return jnp.asarray(h0), tuple(norms), tuple(denses), cot
 
 
+def random_first_layer(g: int, k: int, cx: int, c0: int, seed: int = 0):
+  """A random input and first Dense layer for `grouped_mlp_max(..., first=)`: (x (G, K, Cx),
+  kernel (Cx, C0) of unit gain, bias (C0,)), float32."""
+  import numpy as np
+  rng = np.random.default_rng(seed)
+  x = jnp.asarray(rng.normal(size=(g, k, cx)), jnp.float32)
+  w0 = jnp.asarray(rng.normal(size=(cx, c0)) / np.sqrt(cx), jnp.float32)
+  b0 = jnp.asarray(0.2 * rng.normal(size=c0), jnp.float32)
+  return x, w0, b0
+
+
 def lower_for_cuda(fn, *args, device_kind: str = "NVIDIA H100 80GB HBM3"):
   """Lower `jax.jit(fn)(*args)` for CUDA without a GPU (jax.export), Pallas -> Triton IR included.
 
@@ -945,5 +955,4 @@ def grouped_mlp_max(h0: jax.Array, norms, denses, *, first=None, eps: float = 1e
     cp = max(MIN_FIRST_CHANNELS, 1 << (cx - 1).bit_length())
     h0 = jnp.pad(h0, ((0, 0), (0, 0), (0, cp - cx)))
     fp = (jnp.pad(w0, ((0, cp - cx), (0, 0))), b0)
-  out = _fused(h0, norms, denses, fp, float(eps), kc, impl == "interpret")
-  return out
+  return _fused(h0, norms, denses, fp, float(eps), kc, impl == "interpret")
