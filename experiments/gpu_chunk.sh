@@ -24,6 +24,10 @@
 # pack per call; a paper-scale seed's checkpoint packs to ~15 MiB, three seeds to ~45 MiB (too big to carry
 # beside .whl/: train one seed per work directory, FIRST_SEED = 0, 1, 2). What comes back from $OUT is at
 # most 8 files: the pack may use 7 (parts of <= 15 MiB + manifest), the log is the 8th.
+# The demos are collected (and fingerprinted) before training, in their own process: COLLECT_XLA_FLAGS=...
+# applies to that process only. If they differ from the work directory's record the chunk stops, unless
+# ON_MISMATCH=restart (the old work directory is moved aside and training starts from epoch 0); then
+# RECOLLECT_XLA_FLAGS=... collects once more under those flags and prints how far the two collections are apart.
 # Stop when the log's last line says "complete: True": then the final evaluation is in
 # runs/table1_paper/<tag>/summary.json (also inside the pack).
 
@@ -61,6 +65,31 @@ chunk() {
     "$PY" -m experiments.chunk unpack --src="carry/ckpt_$TAG" --workdir="$WORKDIR" || exit 1
   else
     echo "no carry/ckpt_$TAG: starting $WORKDIR from scratch"
+  fi
+  # The demos are re-collected on each machine: collect them here (a separate process, so that
+  # COLLECT_XLA_FLAGS touch only the collection) and check them against the work directory's record.
+  local trainargs=(--preset="$PRESET" --head="$HEAD" --workdir="$WORKDIR" --set num_seeds="$SEEDS" --set seed="$SEED")
+  local t1=$SECONDS
+  XLA_FLAGS="${COLLECT_XLA_FLAGS:-} ${XLA_FLAGS:-}" "$PY" -m experiments.train "${trainargs[@]}" "$@" --check_dataset
+  local crc=$?
+  echo "== dataset check exit status $crc after $(( SECONDS - t1 ))s (COLLECT_XLA_FLAGS='${COLLECT_XLA_FLAGS:-}')"
+  if [ $crc = 3 ] && [ "${ON_MISMATCH:-stop}" = restart ]; then
+    local stamp; stamp=$(date -u +%Y%m%dT%H%M%S)
+    echo "== ON_MISMATCH=restart: $WORKDIR -> $WORKDIR.mismatch_$stamp; training starts from epoch 0 on this machine's demos"
+    mv "$WORKDIR" "$WORKDIR.mismatch_$stamp" || exit 1
+    if [ -n "${RECOLLECT_XLA_FLAGS:-}" ]; then
+      # Collect again under other flags (e.g. deterministic ops), keeping the first collection aside
+      # to print how far the two are apart; later chunks must then pass COLLECT_XLA_FLAGS the same.
+      local ds; ds=$(sed -n 's/^DATASET_CHECK .*"path": "\([^"]*\)".*/\1/p' "$LOG" | tail -1)
+      mv "$ds" "$ds.first_$stamp" || exit 1
+      t1=$SECONDS
+      XLA_FLAGS="$RECOLLECT_XLA_FLAGS ${XLA_FLAGS:-}" "$PY" -m experiments.train "${trainargs[@]}" "$@" \
+          --check_dataset --compare_to="$ds.first_$stamp"
+      echo "== re-collection under XLA_FLAGS='$RECOLLECT_XLA_FLAGS': exit status $? after $(( SECONDS - t1 ))s"
+    fi
+  elif [ $crc != 0 ]; then
+    echo "== the dataset check failed (exit $crc): not training (ON_MISMATCH=restart starts the run afresh)"
+    exit $crc
   fi
   local t0=$SECONDS
   timeout --signal=INT --kill-after=20 "$HARD" "$PY" -m experiments.train --preset="$PRESET" --head="$HEAD" \

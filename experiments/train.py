@@ -12,6 +12,13 @@ directory resumes from its latest checkpoint; a work directory of another config
 "complete": false) and says so; the same command again continues it. Exit status: 0 on success (also when
 stopped on the time budget), 1 on bad input (unknown head, missing or malformed dataset, work directory of another config)
 or a diverged (non-finite) loss, with the reason on stderr.
+
+`--check_dataset` trains nothing: it loads the config's dataset (collecting it if absent), prints its
+fingerprint and per-array hashes as one `DATASET_CHECK {json}` line and compares them with the work
+directory's `dataset.json` (the demos its checkpoints were trained on): exit 0 when they match or the work
+directory has no record, 3 when they differ (naming the arrays). `--compare_to=PATH` adds, per array, the
+largest absolute difference from another dataset directory. The GPU chunks run it before resuming, since
+the demos are re-collected on every machine.
 """
 
 from __future__ import annotations
@@ -28,6 +35,10 @@ def parse_args(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
                  "(default: the preset's)")
   p.add_argument("--preset", default="quick", help="config preset: paper, quick, test (default: quick)")
   p.add_argument("--workdir", default=None, help="work directory (default: runs/<preset>_<head>_s<seed>)")
+  p.add_argument("--check_dataset", action="store_true", help="collect/load and fingerprint the dataset, "
+                 "compare it with the work directory's record, train nothing (exit 0 same, 3 different)")
+  p.add_argument("--compare_to", default=None, metavar="PATH", help="with --check_dataset: also print each "
+                 "array's largest absolute difference from the dataset at PATH")
   p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
   args, rest = p.parse_known_args(argv)
   overrides = list(args.set)
@@ -60,6 +71,8 @@ def main(argv: list[str] | None = None) -> int:
   from dense6d_jax.train import loop
   from dense6d_jax.train.checkpoint import WorkdirError
   try:
+    if args.check_dataset:
+      return check_dataset(config, workdir, args.compare_to)
     summary = loop.train_and_evaluate(config, workdir)
   except (ValueError, DatasetError, WorkdirError, loop.TrainingDiverged, FileNotFoundError) as e:
     print(f"error: {e}", file=sys.stderr)
@@ -74,6 +87,34 @@ def main(argv: list[str] | None = None) -> int:
     print(f"success rate {summary['success']} | performance {summary['performance']} "
           f"({config.num_eval} held-out configs, epoch {summary['epoch']}) | workdir {workdir}")
   return 0
+
+
+def check_dataset(config, workdir: str, compare_to: str | None) -> int:
+  """`--check_dataset`: 0 when the dataset matches the work directory's record (or there is none), 3 if not."""
+  import json
+  import time
+  from pathlib import Path
+  from dense6d_jax.data import dataset as dataset_lib
+  from dense6d_jax.train import loop
+  t0 = time.perf_counter()
+  ds = loop.get_dataset(config)
+  record = loop.dataset_record(ds)
+  out = {"path": record["path"], "sha256": record["sha256"], "arrays": record["arrays"],
+         "seconds": round(time.perf_counter() - t0, 1)}
+  f = Path(workdir) / loop.DATASET_FILE
+  rc = 0
+  if f.is_file():
+    same, differ = loop.compare_dataset_record(json.loads(f.read_text()), record)
+    out.update(workdir_record=str(f), same=same, differ=differ)
+    rc = 0 if same else 3
+  if compare_to:
+    out["max_abs_diff"] = loop.dataset_differences(ds, dataset_lib.load(compare_to))
+    out["compare_to"] = compare_to
+  print("DATASET_CHECK " + json.dumps(out, sort_keys=True), flush=True)
+  if rc:
+    print(f"the dataset {record['path']} differs from the one recorded in {f}: arrays {', '.join(differ) or '?'}",
+          file=sys.stderr)
+  return rc
 
 
 if __name__ == "__main__":

@@ -118,11 +118,45 @@ def test_resume_on_other_demos_is_refused(tmp_path):
       loop.dataset_fingerprint(dataset.load(ds_path))
   again = synthetic_dataset(tmp_path / "again")  # the same demos written again (another `created` date)
   assert loop.dataset_fingerprint(dataset.load(again)) == loop.dataset_fingerprint(dataset.load(ds_path))
+  record = json.loads((tmp_path / "run" / loop.DATASET_FILE).read_text())
+  assert record["arrays"] == loop.dataset_array_hashes(dataset.load(ds_path))
+  assert "train/points" in record["arrays"] and "eval/" in " ".join(record["arrays"])
   synthetic_dataset(ds_path, seed=1, overwrite=True)  # "re-collected", other demos
   from dense6d_jax.train._inputs import DataError
-  with pytest.raises(DataError, match=r"is not the one the checkpoints in .* were trained on .*refusing to "
-                                      r"resume from epoch 1"):
+  with pytest.raises(DataError, match=r"is not the one the checkpoints in .* were trained on .*arrays that "
+                                      r"differ: .*train/points.*refusing to resume from epoch 1"):
     loop.train_and_evaluate(dataclasses.replace(cfg, epochs=2), tmp_path / "run", log=quiet)
+
+
+def test_check_dataset_cli_names_the_arrays_that_differ(tmp_path, capsys):
+  from experiments import train as train_cli
+  ds_path = synthetic_dataset(tmp_path / "ds")
+  cfg = synthetic_config(ds_path, epochs=1)
+  ckpt_lib.claim_workdir(tmp_path / "run", cfg)
+  ds = dataset.load(ds_path)
+  loop.check_dataset_fingerprint(tmp_path / "run", ds, loop.dataset_fingerprint(ds), 0, quiet)
+  argv = ["--preset=test", f"--workdir={tmp_path}/run", f"--set=dataset={ds_path}", "--set=collect=False",
+          "--check_dataset"]
+
+  def check(*extra):
+    rc = train_cli.main(argv + list(extra))
+    out, err = capsys.readouterr()
+    line = next(l for l in out.splitlines() if l.startswith("DATASET_CHECK "))
+    return rc, json.loads(line[len("DATASET_CHECK "):]), err
+
+  rc, out, _ = check()
+  assert rc == 0 and out["same"] is True and out["differ"] == [] and out["sha256"] == loop.dataset_fingerprint(ds)
+  other = synthetic_dataset(tmp_path / "other", seed=1)
+  rc, out, _ = check(f"--compare_to={other}")
+  assert rc == 0 and out["max_abs_diff"]["train/points"] > 0 and out["max_abs_diff"]["eval/" +
+      next(k.split("/", 1)[1] for k in out["arrays"] if k.startswith("eval/"))] >= 0
+  assert loop.dataset_differences(ds, ds) == {k: 0.0 for k in out["arrays"]}
+  synthetic_dataset(ds_path, seed=1, overwrite=True)
+  rc, out, err = check()
+  assert rc == 3 and out["same"] is False and "train/points" in out["differ"]
+  assert "differs from the one recorded" in err and "train/points" in err
+  assert not (tmp_path / "run" / ckpt_lib.CHECKPOINT_DIR).exists() or not ckpt_lib.Checkpointer(
+      tmp_path / "run").all_epochs()  # it trained nothing
 
 
 def test_workdir_of_another_config_says_what_differs(tmp_path):
