@@ -9,6 +9,15 @@ Each head trains all its seeds in one job (`jax.vmap` over seeds, config field `
 `results/table1.md` (train loss, test loss, success, percentage as mean +- standard error over seeds,
 beside the paper's numbers, with the command, hardware, jax version and date) and `results/fig4.png`.
 Both are written atomically.
+
+  python -m experiments.table1 --preset=paper --seeds=3 --assemble   # train nothing: tabulate finished runs
+
+`--assemble` builds the table from runs trained elsewhere (e.g. in chunks on a borrowed GPU by
+`experiments/gpu_chunk.sh`, whose packs are unpacked under --workdir): a head's seeds either in one vmapped
+job `<head>/` or one per work directory, `<head>/` (seed 0), `<head>_s1/`, `<head>_s2/`, ... Each run's stored
+config must equal the preset's (+ --set) up to head, seed, num_seeds and the resumable fields; runs not
+finished are listed under the table with the epoch they reached. The hardware line names the cards the
+runs were trained on.
 """
 
 from __future__ import annotations
@@ -85,6 +94,82 @@ def render_table(summaries: dict[str, dict], command: str, hardware: dict, confi
   return "\n".join(lines)
 
 
+def find_seed_runs(root: Path, head: str, seeds: Sequence[int]) -> dict[int, tuple[Path, int]]:
+  """{seed: (work directory, index of the seed in its summary/config)} for the requested seeds of `head`,
+  from `<root>/<head>` (a vmapped job or seed 0 alone) and `<root>/<head>_s<k>` (gpu_chunk.sh's tags)."""
+  import json
+  from dense6d_jax.train import checkpoint as ckpt_lib
+  found: dict[int, tuple[Path, int]] = {}
+  dirs = [root / head] + sorted(root.glob(f"{head}_s*"))
+  for d in dirs:
+    cfg = ckpt_lib.read_config(d) if d.is_dir() else None
+    if cfg is None or cfg.head != head:
+      continue
+    for i, seed in enumerate(cfg.seeds):
+      if seed in seeds and seed not in found:
+        found[seed] = (d, i)
+  return found
+
+
+def assemble(root: Path, heads: Sequence[str], seeds: Sequence[int], base) -> tuple[dict, list[str], dict]:
+  """(summaries of the finished heads, pending lines, training hardware) from finished runs under `root`.
+
+  A head counts as finished when every requested seed has a complete summary (its final evaluation).
+  Raises ValueError naming the run whose config differs from `base` (besides head/seed/num_seeds and the
+  resumable fields) or when the finished runs were trained on different demos.
+  """
+  import dataclasses
+  import json
+  from dense6d_jax.train import checkpoint as ckpt_lib, config as config_lib, loop
+  summaries, pending = {}, []
+  devices, jaxes, backends, datasets = set(), set(), set(), {}
+  for head in heads:
+    found = find_seed_runs(root, head, seeds)
+    missing = [s for s in seeds if s not in found]
+    per_seed, waiting = {}, []
+    for seed, (d, i) in sorted(found.items()):
+      cfg = ckpt_lib.read_config(d)
+      want = dataclasses.replace(base, head=head, seed=cfg.seed, num_seeds=cfg.num_seeds)
+      diff = config_lib.diff(cfg, want)
+      if diff:
+        raise ValueError(f"{d} holds a run of another config than --preset/--set ask for: " + ", ".join(
+            f"{k}: stored {a!r} != requested {b!r}" for k, (a, b) in sorted(diff.items())))
+      f = d / loop.SUMMARY_FILE
+      summ = json.loads(f.read_text()) if f.is_file() else {}
+      if not summ.get("complete", "train_loss" in summ) or "train_loss" not in summ:
+        waiting.append(f"seed {seed} at epoch {summ.get('epoch', 0)}/{cfg.epochs} in {d}")
+        continue
+      per_seed[seed] = (summ, i)
+    if missing or waiting:
+      what = waiting + ([f"seed(s) {missing} not started"] if missing else [])
+      pending.append(f"{head} ({'; '.join(what)})")
+      continue
+    merged = {"head": head, "seeds": list(seeds), "epoch": [], "dirs": []}
+    for key in COLUMNS:
+      merged[key] = []
+    for seed in seeds:
+      summ, i = per_seed[seed]
+      merged["epoch"].append(int(summ["epoch"]))
+      merged["dirs"].append(str(found[seed][0]))
+      for key in COLUMNS:
+        if key in summ:
+          merged[key].append(float(summ[key][i]))
+      hw = summ.get("hardware", {})
+      devices.update(hw.get("devices", []))
+      jaxes.add(hw.get("jax", "?"))
+      backends.add(hw.get("backend", "?"))
+      datasets.setdefault(summ.get("dataset_sha256"), []).append(f"{head} seed {seed}")
+    merged["epoch"] = merged["epoch"][0] if len(set(merged["epoch"])) == 1 else merged["epoch"]
+    summaries[head] = {k: v for k, v in merged.items() if v != []}
+  if len(datasets) > 1:
+    raise ValueError("the finished runs were trained on different demo datasets: " + "; ".join(
+        f"sha256 {str(k)[:16]}...: {', '.join(v)}" for k, v in datasets.items()))
+  hardware = {"backend": "/".join(sorted(backends)) or "?", "devices": sorted(devices) or ["?"],
+              "num_devices": 1, "jax": "/".join(sorted(jaxes)) or "?",
+              "dataset_sha256": next(iter(datasets), None)}
+  return summaries, pending, hardware
+
+
 def plot_fig4(summaries: dict[str, dict], path: Path, caption: str = "") -> None:
   """Bar chart of success per method (ours with SE error bars, the paper's beside), written atomically.
 
@@ -140,6 +225,8 @@ def main(argv: list[str] | None = None) -> int:
   p.add_argument("--results", default="results", help="where table1.md and fig4.png go")
   p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                  help="config override applied to every head")
+  p.add_argument("--assemble", action="store_true", help="train nothing: tabulate the finished runs under "
+                 "--workdir (one vmapped job per head, or one work directory per seed: <head>, <head>_s1, ...)")
   args = p.parse_args(argv)
   heads = [h.strip() for h in args.heads.split(",") if h.strip()]
   unknown = [h for h in heads if h not in PAPER]
@@ -171,6 +258,27 @@ def main(argv: list[str] | None = None) -> int:
   from dense6d_jax.train.checkpoint import write_text_atomic
   results = Path(args.results)
   summaries = {}
+  if args.assemble:
+    try:
+      summaries, pending, trained_on = assemble(root, heads, list(range(base.seed, base.seed + args.seeds)), base)
+    except ValueError as e:
+      print(f"error: {e}", file=sys.stderr)
+      return 1
+    for line in pending:
+      print(f"not finished: {line}", flush=True)
+    if not summaries:
+      print(f"error: no head has finished all {args.seeds} seed(s) under {root}; nothing written", file=sys.stderr)
+      return 1
+    hw_line = {**trained_on, "cpu": f"{hw['cpu']} (tabulated there; the runs' own host CPUs are in their "
+               "summary.json)", "cpu_count": hw["cpu_count"]}
+    config_line += (f"; trained on {', '.join(trained_on['devices'])} (jax {trained_on['jax']}), demos sha256 "
+                    f"{str(trained_on['dataset_sha256'])[:16]}... for every run; tabulated from {root}")
+    write_text_atomic(results / "table1.md", render_table(summaries, command.strip(), hw_line, config_line,
+                                                          pending))
+    plot_fig4(summaries, results / "fig4.png", fig_caption(command.strip(), hw_line, base))
+    print(f"wrote {results / 'table1.md'} and {results / 'fig4.png'} ({len(summaries)}/{len(heads)} methods)",
+          flush=True)
+    return 0
   for head in heads:
     cfg = config_lib.apply_overrides(base, [f"head={head}"])
     print(f"===== {head}: {args.seeds} seed(s) in {root / head}", flush=True)

@@ -57,3 +57,49 @@ def test_a_head_stopped_on_its_time_budget_ends_the_call_and_resumes(tmp_path, c
   assert table1.main(base) == 0
   md = (tmp_path / "results" / "table1.md").read_text()
   assert "| RP-Dense |" in md and "Not finished" not in md and "'rp_dense': 3" in md
+
+
+def test_assemble_tabulates_per_seed_and_vmapped_runs_and_lists_the_rest(tmp_path, capsys):
+  """--assemble trains nothing: RP-Dense's seeds in two work directories (gpu_chunk.sh's layout), flow's in
+  one vmapped job; SFP-Dense's seed 1 stopped on its budget and LWP-Dense never started are listed."""
+  import dataclasses
+  import json
+  from dense6d_jax.train import loop
+  from test_train import quiet, synthetic_config
+  ds = synthetic_dataset(tmp_path / "ds")
+  runs = tmp_path / "runs"
+  cfg = synthetic_config(ds, epochs=2)
+
+  def train(head, tag, seed, num_seeds=1, **kw):
+    return loop.train_and_evaluate(dataclasses.replace(cfg, head=head, seed=seed, num_seeds=num_seeds, **kw),
+                                   runs / tag, log=quiet)
+
+  rp0, rp1 = train("rp_dense", "rp_dense", 0), train("rp_dense", "rp_dense_s1", 1)
+  fl = train("flow", "flow", 0, num_seeds=2)
+  train("sfp_dense", "sfp_dense", 0)
+  assert train("sfp_dense", "sfp_dense_s1", 1, max_train_seconds=1e-3)["complete"] is False
+  argv = ["--preset=test", "--heads=rp_dense,flow,sfp_dense,lwp_dense", "--seeds=2", f"--workdir={runs}",
+          f"--results={tmp_path}/results", f"--set=dataset={ds}", "--set=collect=False", "--set=num_eval=0",
+          f"--set=num_points={N}", "--set=batch_size=4", "--set=epochs=2", "--assemble"]
+  before = sorted(p.name for p in runs.iterdir())
+  assert table1.main(argv) == 0
+  out = capsys.readouterr().out
+  assert sorted(p.name for p in runs.iterdir()) == before  # nothing trained, no work directory made
+  assert "sfp_dense (seed 1 at epoch 1/2 in" in out and "lwp_dense (seed(s) [1, 0] not started)" not in out
+  assert "lwp_dense (seed(s) [0, 1] not started)" in out
+  md = (tmp_path / "results" / "table1.md").read_text()
+  cell = lambda v: "{:.4f} ± {:.4f}".format(*table1.mean_se(v))
+  assert f"| RP-Dense | {cell([rp0['train_loss'][0], rp1['train_loss'][0]])} | " \
+         f"{cell([rp0['test_loss'][0], rp1['test_loss'][0]])} |" in md
+  assert f"| ToolFlowNet | {cell(fl['train_loss'])} | {cell(fl['test_loss'])} |" in md
+  assert "SFP-Dense |" not in md and "Not finished (yet): sfp_dense" in md and "lwp_dense" in md
+  from dense6d_jax.data import dataset as dataset_lib
+  assert "trained on cpu" in md and f"demos sha256 {loop.dataset_fingerprint(dataset_lib.load(ds))[:16]}" in md
+  assert (tmp_path / "results" / "fig4.png").read_bytes()[:4] == b"\x89PNG"
+
+  # A run of another config under the root is named, not averaged in.
+  json_cfg = json.loads((runs / "rp_dense_s1" / "config.json").read_text())
+  (runs / "rp_dense_s1" / "config.json").write_text(json.dumps({**json_cfg, "lr": 0.5}))
+  assert table1.main(argv) == 1
+  err = capsys.readouterr().err
+  assert "rp_dense_s1 holds a run of another config" in err and "lr: stored 0.5 != requested 0.001" in err
