@@ -20,9 +20,11 @@
 #                python -m experiments.chunk unpack --src=carry/ckpt_rp_dense --workdir=runs/table1_paper/rp_dense
 #                (the last line is optional: a local copy to evaluate or inspect; `carry/` stays as it is)
 #   next call:   the same command again, with carry [".whl", "carry/ckpt_rp_dense"]
-# Sizes: the working tree that travels must stay under 64 MiB, and .whl/ is ~32 MB of it, so carry one
-# pack per call; a paper-scale seed's checkpoint packs to ~15 MiB, three seeds to ~45 MiB (too big to carry
-# beside .whl/: train one seed per work directory, FIRST_SEED = 0, 1, 2). What comes back from $OUT is at
+# Sizes: the working tree that travels must stay under 64 MiB. .whl/ holds only the wheels training needs
+# (mujoco, mujoco-core, mujoco-mjx, trimesh: 17.9 MB; the rendering ones, mujoco-studio, its wasm, pyopengl,
+# glfw and websockets, are kept in .whl_render/ and not carried), so carry one pack per call: a paper-scale
+# seed's checkpoint packs to ~15 MiB, two seeds (SEEDS=2) to ~30 MiB, three to ~45 MiB (too big beside
+# .whl/ and the repo). What comes back from $OUT is at
 # most 8 files: the pack may use 7 (parts of <= 15 MiB + manifest), the log is the 8th.
 # The demos are collected (and fingerprinted) before training, in their own process: COLLECT_XLA_FLAGS=...
 # applies to that process only. If they differ from the work directory's record the chunk stops, unless
@@ -54,6 +56,7 @@ chunk() {
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null || true
   if [ -z "${NO_WHEELS:-}" ]; then
     python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$PWD/.site" .whl/*.whl && export PYTHONPATH="$PWD/.site:$PWD" || exit 1
+    python3 -c "import mujoco, mujoco.mjx" 2>/dev/null || { echo "== import mujoco.mjx fails with the wheels in .whl/ ($(ls .whl | tr '\n' ' ')): carry the full set (BUILD_NOTES 'Dependencies')"; exit 1; }
   else
     export PYTHONPATH="$PWD"
   fi
@@ -70,7 +73,8 @@ chunk() {
   # COLLECT_XLA_FLAGS touch only the collection) and check them against the work directory's record.
   local trainargs=(--preset="$PRESET" --head="$HEAD" --workdir="$WORKDIR" --set num_seeds="$SEEDS" --set seed="$SEED")
   local t1=$SECONDS
-  XLA_FLAGS="${COLLECT_XLA_FLAGS:-} ${XLA_FLAGS:-}" "$PY" -m experiments.train "${trainargs[@]}" "$@" --check_dataset
+  xflags() { local f="$*"; f="${f#"${f%%[! ]*}"}"; echo "${f%"${f##*[! ]}"}"; }  # trimmed: XLA reads " " as a file name
+  XLA_FLAGS=$(xflags "${COLLECT_XLA_FLAGS:-}" "${XLA_FLAGS:-}") "$PY" -m experiments.train "${trainargs[@]}" "$@" --check_dataset
   local crc=$?
   echo "== dataset check exit status $crc after $(( SECONDS - t1 ))s (COLLECT_XLA_FLAGS='${COLLECT_XLA_FLAGS:-}')"
   if [ $crc = 3 ] && [ "${ON_MISMATCH:-stop}" = restart ]; then
@@ -83,7 +87,7 @@ chunk() {
       local ds; ds=$(sed -n 's/^DATASET_CHECK .*"path": "\([^"]*\)".*/\1/p' "$LOG" | tail -1)
       mv "$ds" "$ds.first_$stamp" || exit 1
       t1=$SECONDS
-      XLA_FLAGS="$RECOLLECT_XLA_FLAGS ${XLA_FLAGS:-}" "$PY" -m experiments.train "${trainargs[@]}" "$@" \
+      XLA_FLAGS=$(xflags "$RECOLLECT_XLA_FLAGS" "${XLA_FLAGS:-}") "$PY" -m experiments.train "${trainargs[@]}" "$@" \
           --check_dataset --compare_to="$ds.first_$stamp"
       echo "== re-collection under XLA_FLAGS='$RECOLLECT_XLA_FLAGS': exit status $? after $(( SECONDS - t1 ))s"
     fi
