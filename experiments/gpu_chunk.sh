@@ -4,14 +4,16 @@
 #
 #   bash experiments/gpu_chunk.sh HEAD SEEDS BUDGET_S [FIRST_SEED] [--set key=value ...]
 #
-# e.g. `bash experiments/gpu_chunk.sh rp_dense 1 480` (head rp_dense, 1 seed, stop training within 480 s).
+# e.g. `bash experiments/gpu_chunk.sh rp_dense 1 480` (head rp_dense, 1 seed, done training 480 s after the
+# chunk started: the wheels, the unpack and the demo check come out of BUDGET_S, training gets the rest).
 # Steps: install the carried wheels (.whl/) -> unpack carry/ckpt_<tag>/ into the work directory if it is
-# there -> `python -m experiments.train --preset=paper --head=HEAD --set num_seeds=SEEDS --set seed=FIRST_SEED
-# --set max_train_seconds=BUDGET_S` (re-collects the demos from the same seeds, ~30 s, and refuses to resume
-# if they differ from the checkpoint's) -> pack the latest checkpoint into $OUT/ckpt_<tag>/ -> log to
-# $OUT/<tag>.log. <tag> is HEAD, or HEAD_s<FIRST_SEED> when FIRST_SEED is not 0; the work directory is
-# runs/table1_paper/<tag>. Training is hard-stopped (SIGINT) at BUDGET_S + 60 s, and the pack runs anyway,
-# so keep BUDGET_S <= ~500 for the 600 s command limit (pip ~10 s, imports ~10 s, pack ~2 s).
+# there -> collect (or find on disk) the demos and check them against the work directory's record (a fresh
+# machine: ~80 s) -> `python -m experiments.train --preset=paper --head=HEAD --set num_seeds=SEEDS --set
+# seed=FIRST_SEED --set max_train_seconds=LEFT` with LEFT = what the steps before left of BUDGET_S -> pack
+# the latest checkpoint into $OUT/ckpt_<tag>/ -> log to $OUT/<tag>.log. <tag> is HEAD, or HEAD_s<FIRST_SEED>
+# when FIRST_SEED is not 0; the work directory is runs/table1_paper/<tag>. Training is hard-stopped (SIGINT)
+# at LEFT + 60 s, and the pack runs anyway, so keep BUDGET_S <= ~560 for the 600 s command limit (pack and
+# the final evaluation's overrun ~10-30 s). Several runs in one call: experiments/gpu_queue.sh.
 #
 # Bringing the checkpoint back for the next call (lead's machine, in the repo root):
 #   once:        mkdir -p carry && echo /carry/ >> .git/info/exclude
@@ -48,17 +50,19 @@ PY=${PY:-python3}
 WORKDIR=${WORKROOT:-runs/table1_$PRESET}/$TAG
 OUTROOT=${OUT:-out}
 mkdir -p "$OUTROOT"
-LOG=$OUTROOT/$TAG.log
-HARD=$(( ${BUDGET%.*} + 60 ))
+LOG=${CHUNK_LOG:-$OUTROOT/$TAG.log}  # CHUNK_LOG: append to this file instead (experiments/gpu_queue.sh)
 
 chunk() {
+  local tstart=$SECONDS
   echo "== gpu_chunk preset=$PRESET $HEAD seeds=$SEEDS first_seed=$SEED budget=${BUDGET}s tag=$TAG workdir=$WORKDIR $(date -u +%FT%TZ)"
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null || true
-  if [ -z "${NO_WHEELS:-}" ]; then
-    python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$PWD/.site" .whl/*.whl && export PYTHONPATH="$PWD/.site:$PWD" || exit 1
+  if [ -z "${NO_WHEELS:-}" ] && PYTHONPATH="$PWD/.site" python3 -c "import mujoco.mjx" 2>/dev/null; then
+    export PYTHONPATH="$PWD/.site:$PWD${PYTHONPATH:+:$PYTHONPATH}"  # installed by an earlier chunk on this machine
+  elif [ -z "${NO_WHEELS:-}" ]; then
+    python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$PWD/.site" .whl/*.whl && export PYTHONPATH="$PWD/.site:$PWD${PYTHONPATH:+:$PYTHONPATH}" || exit 1
     python3 -c "import mujoco, mujoco.mjx" 2>/dev/null || { echo "== import mujoco.mjx fails with the wheels in .whl/ ($(ls .whl | tr '\n' ' ')): carry the full set (BUILD_NOTES 'Dependencies')"; exit 1; }
   else
-    export PYTHONPATH="$PWD"
+    export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
   fi
   export PYTHONUNBUFFERED=1
   # XLA's compiled executables persist in an ignored folder: a second chunk on the same warm machine
@@ -96,9 +100,16 @@ chunk() {
     exit $crc
   fi
   local t0=$SECONDS
-  timeout --signal=INT --kill-after=20 "$HARD" "$PY" -m experiments.train --preset="$PRESET" --head="$HEAD" \
-      --workdir="$WORKDIR" --set num_seeds="$SEEDS" --set seed="$SEED" --set max_train_seconds="$BUDGET" "$@"
-  local rc=$?
+  local left=$(( ${BUDGET%.*} - (SECONDS - tstart) ))  # what the wheels, unpack and demo check left of BUDGET_S
+  local rc=0
+  if [ "$left" -lt 60 ]; then
+    echo "== only ${left}s of the ${BUDGET}s budget left after the demo check: not training"
+  else
+    echo "== training with max_train_seconds=$left (of BUDGET_S=$BUDGET)"
+    timeout --signal=INT --kill-after=20 $(( left + 60 )) "$PY" -m experiments.train --preset="$PRESET" --head="$HEAD" \
+        --workdir="$WORKDIR" --set num_seeds="$SEEDS" --set seed="$SEED" --set max_train_seconds="$left" "$@"
+    rc=$?
+  fi
   echo "== experiments.train exit status $rc after $(( SECONDS - t0 ))s"
   "$PY" -m experiments.chunk pack --workdir="$WORKDIR" --out="$OUTROOT/ckpt_$TAG" --name="$TAG" --max_files=7 || exit 1
   "$PY" - "$WORKDIR" "$OUTROOT/ckpt_$TAG" <<'EOF'
@@ -117,4 +128,4 @@ EOF
   return $rc
 }
 
-chunk "$@" 2>&1 | tee "$LOG"
+chunk "$@" 2>&1 | tee -a "$LOG"

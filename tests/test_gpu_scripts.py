@@ -1,0 +1,49 @@
+"""experiments/gpu_queue.sh + gpu_chunk.sh end to end on the CPU (the `test` preset): two runs in one call,
+their packs, a complete run skipped, a budget too small to start one, and the tabulation of the result."""
+
+import json
+import os
+import subprocess
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _queue(cwd: Path, out: Path, *args: str) -> str:
+  env = dict(os.environ, PRESET="test", NO_WHEELS="1", PY="python", OUT=str(out), PYTHONPATH=str(REPO),
+             JAX_COMPILATION_CACHE_DIR=str(cwd / ".jax_cache"))
+  proc = subprocess.run(["bash", str(REPO / "experiments" / "gpu_queue.sh"), *args], cwd=cwd, env=env,
+                        capture_output=True, text=True, timeout=600)
+  assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+  return (out / "queue.log").read_text()
+
+
+@pytest.mark.slow
+def test_queue_runs_chunks_in_order_and_skips_complete_ones(tmp_path):
+  out = tmp_path / "out"
+  log = _queue(tmp_path, out, "400", "flow:1:0", "flow:2:1", "--", "--set", "epochs=2")
+  for tag, seeds in (("flow", [0]), ("flow_s1", [1, 2])):
+    manifest = json.loads((out / f"ckpt_{tag}" / f"{tag}.manifest.json").read_text())
+    assert manifest["complete"] is True and manifest["epoch"] == 2
+    summary = json.loads((tmp_path / "runs" / "table1_test" / tag / "summary.json").read_text())
+    assert summary["complete"] and summary["seeds"] == seeds
+  assert "== training with max_train_seconds=" in log and "flow_s1: " in log
+  assert sorted(p.name for p in out.iterdir()) == ["ckpt_flow", "ckpt_flow_s1", "queue.log"]  # one log
+
+  # The packs carried back: both complete, so a second call skips them; a run that cannot get
+  # MIN_RUN_S seconds is not started.
+  (tmp_path / "carry").mkdir()
+  for tag in ("flow", "flow_s1"):
+    os.rename(out / f"ckpt_{tag}", tmp_path / "carry" / f"ckpt_{tag}")
+  log = _queue(tmp_path, out, "100", "flow:1:0", "flow:2:1", "rp_dense:1:0")
+  assert "flow is complete already: skipped" in log and "flow_s1 is complete already: skipped" in log
+  assert "rp_dense and the rest wait for the next call" in log and not (out / "ckpt_rp_dense").exists()
+
+  from experiments import table1
+  assert table1.main(["--preset=test", "--seeds=3", "--heads=flow", "--assemble", "--set=epochs=2",
+                      f"--workdir={tmp_path}/runs/table1_test",
+                      f"--results={tmp_path}/results"]) == 0
+  md = (tmp_path / "results" / "table1.md").read_text()
+  assert "| ToolFlowNet |" in md and "{'flow': [0, 1, 2]}" in md
