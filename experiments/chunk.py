@@ -13,7 +13,17 @@ device call.
 
 `unpack` checks every part and the whole stream against the manifest, extracts into a temporary directory
 beside `--workdir` and renames it into place (nothing half-written), refusing to replace a work directory
-that already holds a newer epoch. Exit status 0, or 1 with the reason on stderr.
+that already holds a newer epoch.
+
+  python -m experiments.chunk record --src=carry/ckpt_rp_dense --dest=results/runs/table1_paper
+
+`record` verifies a pack the same way and keeps its small files only (config.json, metrics.jsonl,
+summary.json, dataset.json, eval_*.json; no checkpoint) plus its manifest as `pack.manifest.json`, in
+`<dest>/<name>/`, atomically, refusing to replace a record of a newer epoch. Committed, these records are
+the run's lasting trace in the repository: `python -m experiments.table1 --assemble --workdir=<dest>`
+tabulates them, and `experiments/gpu_queue.sh` / `gpu_chunk.sh` read a complete one as "this run is done"
+(so a finished run is never restarted from scratch on a machine that lacks its pack).
+Exit status 0, or 1 with the reason on stderr.
 """
 
 from __future__ import annotations
@@ -292,6 +302,44 @@ def unpack(src: str | os.PathLike, workdir: str | os.PathLike, *, name: str | No
   return manifest
 
 
+RECORD_MANIFEST = "pack.manifest.json"
+
+
+def record(src: str | os.PathLike, dest: str | os.PathLike, *, name: str | None = None) -> Path:
+  """Verifies the pack in `src` and writes its top-level files + manifest to `dest/<name>/` (atomically).
+
+  Raises:
+    ChunkError: a bad pack, or `dest/<name>` already records a newer epoch.
+  """
+  src, dest = Path(src), Path(dest)
+  manifest = verify(src, name)
+  stem = manifest.get("name") or Path(manifest["workdir"]).name
+  if not _NAME_OK.match(stem):
+    raise ChunkError(f"the pack's name {stem!r} is not a plain file name")
+  target = dest / stem
+  old = target / RECORD_MANIFEST
+  if old.is_file() and int(json.loads(old.read_text()).get("epoch", -1)) > int(manifest["epoch"]):
+    raise ChunkError(f"{target} records epoch {json.loads(old.read_text())['epoch']}, newer than the pack's "
+                     f"{manifest['epoch']}: not replaced")
+  dest.mkdir(parents=True, exist_ok=True)
+  tmp = dest / f".{stem}.record-{uuid.uuid4().hex[:8]}"
+  tmp.mkdir()
+  try:
+    reader = _PartReader([src / p["file"] for p in manifest["parts"]])
+    with tarfile.open(fileobj=io.BufferedReader(reader, 1 << 20), mode="r|") as tar:
+      for member in tar:
+        if member.isfile() and "/" not in member.name.strip("./") and member.name.endswith((".json", ".jsonl")):
+          tar.extract(member, tmp, filter="data")
+    if not (tmp / "config.json").is_file():
+      raise ChunkError(f"the pack in {src} holds no config.json")
+    write_text_atomic(tmp / RECORD_MANIFEST, json.dumps(manifest, indent=1) + "\n")
+    replace_dir(tmp, target)
+  finally:
+    if tmp.exists():
+      shutil.rmtree(tmp, ignore_errors=True)
+  return target
+
+
 # ------------------------------------------------------------------------------------------------ CLI
 
 def main(argv: list[str] | None = None) -> int:
@@ -309,9 +357,18 @@ def main(argv: list[str] | None = None) -> int:
   up.add_argument("--src", required=True, help="directory holding the parts and the manifest")
   up.add_argument("--workdir", required=True)
   up.add_argument("--name", default=None, help="which manifest, when --src holds several")
+  rc = sub.add_parser("record", help="a pack's small files (no checkpoint) -> <dest>/<name>/, to commit")
+  rc.add_argument("--src", required=True, help="directory holding the parts and the manifest")
+  rc.add_argument("--dest", required=True, help="root of the records, e.g. results/runs/table1_paper")
+  rc.add_argument("--name", default=None, help="which manifest, when --src holds several")
   args = p.parse_args(argv)
   try:
-    if args.cmd == "pack":
+    if args.cmd == "record":
+      t = record(args.src, args.dest, name=args.name)
+      m = json.loads((t / RECORD_MANIFEST).read_text())
+      print(f"recorded epoch {m['epoch']} (complete: {m['complete']}) of {m['workdir']} in {t}: "
+            f"{', '.join(sorted(q.name for q in t.iterdir()))}")
+    elif args.cmd == "pack":
       m = pack(args.workdir, args.out, name=args.name, part_bytes=int(args.part_mib * MiB),
                max_files=args.max_files, max_bytes=int(args.max_mib * MiB))
       print(f"packed epoch {m['epoch']} of {args.workdir} (complete: {m['complete']}) into {args.out}: "

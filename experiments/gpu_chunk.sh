@@ -33,7 +33,9 @@
 # ON_MISMATCH=restart (the old work directory is moved aside and training starts from epoch 0); then
 # RECOLLECT_XLA_FLAGS=... collects once more under those flags and prints how far the two collections are apart.
 # Stop when the log's last line says "complete: True": then the final evaluation is in
-# runs/table1_paper/<tag>/summary.json (also inside the pack).
+# runs/table1_paper/<tag>/summary.json (also inside the pack). Record every returned pack in the repo
+# (`python -m experiments.chunk record --src=carry/ckpt_<tag> --dest=results/runs/table1_paper`, then
+# commit): a run whose record says complete is not started again (RECORDS=... to look elsewhere).
 
 set -uo pipefail
 if [ $# -lt 3 ]; then
@@ -68,6 +70,15 @@ chunk() {
   # XLA's compiled executables persist in an ignored folder: a second chunk on the same warm machine
   # (whose ignored data/ and runs/ also stay) then skips the epoch and evaluation compiles.
   export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$PWD/.jax_cache}
+  local rec=${RECORDS:-results/runs/table1_$PRESET}/$TAG/pack.manifest.json
+  if [ ! -d "carry/ckpt_$TAG" ] && [ -f "$rec" ] && python3 -c 'import json,sys; sys.exit(0 if json.load(open(sys.argv[1])).get("complete") else 1)' "$rec"; then
+    echo "== $TAG is complete (recorded in $rec): nothing to train; not restarting it from scratch"
+    exit 0
+  fi
+  if [ ! -d "carry/ckpt_$TAG" ] && [ -f "$rec" ] && [ -z "${FROM_SCRATCH:-}" ] && [ ! -d "$WORKDIR/checkpoints" ]; then
+    echo "== $TAG is recorded at epoch $(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["epoch"])' "$rec") in $rec, but carry/ckpt_$TAG is absent: carry its pack (FROM_SCRATCH=1 starts it over)"
+    exit 1
+  fi
   if [ -d "carry/ckpt_$TAG" ]; then
     "$PY" -m experiments.chunk unpack --src="carry/ckpt_$TAG" --workdir="$WORKDIR" || exit 1
   else

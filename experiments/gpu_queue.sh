@@ -5,7 +5,8 @@
 #   RUN = HEAD:SEEDS[:FIRST_SEED]     e.g. bash experiments/gpu_queue.sh 560 rp_dense:1:0 rp_dense:2:1
 #
 # Each run is one `experiments/gpu_chunk.sh HEAD SEEDS LEFT FIRST_SEED` with LEFT = what the runs before it
-# left of TOTAL_S. A run whose pack (in carry/ckpt_<tag>/ or already in $OUT) says complete is skipped; the
+# left of TOTAL_S. A run whose pack (in carry/ckpt_<tag>/, already in $OUT, or its committed record in
+# results/runs/table1_<preset>/<tag>/) says complete is skipped; the
 # queue goes on to the next run only when the current one completed, so one call never leaves a run behind
 # half-started. All output goes to $OUT/queue.log (one file, so the packs can use the other 7 of the 8
 # files a call brings back); a run is not started when its pack could not come back (file count) or when
@@ -25,6 +26,7 @@ OUTROOT=${OUT:-out}
 mkdir -p "$OUTROOT"
 export CHUNK_LOG=$OUTROOT/queue.log
 MIN_RUN=${MIN_RUN_S:-150}
+RECORDS=${RECORDS:-results/runs/table1_${PRESET:-paper}}  # committed records (experiments.chunk record)
 PACK_MIB_PER_SEED=${PACK_MIB_PER_SEED:-15.3}  # a paper-scale seed's pack (BUILD_NOTES "Chunked training")
 start=$SECONDS
 say() { echo "== gpu_queue: $*" | tee -a "$CHUNK_LOG"; }
@@ -42,7 +44,7 @@ for run in "${RUNS[@]}"; do
     say "bad run '$run' (HEAD:SEEDS[:FIRST_SEED])"; exit 2
   fi
   tag=$head; [ "$first" != 0 ] && tag=${head}_s${first}
-  if complete "carry/ckpt_$tag" || complete "$OUTROOT/ckpt_$tag"; then
+  if complete "carry/ckpt_$tag" || complete "$OUTROOT/ckpt_$tag" || complete "$RECORDS/$tag"; then
     say "$tag is complete already: skipped"; continue
   fi
   left=$(( TOTAL - (SECONDS - start) ))

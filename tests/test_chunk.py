@@ -99,3 +99,27 @@ def test_too_big_a_pack_is_refused_saying_how_big(chunked, tmp_path, capsys):
   assert "the limit is 8 files and 0.1 MiB in all" in err and "MiB stream" in err
   with pytest.raises(chunk.ChunkError, match="holds no checkpoint"):
     chunk.pack(tmp_path, tmp_path / "c")
+
+
+def test_record_keeps_the_small_files_and_refuses_an_older_epoch(chunked, tmp_path, capsys):
+  cfg, straight, work = chunked
+  out = tmp_path / "OUT" / "ckpt_rp_dense"
+  assert chunk.main(["pack", f"--workdir={work}", f"--out={out}"]) == 0
+  dest = tmp_path / "results" / "runs"
+  assert chunk.main(["record", f"--src={out}", f"--dest={dest}"]) == 0
+  assert "recorded epoch 2 (complete: False)" in capsys.readouterr().out
+  rec = dest / "rp_dense"
+  names = sorted(p.name for p in rec.iterdir())
+  assert names == sorted(["config.json", loop.DATASET_FILE, "metrics.jsonl", chunk.RECORD_MANIFEST, "summary.json"])
+  for f in ("config.json", "summary.json", "metrics.jsonl"):
+    assert (rec / f).read_bytes() == (work / f).read_bytes()
+  assert json.loads((rec / chunk.RECORD_MANIFEST).read_text()) == json.loads(
+      (out / "rp_dense.manifest.json").read_text())
+  assert ckpt_lib.read_config(rec) == ckpt_lib.read_config(work)  # what --assemble reads
+  assert not [p for p in dest.iterdir() if p.name.startswith(".")]
+
+  # A newer record is not replaced by an older pack.
+  newer = json.loads((rec / chunk.RECORD_MANIFEST).read_text())
+  (rec / chunk.RECORD_MANIFEST).write_text(json.dumps({**newer, "epoch": 3}))
+  assert chunk.main(["record", f"--src={out}", f"--dest={dest}"]) == 1
+  assert "records epoch 3, newer than the pack's 2" in capsys.readouterr().err

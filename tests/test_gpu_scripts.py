@@ -32,18 +32,26 @@ def test_queue_runs_chunks_in_order_and_skips_complete_ones(tmp_path):
   assert "== training with max_train_seconds=" in log and "flow_s1: " in log
   assert sorted(p.name for p in out.iterdir()) == ["ckpt_flow", "ckpt_flow_s1", "queue.log"]  # one log
 
-  # The packs carried back: both complete, so a second call skips them; a run that cannot get
-  # MIN_RUN_S seconds is not started.
-  (tmp_path / "carry").mkdir()
+  # The packs recorded in the repository (experiments.chunk record) and not carried: a second call skips
+  # both runs instead of restarting them from scratch; a run that cannot get MIN_RUN_S seconds is not started.
+  from experiments import chunk, table1
+  records = tmp_path / "results" / "runs" / "table1_test"
   for tag in ("flow", "flow_s1"):
-    os.rename(out / f"ckpt_{tag}", tmp_path / "carry" / f"ckpt_{tag}")
+    assert chunk.main(["record", f"--src={out}/ckpt_{tag}", f"--dest={records}"]) == 0
+  for p in sorted(out.rglob("*"), reverse=True):
+    p.rmdir() if p.is_dir() else p.unlink()
   log = _queue(tmp_path, out, "100", "flow:1:0", "flow:2:1", "rp_dense:1:0")
   assert "flow is complete already: skipped" in log and "flow_s1 is complete already: skipped" in log
   assert "rp_dense and the rest wait for the next call" in log and not (out / "ckpt_rp_dense").exists()
 
-  from experiments import table1
+  env = dict(os.environ, PRESET="test", NO_WHEELS="1", PY="python", OUT=str(out), PYTHONPATH=str(REPO))
+  proc = subprocess.run(["bash", str(REPO / "experiments" / "gpu_chunk.sh"), "flow", "2", "300", "1"], cwd=tmp_path,
+                        env=env, capture_output=True, text=True, timeout=120)
+  assert proc.returncode == 0 and "flow_s1 is complete (recorded in" in proc.stdout
+  assert not (out / "ckpt_flow_s1").exists()  # nothing trained, nothing packed
+
+  # Tabulated from the committed records alone (no checkpoint, no work directory).
   assert table1.main(["--preset=test", "--seeds=3", "--heads=flow", "--assemble", "--set=epochs=2",
-                      f"--workdir={tmp_path}/runs/table1_test",
-                      f"--results={tmp_path}/results"]) == 0
-  md = (tmp_path / "results" / "table1.md").read_text()
+                      f"--workdir={records}", f"--results={tmp_path}/tables"]) == 0
+  md = (tmp_path / "tables" / "table1.md").read_text()
   assert "| ToolFlowNet |" in md and "{'flow': [0, 1, 2]}" in md
