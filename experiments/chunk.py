@@ -23,6 +23,16 @@ summary.json, dataset.json, eval_*.json; no checkpoint) plus its manifest as `pa
 the run's lasting trace in the repository: `python -m experiments.table1 --assemble --workdir=<dest>`
 tabulates them, and `experiments/gpu_queue.sh` / `gpu_chunk.sh` read a complete one as "this run is done"
 (so a finished run is never restarted from scratch on a machine that lacks its pack).
+
+  python -m experiments.chunk cache-save --cache=.jax_cache --out=$OUT/jax_cache.tar [--max_mib=12]
+  python -m experiments.chunk cache-load --src=carry/jax_cache.tar --cache=.jax_cache
+
+JAX's persistent compilation cache (`JAX_COMPILATION_CACHE_DIR`) carried to the next machine: a fresh one
+otherwise recompiles the demo rollout, the epoch and the evaluation (~2.5 min on an H200). `cache-save`
+writes the cache's files as one tar (atomically) with a manifest inside, or writes nothing and says so when
+it would exceed --max_mib; `cache-load` extracts it into an empty or missing cache directory (entries already
+there are kept). JAX keys each entry by the program, the jax version, the device kind and the flags, so on
+another card the entries are simply not used.
 Exit status 0, or 1 with the reason on stderr.
 """
 
@@ -340,6 +350,41 @@ def record(src: str | os.PathLike, dest: str | os.PathLike, *, name: str | None 
   return target
 
 
+def cache_save(cache: str | os.PathLike, out: str | os.PathLike, max_bytes: int) -> dict | None:
+  """Tars the files of the compilation cache `cache` into `out` (atomically); None when there are none or
+  the tar would exceed `max_bytes` (nothing written). Returns {"files", "bytes"}."""
+  cache, out = Path(cache), Path(out)
+  files = sorted(f for f in cache.rglob("*") if f.is_file()) if cache.is_dir() else []
+  total = sum(f.stat().st_size for f in files)
+  if not files or total + 512 * (2 * len(files) + 4) > max_bytes:
+    return None
+  out.parent.mkdir(parents=True, exist_ok=True)
+  tmp = out.parent / f".{out.name}.{uuid.uuid4().hex[:8]}"
+  try:
+    with tarfile.open(tmp, "w") as tar:
+      for f in files:
+        tar.add(f, arcname=str(f.relative_to(cache)), recursive=False)
+    os.replace(tmp, out)
+  finally:
+    if tmp.exists():
+      tmp.unlink()
+  return {"files": len(files), "bytes": out.stat().st_size}
+
+
+def cache_load(src: str | os.PathLike, cache: str | os.PathLike) -> int:
+  """Extracts the tar `src` into the cache directory `cache`, keeping entries already there; returns the
+  number of files added."""
+  src, cache = Path(src), Path(cache)
+  cache.mkdir(parents=True, exist_ok=True)
+  added = 0
+  with tarfile.open(src, "r") as tar:
+    for member in tar:
+      if member.isfile() and not (cache / member.name).exists():
+        tar.extract(member, cache, filter="data")
+        added += 1
+  return added
+
+
 # ------------------------------------------------------------------------------------------------ CLI
 
 def main(argv: list[str] | None = None) -> int:
@@ -361,9 +406,27 @@ def main(argv: list[str] | None = None) -> int:
   rc.add_argument("--src", required=True, help="directory holding the parts and the manifest")
   rc.add_argument("--dest", required=True, help="root of the records, e.g. results/runs/table1_paper")
   rc.add_argument("--name", default=None, help="which manifest, when --src holds several")
+  cs = sub.add_parser("cache-save", help="the compilation cache -> one tar, if it is small enough")
+  cs.add_argument("--cache", required=True)
+  cs.add_argument("--out", required=True)
+  cs.add_argument("--max_mib", type=float, default=12.0, help="write nothing above this size (default 12)")
+  cl = sub.add_parser("cache-load", help="one tar -> the compilation cache (entries there are kept)")
+  cl.add_argument("--src", required=True)
+  cl.add_argument("--cache", required=True)
   args = p.parse_args(argv)
   try:
-    if args.cmd == "record":
+    if args.cmd == "cache-save":
+      r = cache_save(args.cache, args.out, int(args.max_mib * MiB))
+      if r is None:
+        files = [f for f in Path(args.cache).rglob("*") if f.is_file()] if Path(args.cache).is_dir() else []
+        print(f"compilation cache {args.cache} not saved: {len(files)} file(s), "
+              f"{sum(f.stat().st_size for f in files) / MiB:.1f} MiB (limit {args.max_mib:g} MiB)")
+      else:
+        print(f"saved the compilation cache {args.cache} ({r['files']} files) to {args.out}: {r['bytes'] / MiB:.1f} MiB")
+    elif args.cmd == "cache-load":
+      n = cache_load(args.src, args.cache)
+      print(f"loaded {n} compilation cache file(s) from {args.src} into {args.cache}")
+    elif args.cmd == "record":
       t = record(args.src, args.dest, name=args.name)
       m = json.loads((t / RECORD_MANIFEST).read_text())
       print(f"recorded epoch {m['epoch']} (complete: {m['complete']}) of {m['workdir']} in {t}: "

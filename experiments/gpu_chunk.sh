@@ -36,6 +36,8 @@
 # runs/table1_paper/<tag>/summary.json (also inside the pack). Record every returned pack in the repo
 # (`python -m experiments.chunk record --src=carry/ckpt_<tag> --dest=results/runs/table1_paper`, then
 # commit): a run whose record says complete is not started again (RECORDS=... to look elsewhere).
+# JAX's compilation cache comes back as $OUT/jax_cache.tar when it is <= CACHE_MAX_MIB (12) and a file is
+# left of the 8: carry it as carry/jax_cache.tar and a fresh machine of the same card skips the compiles.
 
 set -uo pipefail
 if [ $# -lt 3 ]; then
@@ -70,6 +72,10 @@ chunk() {
   # XLA's compiled executables persist in an ignored folder: a second chunk on the same warm machine
   # (whose ignored data/ and runs/ also stay) then skips the epoch and evaluation compiles.
   export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$PWD/.jax_cache}
+  # ... and a fresh machine starts from the cache an earlier call brought back (carry/jax_cache.tar).
+  if [ -f carry/jax_cache.tar ]; then
+    "$PY" -m experiments.chunk cache-load --src=carry/jax_cache.tar --cache="$JAX_COMPILATION_CACHE_DIR" || true
+  fi
   local rec=${RECORDS:-results/runs/table1_$PRESET}/$TAG/pack.manifest.json
   if [ ! -d "carry/ckpt_$TAG" ] && [ -f "$rec" ] && python3 -c 'import json,sys; sys.exit(0 if json.load(open(sys.argv[1])).get("complete") else 1)' "$rec"; then
     echo "== $TAG is complete (recorded in $rec): nothing to train; not restarting it from scratch"
@@ -136,7 +142,17 @@ if mib + whl + 4 > 64:
   print(f"WARNING: this pack ({mib:.1f} MiB) + .whl ({whl:.1f} MiB) + the repo exceed the 64 MiB working tree "
         "a call can carry: train fewer seeds per work directory")
 EOF
+  if [ -z "${IN_QUEUE:-}" ]; then save_cache; fi  # gpu_queue.sh saves it once, after its runs
   return $rc
+}
+
+save_cache() {  # the compilation cache into $OUT, when a file is left of the 8 and it is small enough
+  if [ "$(find "$OUTROOT" -type f | wc -l)" -lt 8 ]; then
+    "${PY:-python3}" -m experiments.chunk cache-save --cache="${JAX_COMPILATION_CACHE_DIR:-$PWD/.jax_cache}" \
+        --out="$OUTROOT/jax_cache.tar" --max_mib="${CACHE_MAX_MIB:-12}" || true
+  else
+    echo "== the compilation cache is not saved: \$OUT holds 8 files already"
+  fi
 }
 
 chunk "$@" 2>&1 | tee -a "$LOG"

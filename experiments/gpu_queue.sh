@@ -11,7 +11,8 @@
 # half-started. All output goes to $OUT/queue.log (one file, so the packs can use the other 7 of the 8
 # files a call brings back); a run is not started when its pack could not come back (file count) or when
 # less than MIN_RUN_S (default 150) seconds are left. The --set options after `--` go to every run.
-# Bring each returned $OUT/ckpt_<tag>/ back into carry/ as gpu_chunk.sh says; carry only unfinished ones.
+# Bring each returned $OUT/ckpt_<tag>/ back into carry/ as gpu_chunk.sh says; carry only unfinished ones,
+# and $OUT/jax_cache.tar (if it came: <= CACHE_MAX_MIB) as carry/jax_cache.tar.
 
 set -uo pipefail
 if [ $# -lt 2 ]; then
@@ -24,7 +25,7 @@ while [ $# -gt 0 ] && [ "$1" != -- ]; do RUNS+=("$1"); shift; done
 [ "${1:-}" = -- ] && shift
 OUTROOT=${OUT:-out}
 mkdir -p "$OUTROOT"
-export CHUNK_LOG=$OUTROOT/queue.log
+export CHUNK_LOG=$OUTROOT/queue.log IN_QUEUE=1
 MIN_RUN=${MIN_RUN_S:-150}
 RECORDS=${RECORDS:-results/runs/table1_${PRESET:-paper}}  # committed records (experiments.chunk record)
 PACK_MIB_PER_SEED=${PACK_MIB_PER_SEED:-15.3}  # a paper-scale seed's pack (BUILD_NOTES "Chunked training")
@@ -64,4 +65,9 @@ for run in "${RUNS[@]}"; do
     say "$tag not complete (gpu_chunk exit $rc): the queue stops here"; break
   fi
 done
+if [ "$(find "$OUTROOT" -type f | wc -l)" -lt 8 ]; then  # JAX's compilation cache, for the next machine
+  PYTHONPATH="$PWD/.site:$PWD${PYTHONPATH:+:$PYTHONPATH}" "${PY:-python3}" -m experiments.chunk cache-save \
+      --cache="${JAX_COMPILATION_CACHE_DIR:-$PWD/.jax_cache}" --out="$OUTROOT/jax_cache.tar" \
+      --max_mib="${CACHE_MAX_MIB:-12}" 2>&1 | tee -a "$CHUNK_LOG"
+fi
 say "done after $(( SECONDS - start ))s; packs in $OUTROOT: $(cd "$OUTROOT" && ls -d ckpt_* 2>/dev/null | tr '\n' ' ')"

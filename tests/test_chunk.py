@@ -123,3 +123,26 @@ def test_record_keeps_the_small_files_and_refuses_an_older_epoch(chunked, tmp_pa
   (rec / chunk.RECORD_MANIFEST).write_text(json.dumps({**newer, "epoch": 3}))
   assert chunk.main(["record", f"--src={out}", f"--dest={dest}"]) == 1
   assert "records epoch 3, newer than the pack's 2" in capsys.readouterr().err
+
+
+def test_compilation_cache_round_trip_and_size_limit(tmp_path, capsys):
+  cache = tmp_path / "jax_cache"
+  (cache / "sub").mkdir(parents=True)
+  blobs = {"a-cache": b"x" * 3000, "b-cache": bytes(range(256)) * 40, "sub/c-atime": b"1"}
+  for name, data in blobs.items():
+    (cache / name).write_bytes(data)
+  tar = tmp_path / "OUT" / "jax_cache.tar"
+  assert chunk.main(["cache-save", f"--cache={cache}", f"--out={tar}"]) == 0
+  assert "saved the compilation cache" in capsys.readouterr().out and tar.is_file()
+  fresh = tmp_path / "fresh_cache"
+  (fresh).mkdir()
+  (fresh / "a-cache").write_bytes(b"kept")  # an entry already there is not replaced
+  assert chunk.main(["cache-load", f"--src={tar}", f"--cache={fresh}"]) == 0
+  assert "loaded 2 compilation cache file(s)" in capsys.readouterr().out
+  assert (fresh / "a-cache").read_bytes() == b"kept"
+  assert all((fresh / n).read_bytes() == d for n, d in blobs.items() if n != "a-cache")
+  # Over the limit: nothing written, and it says how big the cache is.
+  big = tmp_path / "OUT" / "big.tar"
+  assert chunk.main(["cache-save", f"--cache={cache}", f"--out={big}", "--max_mib=0.001"]) == 0
+  assert "not saved: 3 file(s)" in capsys.readouterr().out and not big.exists()
+  assert not [p for p in tar.parent.iterdir() if p.name.startswith(".")]
