@@ -12,7 +12,7 @@
 # seed=FIRST_SEED --set max_train_seconds=LEFT` with LEFT = what the steps before left of BUDGET_S -> pack
 # the latest checkpoint into $OUT/ckpt_<tag>/ -> log to $OUT/<tag>.log. <tag> is HEAD, or HEAD_s<FIRST_SEED>
 # when FIRST_SEED is not 0; the work directory is runs/table1_paper/<tag>. Training is hard-stopped (SIGINT)
-# at LEFT + 60 s, and the pack runs anyway, so keep BUDGET_S <= ~560 for the 600 s command limit (pack and
+# at LEFT + 60 s, and the pack runs anyway, so keep BUDGET_S <= ~540 for the 600 s command limit (pack and
 # the final evaluation's overrun ~10-30 s). Several runs in one call: experiments/gpu_queue.sh.
 #
 # Bringing the checkpoint back for the next call (lead's machine, in the repo root):

@@ -2,7 +2,7 @@
 # Several chunked runs in ONE device command, in order, until the time is used (issue #6):
 #
 #   bash experiments/gpu_queue.sh TOTAL_S RUN [RUN ...] [-- --set key=value ...]
-#   RUN = HEAD:SEEDS[:FIRST_SEED]     e.g. bash experiments/gpu_queue.sh 560 rp_dense:1:0 rp_dense:2:1
+#   RUN = HEAD:SEEDS[:FIRST_SEED]     e.g. bash experiments/gpu_queue.sh 540 rp_dense:1:0 rp_dense:2:1
 #
 # Each run is one `experiments/gpu_chunk.sh HEAD SEEDS LEFT FIRST_SEED` with LEFT = what the runs before it
 # left of TOTAL_S. A run whose pack (in carry/ckpt_<tag>/, already in $OUT, or its committed record in
