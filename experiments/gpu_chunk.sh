@@ -85,6 +85,16 @@ chunk() {
     echo "== $TAG is recorded at epoch $(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["epoch"])' "$rec") in $rec, but carry/ckpt_$TAG is absent: carry its pack (FROM_SCRATCH=1 starts it over)"
     exit 1
   fi
+  if [ -d "carry/ckpt_$TAG" ] && [ -f "$rec" ] && [ -z "${FROM_SCRATCH:-}" ]; then
+    python3 - "carry/ckpt_$TAG" "$rec" <<'EOF' || exit 1
+import json, pathlib, sys
+packs = sorted(pathlib.Path(sys.argv[1]).glob("*.manifest.json"))
+have = json.loads(packs[0].read_text())["epoch"] if packs else -1
+want = json.loads(pathlib.Path(sys.argv[2]).read_text())["epoch"]
+if have < want:
+  sys.exit(f"== {sys.argv[1]} holds epoch {have}, but {sys.argv[2]} records epoch {want}: carry the newer pack")
+EOF
+  fi
   if [ -d "carry/ckpt_$TAG" ]; then
     "$PY" -m experiments.chunk unpack --src="carry/ckpt_$TAG" --workdir="$WORKDIR" || exit 1
   else
