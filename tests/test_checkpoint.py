@@ -148,8 +148,9 @@ def test_check_dataset_cli_names_the_arrays_that_differ(tmp_path, capsys):
   assert rc == 0 and out["same"] is True and out["differ"] == [] and out["sha256"] == loop.dataset_fingerprint(ds)
   other = synthetic_dataset(tmp_path / "other", seed=1)
   rc, out, _ = check(f"--compare_to={other}")
-  assert rc == 0 and out["max_abs_diff"]["train/points"] > 0 and out["max_abs_diff"]["eval/" +
-      next(k.split("/", 1)[1] for k in out["arrays"] if k.startswith("eval/"))] >= 0
+  diffs = out["max_abs_diff"]
+  assert rc == 0 and set(diffs) == set(out["arrays"]) and all(isinstance(v, float) for v in diffs.values())
+  assert diffs["train/points"] > 0  # other demos (seed 1), same shapes
   assert loop.dataset_differences(ds, ds) == {k: 0.0 for k in out["arrays"]}
   synthetic_dataset(ds_path, seed=1, overwrite=True)
   rc, out, err = check()
