@@ -89,9 +89,31 @@ def render_table(summaries: dict[str, dict], command: str, hardware: dict, confi
   seeds = {h: s["seeds"] for h, s in summaries.items()}
   lines += ["", f"Seeds per method: {seeds}. Epoch of the evaluated checkpoint: "
             f"{ {h: s['epoch'] for h, s in summaries.items()} }.", ""]
+  lines += per_config_lines(summaries)
   if pending:
     lines += [f"Not finished (yet): {', '.join(pending)}.", ""]
   return "\n".join(lines)
+
+
+def per_config_lines(summaries: dict[str, dict]) -> list[str]:
+  """Markdown: per held-out configuration, how many seeds of each method succeeded (one digit per
+  configuration, in order), and the mean spilled / rejected fractions, for the methods whose summaries hold
+  per-configuration outcomes (`per_config`, recorded since session 5). Empty when none does."""
+  rows = []
+  for head, s in summaries.items():
+    pc = s.get("per_config")
+    if not pc or "success" not in pc:
+      continue
+    succ = np.asarray(pc["success"], np.float64)  # (seeds, configurations)
+    counts = "".join(str(int(c)) if c < 10 else "+" for c in np.round(succ.sum(0)).astype(int))
+    extra = ", ".join(f"{k} {float(np.mean(pc[k])):.3f}" for k in ("spilled", "in_tool", "rejected", "nan_action")
+                       if k in pc)
+    rows.append(f"| {PAPER[head][0]} | `{counts}` | {extra} |")
+  if not rows:
+    return []
+  return ["Per held-out configuration (digit i: how many seeds succeeded on configuration i; means of the "
+          "final water fractions and of the rejection / non-finite-action flags over seeds and configurations):",
+          "", "| method | successes per configuration | final state |", "|---|---|---|", *rows, ""]
 
 
 def find_seed_runs(root: Path, head: str, seeds: Sequence[int]) -> dict[int, tuple[Path, int]]:
@@ -159,6 +181,10 @@ def assemble(root: Path, heads: Sequence[str], seeds: Sequence[int], base) -> tu
       jaxes.add(hw.get("jax", "?"))
       backends.add(hw.get("backend", "?"))
       datasets.setdefault(summ.get("dataset_sha256"), []).append(f"{head} seed {seed}")
+    pcs = [per_seed[seed][0].get("per_config") for seed in seeds]
+    if all(pc and "success" in pc for pc in pcs):  # (seed, configuration) outcomes, for paired comparisons
+      keys = set.intersection(*(set(pc) for pc in pcs))
+      merged["per_config"] = {k: [pc[k][per_seed[seed][1]] for pc, seed in zip(pcs, seeds)] for k in sorted(keys)}
     merged["epoch"] = merged["epoch"][0] if len(set(merged["epoch"])) == 1 else merged["epoch"]
     summaries[head] = {k: v for k, v in merged.items() if v != []}
   if len(datasets) > 1:

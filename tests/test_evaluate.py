@@ -100,6 +100,11 @@ def test_vmapped_evaluation_equals_a_loop_of_single_rollouts(policy):
   assert not np.allclose(np.asarray(perf), np.clip(0.005 * np.arange(1, NUM_STEPS + 1) / 0.02, 0, 1))
   summary = eval_lib.summarize_rollouts(jax.device_get(final))
   np.testing.assert_allclose(summary["success"], np.asarray(final["success"], np.float64).mean(-1))
+  per = eval_lib.per_config_metrics(jax.device_get(final))  # what summary.json keeps per (seed, config)
+  assert set(per) == set(final)
+  for name, v in final.items():
+    np.testing.assert_allclose(np.asarray(per[name]), np.asarray(v, np.float64), atol=1e-6)
+  assert np.asarray(per["success"]).shape == (2, NUM_CONFIGS)
 
 
 def test_split_loss_equals_the_mean_of_per_sample_losses(tmp_path, policy):

@@ -57,3 +57,4 @@ def test_queue_runs_chunks_in_order_and_skips_complete_ones(tmp_path):
                       f"--workdir={records}", f"--results={tmp_path}/tables"]) == 0
   md = (tmp_path / "tables" / "table1.md").read_text()
   assert "| ToolFlowNet |" in md and "{'flow': [0, 1, 2]}" in md
+  assert "| ToolFlowNet | `" in md  # per-configuration outcomes (2 configs x 3 seeds) from the records

@@ -43,6 +43,17 @@ def test_an_unfinished_table_lists_the_pending_heads():
   assert "Not finished (yet): rp_dense, lwp_dense." in md and "RP-Dense" not in md
 
 
+def test_per_configuration_outcomes_are_tabulated():
+  hw = {"devices": ["cpu"], "backend": "cpu", "num_devices": 1, "cpu": "x", "cpu_count": 2, "jax": "0"}
+  pc = {"success": [[1, 0, 1], [1, 1, 0]], "spilled": [[0.1, 0.2, 0.0], [0.0, 0.3, 0.0]],
+        "rejected": [[0, 0, 0], [0, 1, 0]], "performance": [[0.9, 0.1, 0.8], [0.9, 0.8, 0.2]]}
+  s = {"train_loss": [0.5, 0.7], "test_loss": [0.6, 0.8], "success": [2 / 3, 2 / 3], "seeds": [0, 1], "epoch": 3,
+       "per_config": pc}
+  md = table1.render_table({"flow": s, "rp_dense": {**s, "per_config": None}}, "cmd", hw, "cfg")
+  assert "| ToolFlowNet | `211` | spilled 0.100, rejected 0.167 |" in md  # seeds succeeding per config
+  assert "| RP-Dense | `" not in md  # no per-configuration record: no row
+
+
 def test_a_head_stopped_on_its_time_budget_ends_the_call_and_resumes(tmp_path, capsys):
   """With max_train_seconds, a head that stops early ends table1's call (exit 0, nothing claimed for it);
   the same command again resumes it and then writes the table."""

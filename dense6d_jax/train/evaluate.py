@@ -78,6 +78,13 @@ def summarize_rollouts(final_metrics: dict) -> dict:
   return {"success": success.mean(-1), "performance": performance.mean(-1)}
 
 
+def per_config_metrics(final_metrics: dict) -> dict[str, list]:
+  """Every final env metric per configuration (success, performance, spilled, in_tool, rejected, ...),
+  leading dims as given ((S, C) stacked over seeds, or (C,)), as nested lists of floats rounded to 6
+  decimals: what a paired comparison of two heads on the same configurations needs."""
+  return {k: np.round(np.asarray(v, np.float64), 6).tolist() for k, v in final_metrics.items()}
+
+
 def make_split_loss(model: Model, chunk: int) -> Callable:
   """`split_loss(variables, data) -> (mean loss, mean metrics)` over a whole split, eval mode (no dropout).
 

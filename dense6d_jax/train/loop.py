@@ -257,9 +257,11 @@ class Evaluator:
       out[f"{name}_loss"] = np.asarray(losses["loss"]).tolist()
     if self.eval_params is not None:
       final, _ = self._rollouts(variables, self.eval_params, self.key)
-      summ = eval_lib.summarize_rollouts(jax.device_get(final))
+      final = jax.device_get(final)
+      summ = eval_lib.summarize_rollouts(final)
       out["success"] = summ["success"].tolist()
       out["performance"] = summ["performance"].tolist()
+      out["per_config"] = eval_lib.per_config_metrics(final)  # (seeds, configurations) per metric
     out["eval_s"] = time.perf_counter() - t0
     out["first_eval_includes_compile"] = not self.compiled
     self.compiled = True
