@@ -97,23 +97,36 @@ def render_table(summaries: dict[str, dict], command: str, hardware: dict, confi
 
 def per_config_lines(summaries: dict[str, dict]) -> list[str]:
   """Markdown: per held-out configuration, how many seeds of each method succeeded (one digit per
-  configuration, in order), and the mean spilled / rejected fractions, for the methods whose summaries hold
-  per-configuration outcomes (`per_config`, recorded since session 5). Empty when none does."""
-  rows = []
-  for head, s in summaries.items():
-    pc = s.get("per_config")
-    if not pc or "success" not in pc:
-      continue
-    succ = np.asarray(pc["success"], np.float64)  # (seeds, configurations)
-    counts = "".join(str(int(c)) if c < 10 else "+" for c in np.round(succ.sum(0)).astype(int))
-    extra = ", ".join(f"{k} {float(np.mean(pc[k])):.3f}" for k in ("spilled", "in_tool", "rejected", "nan_action")
-                       if k in pc)
-    rows.append(f"| {PAPER[head][0]} | `{counts}` | {extra} |")
-  if not rows:
+  configuration, in order), the success difference to a reference method paired over the same
+  configurations (mean over configurations of the per-configuration difference of seed-mean successes, ±
+  its standard error over configurations; the reference is RP-Dense when present), and the mean spilled /
+  rejected fractions. Only methods whose summaries hold per-configuration outcomes (`per_config`, recorded
+  since session 5); empty when none does."""
+  succ = {h: np.asarray(s["per_config"]["success"], np.float64) for h, s in summaries.items()
+          if s.get("per_config") and "success" in s["per_config"]}
+  if not succ:
     return []
-  return ["Per held-out configuration (digit i: how many seeds succeeded on configuration i; means of the "
-          "final water fractions and of the rejection / non-finite-action flags over seeds and configurations):",
-          "", "| method | successes per configuration | final state |", "|---|---|---|", *rows, ""]
+  ref = "rp_dense" if "rp_dense" in succ else next(iter(succ))
+  rows = []
+  for head, sc in succ.items():  # sc: (seeds, configurations)
+    pc = summaries[head]["per_config"]
+    counts = "".join(str(int(c)) if c < 10 else "+" for c in np.round(sc.sum(0)).astype(int))
+    if head == ref:
+      paired = "reference"
+    elif sc.shape[-1] == succ[ref].shape[-1]:
+      d = sc.mean(0) - succ[ref].mean(0)
+      se = d.std(ddof=1) / np.sqrt(d.size) if d.size > 1 else float("nan")
+      paired = f"{d.mean():+.2f} ± {se:.2f}"
+    else:
+      paired = "n/a (other configurations)"
+    extra = ", ".join(f"{k} {float(np.mean(pc[k])):.3f}" for k in ("spilled", "in_tool", "rejected", "nan_action")
+                      if k in pc)
+    rows.append(f"| {PAPER[head][0]} | `{counts}` | {paired} | {extra} |")
+  return ["Per held-out configuration (digit i: how many seeds succeeded on configuration i; the success "
+          f"difference to {PAPER[ref][0]} paired over the same configurations, ± its standard error over "
+          "configurations; means of the final water fractions and of the rejection / non-finite-action flags):",
+          "", f"| method | successes per configuration | success - {PAPER[ref][0]} (paired) | final state |",
+          "|---|---|---|---|", *rows, ""]
 
 
 def find_seed_runs(root: Path, head: str, seeds: Sequence[int]) -> dict[int, tuple[Path, int]]:

@@ -49,9 +49,14 @@ def test_per_configuration_outcomes_are_tabulated():
         "rejected": [[0, 0, 0], [0, 1, 0]], "performance": [[0.9, 0.1, 0.8], [0.9, 0.8, 0.2]]}
   s = {"train_loss": [0.5, 0.7], "test_loss": [0.6, 0.8], "success": [2 / 3, 2 / 3], "seeds": [0, 1], "epoch": 3,
        "per_config": pc}
-  md = table1.render_table({"flow": s, "rp_dense": {**s, "per_config": None}}, "cmd", hw, "cfg")
-  assert "| ToolFlowNet | `211` | spilled 0.100, rejected 0.167 |" in md  # seeds succeeding per config
-  assert "| RP-Dense | `" not in md  # no per-configuration record: no row
+  md = table1.render_table({"flow": s, "sfp_dense": {**s, "per_config": None}}, "cmd", hw, "cfg")
+  assert "| ToolFlowNet | `211` | reference | spilled 0.100, rejected 0.167 |" in md  # seeds succeeding per config
+  assert "| SFP-Dense | `" not in md  # no per-configuration record: no row
+  rp = {**s, "per_config": {"success": [[0, 0, 1], [0, 1, 1]]}}
+  md = table1.render_table({"flow": s, "rp_dense": rp}, "cmd", hw, "cfg")
+  d = np.array([1, 0.5, 0.5]) - np.array([0, 0.5, 1])  # flow's seed-mean success minus RP-Dense's, per config
+  assert f"| ToolFlowNet | `211` | {d.mean():+.2f} ± {d.std(ddof=1) / np.sqrt(3):.2f} |" in md
+  assert "| RP-Dense | `012` | reference |" in md and "success - RP-Dense (paired)" in md
 
 
 def test_a_head_stopped_on_its_time_budget_ends_the_call_and_resumes(tmp_path, capsys):
