@@ -135,7 +135,9 @@ def find_seed_runs(root: Path, head: str, seeds: Sequence[int]) -> dict[int, tup
   import json
   from dense6d_jax.train import checkpoint as ckpt_lib
   found: dict[int, tuple[Path, int]] = {}
-  dirs = [root / head] + sorted(root.glob(f"{head}_s*"))
+  import re
+  tag = re.compile(rf"^{re.escape(head)}_s[0-9]+$")  # not e.g. rp_dense_s1.mismatch_<date> (set aside)
+  dirs = [root / head] + sorted(d for d in root.glob(f"{head}_s*") if tag.match(d.name))
   for d in dirs:
     cfg = ckpt_lib.read_config(d) if d.is_dir() else None
     if cfg is None or cfg.head != head:
