@@ -29,8 +29,8 @@ tabulates them, and `experiments/gpu_queue.sh` / `gpu_chunk.sh` read a complete 
 
 JAX's persistent compilation cache (`JAX_COMPILATION_CACHE_DIR`) carried to the next machine: a fresh one
 otherwise recompiles the demo rollout, the epoch and the evaluation (~2.5 min on an H200). `cache-save`
-writes the cache's files as one tar (atomically) with a manifest inside, or writes nothing and says so when
-it would exceed --max_mib; `cache-load` extracts it into an empty or missing cache directory (entries already
+writes the cache's files as one tar (atomically), or writes nothing and says how big the cache is when it
+would exceed --max_mib; `cache-load` extracts it into the cache directory (made if missing; entries already
 there are kept). JAX keys each entry by the program, the jax version, the device kind and the flags, so on
 another card the entries are simply not used.
 Exit status 0, or 1 with the reason on stderr.
@@ -328,9 +328,10 @@ def record(src: str | os.PathLike, dest: str | os.PathLike, *, name: str | None 
     raise ChunkError(f"the pack's name {stem!r} is not a plain file name")
   target = dest / stem
   old = target / RECORD_MANIFEST
-  if old.is_file() and int(json.loads(old.read_text()).get("epoch", -1)) > int(manifest["epoch"]):
-    raise ChunkError(f"{target} records epoch {json.loads(old.read_text())['epoch']}, newer than the pack's "
-                     f"{manifest['epoch']}: not replaced")
+  old_epoch = int(json.loads(old.read_text()).get("epoch", -1)) if old.is_file() else -1
+  if old_epoch > int(manifest["epoch"]):
+    raise ChunkError(f"{target} records epoch {old_epoch}, newer than the pack's {manifest['epoch']}: "
+                     "not replaced")
   dest.mkdir(parents=True, exist_ok=True)
   tmp = dest / f".{stem}.record-{uuid.uuid4().hex[:8]}"
   tmp.mkdir()
@@ -350,14 +351,15 @@ def record(src: str | os.PathLike, dest: str | os.PathLike, *, name: str | None 
   return target
 
 
-def cache_save(cache: str | os.PathLike, out: str | os.PathLike, max_bytes: int) -> dict | None:
-  """Tars the files of the compilation cache `cache` into `out` (atomically); None when there are none or
-  the tar would exceed `max_bytes` (nothing written). Returns {"files", "bytes"}."""
+def cache_save(cache: str | os.PathLike, out: str | os.PathLike, max_bytes: int) -> dict:
+  """Tars the files of the compilation cache `cache` into `out` (atomically), unless there are none or the
+  tar would exceed `max_bytes` (then nothing is written). Returns {"saved", "files", "bytes"} (bytes: of
+  the tar when saved, else of the cache's files)."""
   cache, out = Path(cache), Path(out)
   files = sorted(f for f in cache.rglob("*") if f.is_file()) if cache.is_dir() else []
   total = sum(f.stat().st_size for f in files)
   if not files or total + 512 * (2 * len(files) + 4) > max_bytes:
-    return None
+    return {"saved": False, "files": len(files), "bytes": total}
   out.parent.mkdir(parents=True, exist_ok=True)
   tmp = out.parent / f".{out.name}.{uuid.uuid4().hex[:8]}"
   try:
@@ -368,7 +370,7 @@ def cache_save(cache: str | os.PathLike, out: str | os.PathLike, max_bytes: int)
   finally:
     if tmp.exists():
       tmp.unlink()
-  return {"files": len(files), "bytes": out.stat().st_size}
+  return {"saved": True, "files": len(files), "bytes": out.stat().st_size}
 
 
 def cache_load(src: str | os.PathLike, cache: str | os.PathLike) -> int:
@@ -417,10 +419,9 @@ def main(argv: list[str] | None = None) -> int:
   try:
     if args.cmd == "cache-save":
       r = cache_save(args.cache, args.out, int(args.max_mib * MiB))
-      if r is None:
-        files = [f for f in Path(args.cache).rglob("*") if f.is_file()] if Path(args.cache).is_dir() else []
-        print(f"compilation cache {args.cache} not saved: {len(files)} file(s), "
-              f"{sum(f.stat().st_size for f in files) / MiB:.1f} MiB (limit {args.max_mib:g} MiB)")
+      if not r["saved"]:
+        print(f"compilation cache {args.cache} not saved: {r['files']} file(s), {r['bytes'] / MiB:.1f} MiB "
+              f"(limit {args.max_mib:g} MiB)")
       else:
         print(f"saved the compilation cache {args.cache} ({r['files']} files) to {args.out}: {r['bytes'] / MiB:.1f} MiB")
     elif args.cmd == "cache-load":

@@ -132,10 +132,9 @@ def per_config_lines(summaries: dict[str, dict]) -> list[str]:
 def find_seed_runs(root: Path, head: str, seeds: Sequence[int]) -> dict[int, tuple[Path, int]]:
   """{seed: (work directory, index of the seed in its summary/config)} for the requested seeds of `head`,
   from `<root>/<head>` (a vmapped job or seed 0 alone) and `<root>/<head>_s<k>` (gpu_chunk.sh's tags)."""
-  import json
+  import re
   from dense6d_jax.train import checkpoint as ckpt_lib
   found: dict[int, tuple[Path, int]] = {}
-  import re
   tag = re.compile(rf"^{re.escape(head)}_s[0-9]+$")  # not e.g. rp_dense_s1.mismatch_<date> (set aside)
   dirs = [root / head] + sorted(d for d in root.glob(f"{head}_s*") if tag.match(d.name))
   for d in dirs:
@@ -173,7 +172,7 @@ def assemble(root: Path, heads: Sequence[str], seeds: Sequence[int], base) -> tu
             f"{k}: stored {a!r} != requested {b!r}" for k, (a, b) in sorted(diff.items())))
       f = d / loop.SUMMARY_FILE
       summ = json.loads(f.read_text()) if f.is_file() else {}
-      if not summ.get("complete", "train_loss" in summ) or "train_loss" not in summ:
+      if "train_loss" not in summ or not summ.get("complete", True):  # no final evaluation yet
         waiting.append(f"seed {seed} at epoch {summ.get('epoch', 0)}/{cfg.epochs} in {d}")
         continue
       per_seed[seed] = (summ, i)

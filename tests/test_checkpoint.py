@@ -134,7 +134,7 @@ def test_check_dataset_cli_names_the_arrays_that_differ(tmp_path, capsys):
   cfg = synthetic_config(ds_path, epochs=1)
   ckpt_lib.claim_workdir(tmp_path / "run", cfg)
   ds = dataset.load(ds_path)
-  loop.check_dataset_fingerprint(tmp_path / "run", ds, loop.dataset_fingerprint(ds), 0, quiet)
+  loop.check_dataset_fingerprint(tmp_path / "run", ds, loop.dataset_record(ds), 0, quiet)
   argv = ["--preset=test", f"--workdir={tmp_path}/run", f"--set=dataset={ds_path}", "--set=collect=False",
           "--check_dataset"]
 

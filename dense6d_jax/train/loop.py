@@ -125,27 +125,31 @@ def _hash_array(h, name: str, a: np.ndarray) -> None:
   h.update(memoryview(a).cast("B") if a.size else b"")
 
 
+def _dataset_hashes(ds) -> tuple[str, dict[str, str]]:
+  """(fingerprint, per-array hashes) in one pass over the arrays (the paper dataset is ~274 MB)."""
+  h = hashlib.sha256()
+  per = {}
+  for name, a in _dataset_items(ds):
+    one = hashlib.sha256()
+    for g in (h, one):
+      _hash_array(g, name, a)
+    per[name] = one.hexdigest()[:16]
+  meta = {k: ds.meta.get(k) for k in ("num_points", "num_steps", "env_name", "env_config", "seeds")}
+  h.update(json.dumps(meta, sort_keys=True, default=str).encode())
+  return h.hexdigest(), per
+
+
 def dataset_fingerprint(ds) -> str:
   """sha256 of a loaded dataset's content: every stored array of both splits (name, dtype, shape, bytes),
   the evaluation configurations and the data-shaping meta fields (not the creation date or the package
   version), so a re-collection of the same demos gives the same fingerprint."""
-  h = hashlib.sha256()
-  for name, a in _dataset_items(ds):
-    _hash_array(h, name, a)
-  meta = {k: ds.meta.get(k) for k in ("num_points", "num_steps", "env_name", "env_config", "seeds")}
-  h.update(json.dumps(meta, sort_keys=True, default=str).encode())
-  return h.hexdigest()
+  return _dataset_hashes(ds)[0]
 
 
 def dataset_array_hashes(ds) -> dict[str, str]:
   """{"train/points": sha256 hex (first 16 digits), ...}: one hash per stored array, so a fingerprint
   mismatch can name the arrays that differ (e.g. the water positions but not the actions)."""
-  out = {}
-  for name, a in _dataset_items(ds):
-    h = hashlib.sha256()
-    _hash_array(h, name, a)
-    out[name] = h.hexdigest()[:16]
-  return out
+  return _dataset_hashes(ds)[1]
 
 
 def dataset_differences(a, b) -> dict[str, float | str]:
@@ -169,13 +173,14 @@ def dataset_differences(a, b) -> dict[str, float | str]:
   return out
 
 
-def dataset_record(ds, fingerprint: str | None = None) -> dict:
+def dataset_record(ds) -> dict:
   """What `WORKDIR/dataset.json` holds about a dataset: its fingerprint, per-array hashes and sizes."""
-  return {"sha256": fingerprint or dataset_fingerprint(ds), "path": str(ds.path),
+  fingerprint, arrays = _dataset_hashes(ds)
+  return {"sha256": fingerprint, "path": str(ds.path),
           "train_samples": int(len(ds.train["action"])), "test_samples": int(len(ds.test["action"])),
           "train_episodes": int(len(ds.train["episode_seed"])) if "episode_seed" in ds.train else None,
           "created": ds.meta.get("created"), "package_version": ds.meta.get("package_version"),
-          "arrays": dataset_array_hashes(ds)}
+          "arrays": arrays}
 
 
 def compare_dataset_record(stored: dict, record: dict) -> tuple[bool, list[str]]:
@@ -185,16 +190,17 @@ def compare_dataset_record(stored: dict, record: dict) -> tuple[bool, list[str]]
   return stored.get("sha256") == record.get("sha256"), differ
 
 
-def check_dataset_fingerprint(workdir: Path, ds, fingerprint: str, resumed_epoch: int,
+def check_dataset_fingerprint(workdir: Path, ds, record: dict, resumed_epoch: int,
                               log: Callable[[str], None] = print) -> None:
   """Records the dataset's fingerprint in `WORKDIR/dataset.json` or, when resuming (`resumed_epoch` > 0),
-  checks it against the recorded one: a resumed run must train on the very same demos.
+  checks it against the recorded one: a resumed run must train on the very same demos. `record` is
+  `dataset_record(ds)` (fingerprint and per-array hashes).
 
   Raises:
     DataError: the dataset differs from the one the work directory's checkpoints were trained on.
   """
   f = workdir / DATASET_FILE
-  record = dataset_record(ds, fingerprint)
+  fingerprint = record["sha256"]
   if resumed_epoch and f.is_file():
     stored = json.loads(f.read_text())
     same, differ = compare_dataset_record(stored, record)
@@ -298,7 +304,8 @@ def train_and_evaluate(config: TrainConfig, workdir: str | os.PathLike,
   # ---- input
   ds = get_dataset(config, log)
   _inputs.check_dataset(ds, config)
-  fingerprint = dataset_fingerprint(ds)
+  ds_record = dataset_record(ds)  # fingerprint + per-array hashes, one pass
+  fingerprint = ds_record["sha256"]
   from dense6d_jax import envs
   env = envs.make("pour_water", **dict(config.env))
   eval_params = _inputs.check_eval_params(ds.eval_params, config.num_eval) if config.num_eval else None
@@ -317,7 +324,7 @@ def train_and_evaluate(config: TrainConfig, workdir: str | os.PathLike,
   ckpt = ckpt_lib.Checkpointer(workdir, config.max_to_keep)
   metrics = MetricsLog(workdir)
   start = ckpt.latest_epoch() or 0
-  check_dataset_fingerprint(workdir, ds, fingerprint, start, log)  # before anything is restored or trained
+  check_dataset_fingerprint(workdir, ds, ds_record, start, log)  # before anything is restored or trained
   if start:
     state, _ = ckpt.restore(start, state)
     log(f"resumed from the checkpoint of epoch {start}")
