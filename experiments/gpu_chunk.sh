@@ -23,7 +23,7 @@
 #                (the last line is optional: a local copy to evaluate or inspect; `carry/` stays as it is)
 #   next call:   the same command again, with carry [".whl", "carry/ckpt_rp_dense"]
 # Sizes: the working tree that travels must stay under 64 MiB. .whl/ holds only the wheels training needs
-# (mujoco, mujoco-core, mujoco-mjx, trimesh: 17.9 MB; the rendering ones, mujoco-studio, its wasm, pyopengl,
+# (mujoco, mujoco-core, mujoco-mjx, trimesh: 17.8 MB; the rendering ones, mujoco-studio, its wasm, pyopengl,
 # glfw and websockets, are kept in .whl_render/ and not carried), so carry one pack per call: a paper-scale
 # seed's checkpoint packs to ~15 MiB, two seeds (SEEDS=2) to ~30 MiB, three to ~45 MiB (too big beside
 # .whl/ and the repo). What comes back from $OUT is at

@@ -30,7 +30,7 @@ def test_queue_runs_chunks_in_order_and_skips_complete_ones(tmp_path):
     summary = json.loads((tmp_path / "runs" / "table1_test" / tag / "summary.json").read_text())
     assert summary["complete"] and summary["seeds"] == seeds
   assert "== training with max_train_seconds=" in log and "flow_s1: " in log
-  # One log for both runs, and JAX's compilation cache for the next machine (4-5 MB here).
+  # One log for both runs, and JAX's compilation cache for the next machine.
   assert sorted(p.name for p in out.iterdir()) == ["ckpt_flow", "ckpt_flow_s1", "jax_cache.tar", "queue.log"]
   assert "saved the compilation cache" in log
 
