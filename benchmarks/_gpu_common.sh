@@ -1,12 +1,15 @@
 # Sourced by the one-call GPU scripts (gpu_suite.sh, gpu_sim_sweep.sh, gpu_kernels.sh): sets OUT (default
-# ./gpu_out), installs the carried MuJoCo wheels from .whl/ into .site/ (unless NO_WHEELS is set), records
-# the card and jax version in $OUT/gpu.txt, and defines `part NAME TIMEOUT_S CMD...`, which runs CMD with its
+# ./gpu_out), installs MuJoCo into .site/ from carry/site.tar.xz or else the wheels in .whl/ (unless NO_WHEELS
+# is set), records the card and jax version in $OUT/gpu.txt, and defines `part NAME TIMEOUT_S CMD...`, which runs CMD with its
 # own timeout, logs it to $OUT/NAME.log and prints its exit status and seconds, and `pack_out PROFDIR`, which
 # leaves at most a few files in $OUT (what comes back is at most 8): the logs in logs.tgz, and a
 # bench_backbone --profile trace and HLO from PROFDIR as bb_trace.json.gz / bb_step_hlo.txt.gz.
 OUT=${OUT:-./gpu_out}; mkdir -p "$OUT"; OUT=$(cd "$OUT" && pwd)
 export PYTHONUNBUFFERED=1
-if [ -z "${NO_WHEELS:-}" ] && ls .whl/*.whl >/dev/null 2>&1; then
+if [ -z "${NO_WHEELS:-}" ] && [ -f carry/site.tar.xz ]; then  # pre-installed wheels (experiments.site_pack)
+  rm -rf "$PWD/.site" && mkdir -p "$PWD/.site" && tar -xJf carry/site.tar.xz -C "$PWD/.site" || exit 1
+  export PYTHONPATH="$PWD/.site:$PWD"
+elif [ -z "${NO_WHEELS:-}" ] && ls .whl/*.whl >/dev/null 2>&1; then
   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$PWD/.site" .whl/*.whl || exit 1
   export PYTHONPATH="$PWD/.site:$PWD"
 fi

@@ -6,8 +6,8 @@
 #
 # e.g. `bash experiments/gpu_chunk.sh rp_dense 1 480` (head rp_dense, 1 seed, done training 480 s after the
 # chunk started: the wheels, the unpack and the demo check come out of BUDGET_S, training gets the rest).
-# Steps: install the carried wheels (.whl/) -> unpack carry/ckpt_<tag>/ into the work directory if it is
-# there -> collect (or find on disk) the demos and check them against the work directory's record (a fresh
+# Steps: install MuJoCo (carry/site.tar.xz if carried, else the wheels in .whl/) -> unpack carry/ckpt_<tag>/
+# into the work directory if it is there -> collect (or find on disk) the demos and check them against the work directory's record (a fresh
 # machine: ~80 s) -> `python -m experiments.train --preset=paper --head=HEAD --set num_seeds=SEEDS --set
 # seed=FIRST_SEED --set max_train_seconds=LEFT` with LEFT = what the steps before left of BUDGET_S -> pack
 # the latest checkpoint into $OUT/ckpt_<tag>/ -> log to $OUT/<tag>.log. <tag> is HEAD, or HEAD_s<FIRST_SEED>
@@ -21,12 +21,14 @@
 #                rm -rf carry/ckpt_rp_dense && cp -r F/ckpt_rp_dense carry/ && chmod -R u+w carry/ckpt_rp_dense
 #                python -m experiments.chunk unpack --src=carry/ckpt_rp_dense --workdir=runs/table1_paper/rp_dense
 #                (the last line is optional: a local copy to evaluate or inspect; `carry/` stays as it is)
-#   next call:   the same command again, with carry [".whl", "carry/ckpt_rp_dense"]
-# Sizes: the working tree that travels must stay under 64 MiB. .whl/ holds only the wheels training needs
-# (mujoco, mujoco-core, mujoco-mjx, trimesh: 17.8 MB; the rendering ones, mujoco-studio, its wasm, pyopengl,
-# glfw and websockets, are kept in .whl_render/ and not carried), so carry one pack per call: a paper-scale
-# seed's checkpoint packs to ~15 MiB, two seeds (SEEDS=2) to ~30 MiB, three to ~45 MiB (too big beside
-# .whl/ and the repo). What comes back from $OUT is at
+#   next call:   the same command again, with carry ["carry/site.tar.xz", "carry/ckpt_rp_dense"]
+#                (+ "carry/jax_cache.tar" once a call brought it back)
+# Sizes: the working tree that travels must stay under 64 MiB. carry/site.tar.xz (5.6 MiB; made once with
+# `python -m experiments.site_pack --wheels=.whl --out=carry/site.tar.xz`) is the four wheels training needs
+# (mujoco, mujoco-core, mujoco-mjx, trimesh: 17.8 MB in .whl/, which also works) pre-installed, less MJX's test
+# models and MuJoCo's docs/headers/tests. A paper-scale seed's checkpoint packs to ~15.3 MiB, so three seeds
+# (SEEDS=3, ~46 MiB) fit beside site.tar.xz, the repo (~2 MiB) and the compilation cache (~6 MiB); beside
+# .whl/ only two do. What comes back from $OUT is at
 # most 8 files: the pack may use 7 (parts of <= 15 MiB + manifest), the log is the 8th.
 # The demos are collected (and fingerprinted) before training, in their own process: COLLECT_XLA_FLAGS=...
 # applies to that process only. If they differ from the work directory's record the chunk stops, unless
@@ -60,13 +62,30 @@ chunk() {
   local tstart=$SECONDS
   echo "== gpu_chunk preset=$PRESET $HEAD seeds=$SEEDS first_seed=$SEED budget=${BUDGET}s tag=$TAG workdir=$WORKDIR $(date -u +%FT%TZ)"
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null || true
-  if [ -z "${NO_WHEELS:-}" ] && PYTHONPATH="$PWD/.site" python3 -c "import mujoco.mjx" 2>/dev/null; then
-    export PYTHONPATH="$PWD/.site:$PWD${PYTHONPATH:+:$PYTHONPATH}"  # installed by an earlier chunk on this machine
-  elif [ -z "${NO_WHEELS:-}" ]; then
-    python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$PWD/.site" .whl/*.whl && export PYTHONPATH="$PWD/.site:$PWD${PYTHONPATH:+:$PYTHONPATH}" || exit 1
-    python3 -c "import mujoco, mujoco.mjx" 2>/dev/null || { echo "== import mujoco.mjx fails with the wheels in .whl/ ($(ls .whl | tr '\n' ' ')): carry the full set (BUILD_NOTES 'Dependencies')"; exit 1; }
-  else
+  if [ -n "${NO_WHEELS:-}" ]; then
     export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
+  elif PYTHONPATH="$PWD/.site" python3 -c "import mujoco.mjx" 2>/dev/null; then
+    export PYTHONPATH="$PWD/.site:$PWD${PYTHONPATH:+:$PYTHONPATH}"  # installed by an earlier chunk on this machine
+  else
+    local site_ok=
+    if [ -f carry/site.tar.xz ]; then
+      # The wheels pre-installed and pruned on the lead's machine (python -m experiments.site_pack): 5.6 MiB
+      # to carry instead of .whl/'s 17 MiB, which leaves room for a 3-seed pack.
+      rm -rf "$PWD/.site" && mkdir -p "$PWD/.site" && tar -xJf carry/site.tar.xz -C "$PWD/.site" \
+        && PYTHONPATH="$PWD/.site" python3 -c "import mujoco, mujoco.mjx" 2>/dev/null && site_ok=1
+      if [ -n "$site_ok" ]; then
+        echo "== MuJoCo from carry/site.tar.xz ($(du -k carry/site.tar.xz | cut -f1) KiB): $(PYTHONPATH="$PWD/.site" python3 -c 'import mujoco; print(mujoco.__file__, mujoco.__version__)' 2>/dev/null | tail -1)"
+      else
+        echo "== import mujoco.mjx fails with carry/site.tar.xz: trying the wheels in .whl/"
+        rm -rf "$PWD/.site"
+      fi
+    fi
+    if [ -z "$site_ok" ]; then
+      ls .whl/*.whl >/dev/null 2>&1 || { echo "== no MuJoCo: carry carry/site.tar.xz (python -m experiments.site_pack) or .whl/"; exit 1; }
+      python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$PWD/.site" .whl/*.whl || exit 1
+      PYTHONPATH="$PWD/.site" python3 -c "import mujoco, mujoco.mjx" 2>/dev/null || { echo "== import mujoco.mjx fails with the wheels in .whl/ ($(ls .whl | tr '\n' ' ')): carry the full set (BUILD_NOTES 'Dependencies')"; exit 1; }
+    fi
+    export PYTHONPATH="$PWD/.site:$PWD${PYTHONPATH:+:$PYTHONPATH}"
   fi
   export PYTHONUNBUFFERED=1
   # XLA's compiled executables persist in an ignored folder: a second chunk on the same warm machine
