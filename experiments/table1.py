@@ -17,7 +17,9 @@ Both are written atomically.
 job `<head>/` or one per work directory, `<head>/` (seed 0), `<head>_s1/`, `<head>_s2/`, ... Each run's stored
 config must equal the preset's (+ --set) up to head, seed, num_seeds and the resumable fields; runs not
 finished are listed under the table with the epoch they reached. The hardware line names the cards the
-runs were trained on.
+runs were trained on. A head with no run of its own is taken from its readout twin's runs when their final
+evaluations hold it (`heads.readout_twins`, config `eval_twins`, on in the paper preset): SFP-Dense trains
+with RP-Dense's loss, so its row is the RP-Dense networks read out at point 0, paired by construction.
 """
 
 from __future__ import annotations
@@ -89,6 +91,14 @@ def render_table(summaries: dict[str, dict], command: str, hardware: dict, confi
   seeds = {h: s["seeds"] for h, s in summaries.items()}
   lines += ["", f"Seeds per method: {seeds}. Epoch of the evaluated checkpoint: "
             f"{ {h: s['epoch'] for h, s in summaries.items()} }.", ""]
+  for head, s in summaries.items():
+    if s.get("readout_of"):
+      src = PAPER[s["readout_of"]][0]
+      lines += [f"{PAPER[head][0]} was not trained apart: it is the {src} networks (same seeds) read out with "
+                f"{PAPER[head][0]}'s test-time point. The two train with the same loss (the seed paper: \"the "
+                f"training loss is the same as Equation 2\"), so a {PAPER[head][0]} run is a {src} run; its "
+                f"losses are {src}'s and its rollouts use the same configurations and noise, so the two rows "
+                f"differ only by the readout (`heads.readout_twins`, config `eval_twins`).", ""]
   lines += per_config_lines(summaries)
   if pending:
     lines += [f"Not finished (yet): {', '.join(pending)}.", ""]
@@ -156,16 +166,22 @@ def assemble(root: Path, heads: Sequence[str], seeds: Sequence[int], base) -> tu
   """
   import dataclasses
   import json
+  from dense6d_jax import heads as heads_lib
   from dense6d_jax.train import checkpoint as ckpt_lib, config as config_lib, loop
   summaries, pending = {}, []
   devices, jaxes, backends, datasets = set(), set(), set(), {}
   for head in heads:
-    found = find_seed_runs(root, head, seeds)
+    found, src = find_seed_runs(root, head, seeds), head
+    if not found:  # no run of its own: a twin's runs evaluated with this head's readout (config.eval_twins)
+      for other in heads_lib.readout_twins(head, **dict(base.head_options)):
+        if find_seed_runs(root, other, seeds):
+          found, src = find_seed_runs(root, other, seeds), other
+          break
     missing = [s for s in seeds if s not in found]
     per_seed, waiting = {}, []
     for seed, (d, i) in sorted(found.items()):
       cfg = ckpt_lib.read_config(d)
-      want = dataclasses.replace(base, head=head, seed=cfg.seed, num_seeds=cfg.num_seeds)
+      want = dataclasses.replace(base, head=src, seed=cfg.seed, num_seeds=cfg.num_seeds)
       diff = config_lib.diff(cfg, want)
       if diff:
         raise ValueError(f"{d} holds a run of another config than --preset/--set ask for: " + ", ".join(
@@ -175,12 +191,24 @@ def assemble(root: Path, heads: Sequence[str], seeds: Sequence[int], base) -> tu
       if "train_loss" not in summ or not summ.get("complete", True):  # no final evaluation yet
         waiting.append(f"seed {seed} at epoch {summ.get('epoch', 0)}/{cfg.epochs} in {d}")
         continue
+      if src != head:
+        if head not in summ.get("twins", {}):
+          waiting.append(f"seed {seed}: the final evaluation in {d} has no {head} readout (eval_twins was off; "
+                         f"its training command again with --set eval_twins=true re-evaluates the finished run "
+                         f"with it)")
+          continue
+        # The twin's networks read out by this head: its success, percentage and per-configuration
+        # outcomes; the losses are the same function of the same networks (heads.readout_twins).
+        summ = {**summ, **summ["twins"][head]}
       per_seed[seed] = (summ, i)
     if missing or waiting:
       what = waiting + ([f"seed(s) {missing} not started"] if missing else [])
-      pending.append(f"{head} ({'; '.join(what)})")
+      pending.append(f"{head} ({'; '.join(what)})" if src == head else
+                     f"{head} (from the {src} runs: {'; '.join(what)})")
       continue
     merged = {"head": head, "seeds": list(seeds), "epoch": [], "dirs": []}
+    if src != head:
+      merged["readout_of"] = src
     for key in COLUMNS:
       merged[key] = []
     for seed in seeds:

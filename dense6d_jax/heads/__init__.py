@@ -23,7 +23,7 @@ from dense6d_jax.heads._common import Normalizer
 from dense6d_jax.heads.dense import DenseHead, LWPHead
 from dense6d_jax.heads.flow import FlowHead
 
-__all__ = ["get", "names", "Normalizer", "FlowHead", "DenseHead", "LWPHead"]
+__all__ = ["get", "names", "readout_twins", "Normalizer", "FlowHead", "DenseHead", "LWPHead"]
 
 _REGISTRY = {
     "flow": FlowHead,
@@ -34,6 +34,8 @@ _REGISTRY = {
 }
 # Fields that define a registered variant; overriding them would make the name lie.
 _FIXED = {"name", "train_on", "select", "out_dim"}
+# Fields that only decide the test-time readout (`action`), never the loss or the network's outputs.
+_READOUT_ONLY = {"name", "select"}
 
 
 def names() -> tuple[str, ...]:
@@ -56,3 +58,30 @@ def get(name: str, **overrides):
   if bad:
     raise ValueError(f"head {name!r}: unknown option(s) {bad}; valid options: {sorted(allowed)}")
   return ctor(**overrides)
+
+
+def readout_twins(name: str, **options) -> dict:
+  """The other registered heads that train exactly like `get(name, **options)`: {name: head}.
+
+  Two heads are twins when they are the same class and every field but the test-time readout ones
+  (`name`, `select`) is equal, so their losses, output sizes and scales are the same function and a
+  network trained with one is, step for step, the network the other would train from the same seed
+  (training uses a head only through `loss`). With the registry: rp_dense <-> sfp_dense (the seed
+  paper's SFP-Dense: "the training loss is the same as Equation 2", only the test-time point
+  differs); the others have none. `options` apply to both (e.g. dense_points="all"); a twin that does
+  not accept them is not one.
+  """
+  head = get(name, **options)
+  fields = lambda h: {f.name: getattr(h, f.name) for f in dataclasses.fields(h)
+                      if f.name not in _READOUT_ONLY}
+  twins = {}
+  for other in names():
+    if other == name:
+      continue
+    try:
+      cand = get(other, **options)
+    except ValueError:
+      continue
+    if type(cand) is type(head) and fields(cand) == fields(head):
+      twins[other] = cand
+  return twins

@@ -31,7 +31,7 @@ LR_SCHEDULES = ("constant", "cosine")
 # often things happen, not what one training step computes.
 _MAPPING_FIELDS = ("env", "backbone_overrides", "collect_overrides", "head_options")
 RESUMABLE_FIELDS = frozenset({"epochs", "eval_every", "ckpt_every", "max_to_keep", "log_every", "preset",
-                              "max_train_seconds"})
+                              "max_train_seconds", "eval_twins"})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,6 +67,11 @@ class TrainConfig:
     num_eval: held-out configurations rolled out (the dataset's `.eval_params[:num_eval]`); 0 = no
       rollouts (the evaluations report the split losses only).
     eval_batch_size: samples per chunk when computing the split losses.
+    eval_twins: at every evaluation, also roll out the trained networks with each head that trains exactly
+      like `head` (`heads.readout_twins`: rp_dense <-> sfp_dense, which differ only in the test-time point),
+      on the same configurations with the same noise; results under "twins" in metrics.jsonl and
+      summary.json. No training step changes (resumable). On in the paper preset: Table I's SFP-Dense row
+      then comes from the RP-Dense networks (`experiments.table1 --assemble`), paired by construction.
     ckpt_every: save a checkpoint every this many epochs (and at the end).
     max_to_keep: checkpoints kept in the work directory.
     log_every: print a progress line every this many epochs.
@@ -104,6 +109,7 @@ class TrainConfig:
   eval_every: int = 25
   num_eval: int = 25
   eval_batch_size: int = 64
+  eval_twins: bool = False
   # Checkpoints and logging.
   ckpt_every: int = 25
   max_to_keep: int = 2
@@ -170,6 +176,8 @@ def validate(c: TrainConfig) -> None:
       or not c.max_train_seconds >= 0):
     raise ValueError(f"config field 'max_train_seconds' must be a non-negative number (0 = no limit), got "
                      f"{c.max_train_seconds!r}")
+  if not isinstance(c.eval_twins, bool):
+    raise ValueError(f"config field 'eval_twins' must be true or false, got {c.eval_twins!r}")
   if c.lr_schedule not in LR_SCHEDULES:
     raise ValueError(f"config field 'lr_schedule' must be one of {', '.join(LR_SCHEDULES)}, got {c.lr_schedule!r}")
   if c.num_points < 2:
@@ -190,7 +198,9 @@ def validate(c: TrainConfig) -> None:
 def _paper() -> TrainConfig:
   # The GPU preset: SA1's MLP + max through the fused Pallas kernels (same params and maths; 132 vs 107
   # updates/s unfused on an H100, same call, BUILD_NOTES); on a CPU it runs the same maths in XLA.
-  return TrainConfig(preset="paper", backbone_overrides={"fused": True})
+  # eval_twins: SFP-Dense is RP-Dense's training read out at point 0; evaluating it on the RP-Dense networks
+  # saves training it again (3 x 500 epochs) and pairs the two rows (BUILD_NOTES "Session 6").
+  return TrainConfig(preset="paper", backbone_overrides={"fused": True}, eval_twins=True)
 
 
 def _quick() -> TrainConfig:

@@ -8,6 +8,7 @@ metrics.jsonl, checkpoint every `ckpt_every`, evaluation every `eval_every`, sto
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import functools
 import hashlib
@@ -21,6 +22,7 @@ from typing import Any, Callable
 import jax
 import numpy as np
 
+from dense6d_jax import heads as heads_lib
 from dense6d_jax.train import _inputs
 from dense6d_jax.train import checkpoint as ckpt_lib
 from dense6d_jax.train import evaluate as eval_lib
@@ -246,9 +248,16 @@ class Evaluator:
   def __init__(self, env, model: Model, config: TrainConfig, eval_params, splits: dict[str, dict],
                points_per_wall: int | None = None):
     self.config, self.eval_params, self.splits = config, eval_params, splits
-    policy_fn = eval_lib.make_policy_fn(env, model, config.num_points, points_per_wall)
-    self._rollouts = jax.jit(lambda v, p, k: eval_lib.evaluate_rollouts(
-        env, policy_fn, v, p, k, config.num_steps, stacked_seeds=True))
+
+    def rollouts(m: Model):
+      policy_fn = eval_lib.make_policy_fn(env, m, config.num_points, points_per_wall)
+      return jax.jit(lambda v, p, k: eval_lib.evaluate_rollouts(
+          env, policy_fn, v, p, k, config.num_steps, stacked_seeds=True))
+
+    self._rollouts = rollouts(model)
+    # config.eval_twins: the same networks read out by each head that trains like this one (same loss).
+    twins = heads_lib.readout_twins(config.head, **dict(config.head_options)) if config.eval_twins else {}
+    self._twin_rollouts = {n: rollouts(dataclasses.replace(model, head=h)) for n, h in twins.items()}
     self._split_loss = _jitted_split_loss(model, config.eval_batch_size)
     # A fixed key: every evaluation of a run (and experiments.evaluate) sees the same noise.
     self.key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 0xE7A1)
@@ -268,6 +277,13 @@ class Evaluator:
       out["success"] = summ["success"].tolist()
       out["performance"] = summ["performance"].tolist()
       out["per_config"] = eval_lib.per_config_metrics(final)  # (seeds, configurations) per metric
+      if self._twin_rollouts:
+        out["twins"] = {}
+      for name, fn in self._twin_rollouts.items():  # same key: the same noise as the head's own rollouts
+        tf = jax.device_get(fn(variables, self.eval_params, self.key)[0])
+        ts = eval_lib.summarize_rollouts(tf)
+        out["twins"][name] = {"success": ts["success"].tolist(), "performance": ts["performance"].tolist(),
+                              "per_config": eval_lib.per_config_metrics(tf)}
     out["eval_s"] = time.perf_counter() - t0
     out["first_eval_includes_compile"] = not self.compiled
     self.compiled = True
@@ -432,8 +448,10 @@ def _eval_line(epoch: int, ev: dict) -> str:
   f = lambda xs: " ".join(f"{x:.4g}" for x in xs)
   roll = (f"success {f(ev['success'])} | performance {f(ev['performance'])} | " if "success" in ev
           else "no rollouts (num_eval=0) | ")
+  twins = "".join(f" | {n} (same networks): success {f(t['success'])}, performance {f(t['performance'])}"
+                  for n, t in ev.get("twins", {}).items())
   return (f"eval epoch {epoch}: {roll}train loss {f(ev['train_loss'])} | test loss {f(ev['test_loss'])} | "
-          f"{ev['eval_s']:.1f}s")
+          f"{ev['eval_s']:.1f}s{twins}")
 
 
 def evaluate_workdir(workdir: str | os.PathLike, epoch: int | None = None,

@@ -1,0 +1,142 @@
+"""Readout twins (rp_dense <-> sfp_dense): the same training, evaluated with each head's readout.
+
+`heads.readout_twins` pairs heads whose losses are the same function; the config's `eval_twins` rolls the
+trained networks out with each twin at every evaluation; `experiments.table1 --assemble` takes a head with
+no run of its own from its twin's runs.
+"""
+
+import dataclasses
+import json
+import types
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dense6d_jax import heads
+from dense6d_jax.train import config as config_lib, loop, step as step_lib
+from dense6d_jax.train._model import build_model
+from experiments import table1
+from test_evaluate import NUM_CONFIGS, NUM_STEPS, _ToyEnv
+from test_train import N, _device_data, synthetic_config, synthetic_dataset
+
+
+def _batch(key, b=3, n=32):
+  k1, k2, k3 = jax.random.split(key, 3)
+  points = jax.random.uniform(k1, (b, n, 3), minval=-0.1, maxval=0.1)
+  classes = jax.nn.one_hot(jnp.where(jnp.arange(n) < n // 2, 0, 2), 3)[None].repeat(b, 0)
+  mask = jnp.ones((b, n), bool).at[:, -3:].set(False)
+  action = jax.random.normal(k2, (b, 6)) * jnp.array([0.01] * 3 + [0.05] * 3)
+  return dict(points=points, classes=classes, mask=mask, action=action, pivot=points[:, 0]), k3
+
+
+def test_readout_twins_pair_rp_dense_and_sfp_dense_and_share_the_loss():
+  assert {n: sorted(heads.readout_twins(n)) for n in heads.names()} == {
+      "flow": [], "sfp_single": [], "rp_dense": ["sfp_dense"], "sfp_dense": ["rp_dense"], "lwp_dense": []}
+  twin = heads.readout_twins("rp_dense", dense_points="all", trans_scale=0.01)["sfp_dense"]
+  assert twin == heads.get("sfp_dense", dense_points="all", trans_scale=0.01)
+  # Options one head does not take make no twin; differing training fields make none either.
+  assert heads.readout_twins("flow", consistency_weight=0.2) == {}
+
+  rp, sfp = heads.get("rp_dense"), heads.get("sfp_dense")
+  batch, key = _batch(jax.random.PRNGKey(0))
+  outputs = jax.random.normal(key, batch["points"].shape[:2] + (6,))
+  loss_grad = lambda h: jax.jit(jax.value_and_grad(lambda o: h.loss(o, batch)[0]))(outputs)
+  (l_rp, g_rp), (l_sfp, g_sfp) = loss_grad(rp), loss_grad(sfp)
+  assert float(l_rp) > 0 and float(l_rp) == float(l_sfp)
+  np.testing.assert_array_equal(np.asarray(g_rp), np.asarray(g_sfp))
+  # ... and only the readout differs: SFP-Dense reads point 0, RP-Dense a random tool point.
+  args = (outputs[0], batch["points"][0], batch["classes"][0], batch["mask"][0], jax.random.PRNGKey(3))
+  from dense6d_jax import geometry
+  at0 = geometry.dense_to_action(sfp.normalizer.decode_dense(outputs[0, 0]), batch["points"][0, 0],
+                                 batch["points"][0, 0])
+  np.testing.assert_allclose(np.asarray(sfp.action(*args)), np.asarray(at0), rtol=1e-6, atol=1e-7)
+  assert not np.allclose(np.asarray(rp.action(*args)), np.asarray(at0))
+
+
+def test_twins_train_bit_identically(tmp_path):
+  """Same seed, same data: an sfp_dense training is the rp_dense training, update for update (CPU)."""
+  ds_path = synthetic_dataset(tmp_path / "ds")
+  params, losses = {}, {}
+  for head in ("rp_dense", "sfp_dense"):
+    cfg = synthetic_config(ds_path, head=head)
+    model, data = _device_data(cfg, ds_path)
+    mesh = step_lib.make_mesh()
+    state = jax.device_put(step_lib.init_state(model, step_lib.make_optimizer(cfg.lr), cfg.seeds, N),
+                           step_lib.replicated(mesh))
+    epoch = step_lib.jitted_train_epoch(model, cfg.lr, data["action"].shape[0], cfg.batch_size, mesh)
+    for _ in range(2):
+      state, m = epoch(state, data)
+    params[head] = jax.tree.map(np.asarray, state.params)
+    losses[head] = np.asarray(m["loss"])
+  assert int(state.step[0]) > 0
+  for a, b in zip(jax.tree.leaves(params["rp_dense"]), jax.tree.leaves(params["sfp_dense"])):
+    np.testing.assert_array_equal(a, b)
+  np.testing.assert_array_equal(losses["rp_dense"], losses["sfp_dense"])
+
+
+def test_eval_twins_equal_the_twin_heads_own_evaluation():
+  env = _ToyEnv()
+  eval_params = jax.vmap(env.sample_params)(jax.random.split(jax.random.PRNGKey(5), NUM_CONFIGS))
+  base = dataclasses.replace(config_lib.get_preset("test"), num_points=N, num_steps=NUM_STEPS, num_seeds=2)
+  model = build_model(base)
+  params = jax.jit(jax.vmap(lambda k: model.init(k, N)))(jax.random.split(jax.random.PRNGKey(0), 2))["params"]
+  state = types.SimpleNamespace(params=params, model_state={})
+
+  def run(head, twins):
+    cfg = dataclasses.replace(base, head=head, eval_twins=twins)
+    return loop.Evaluator(env, build_model(cfg), cfg, eval_params, {}, points_per_wall=16)(state)
+
+  with_twin, sfp = run("rp_dense", True), run("sfp_dense", False)
+  assert sorted(with_twin["twins"]) == ["sfp_dense"] and "twins" not in sfp
+  for k in ("success", "performance", "per_config"):
+    assert with_twin["twins"]["sfp_dense"][k] == sfp[k]  # the twin's == an sfp_dense evaluation
+  assert np.asarray(sfp["per_config"]["performance"]).shape == (2, NUM_CONFIGS)
+  assert with_twin["per_config"] != sfp["per_config"]    # the readouts do act differently here
+  line = loop._eval_line(1, {**with_twin, "train_loss": [0.1, 0.1], "test_loss": [0.2, 0.2]})  # no splits here
+  assert "sfp_dense (same networks): success" in line
+  with pytest.raises(ValueError, match="eval_twins"):
+    dataclasses.replace(base, eval_twins="yes")
+  assert config_lib.get_preset("paper").eval_twins is True
+  assert "eval_twins" in config_lib.RESUMABLE_FIELDS
+
+
+def _record(root, tag, cfg, seeds, success, twin_success=None):
+  d = root / tag
+  d.mkdir(parents=True)
+  (d / "config.json").write_text(json.dumps(cfg.to_dict()))
+  n = len(seeds)
+  per_config = lambda s: {"success": [[s] * 4] * n, "performance": [[0.5] * 4] * n}
+  summ = {"head": cfg.head, "complete": True, "epoch": cfg.epochs, "seeds": seeds,
+          "train_loss": [0.1] * n, "test_loss": [0.2] * n, "success": [success] * n,
+          "performance": [0.5] * n, "per_config": per_config(success), "dataset_sha256": "abc",
+          "hardware": {"devices": ["cpu"], "jax": "x", "backend": "cpu"}}
+  if twin_success is not None:
+    summ["twins"] = {"sfp_dense": {"success": [twin_success] * n, "performance": [0.25] * n,
+                                   "per_config": per_config(twin_success)}}
+  (d / "summary.json").write_text(json.dumps(summ))
+
+
+def test_assemble_takes_sfp_dense_from_the_rp_dense_runs(tmp_path):
+  base = config_lib.get_preset("test")
+  _record(tmp_path, "rp_dense", dataclasses.replace(base, head="rp_dense", num_seeds=2), [0, 1], 1.0, 0.0)
+  summaries, pending, _ = table1.assemble(tmp_path, ["rp_dense", "sfp_dense"], [0, 1], base)
+  assert not pending
+  sfp, rp = summaries["sfp_dense"], summaries["rp_dense"]
+  assert sfp["readout_of"] == "rp_dense" and "readout_of" not in rp
+  assert sfp["success"] == [0.0, 0.0] and rp["success"] == [1.0, 1.0] and sfp["performance"] == [0.25, 0.25]
+  assert sfp["train_loss"] == rp["train_loss"] and sfp["per_config"]["success"] == [[0.0] * 4] * 2
+  md = table1.render_table(summaries, "cmd", {"devices": ["cpu"], "backend": "cpu", "num_devices": 1,
+                                              "cpu": "x", "cpu_count": 2, "jax": "x"}, "cfg")
+  assert "SFP-Dense was not trained apart: it is the RP-Dense networks" in md
+  assert "| SFP-Dense | `0000` | -1.00 ± 0.00 |" in md  # paired against RP-Dense, configuration by configuration
+
+  # An sfp_dense run of its own wins; a twin source without the readout is listed, not used.
+  other = tmp_path / "b"
+  _record(other, "rp_dense", dataclasses.replace(base, head="rp_dense"), [0], 1.0)  # eval_twins was off
+  summaries, pending, _ = table1.assemble(other, ["sfp_dense"], [0], base)
+  assert summaries == {} and "has no sfp_dense readout" in pending[0] and "from the rp_dense runs" in pending[0]
+  _record(other, "sfp_dense", dataclasses.replace(base, head="sfp_dense"), [0], 0.5)
+  summaries, pending, _ = table1.assemble(other, ["sfp_dense"], [0], base)
+  assert not pending and summaries["sfp_dense"]["success"] == [0.5] and "readout_of" not in summaries["sfp_dense"]
