@@ -258,6 +258,7 @@ class Evaluator:
     # config.eval_twins: the same networks read out by each head that trains like this one (same loss).
     twins = heads_lib.readout_twins(config.head, **dict(config.head_options)) if config.eval_twins else {}
     self._twin_rollouts = {n: rollouts(dataclasses.replace(model, head=h)) for n, h in twins.items()}
+    self.rollout_sets = 1 + len(self._twin_rollouts) if eval_params is not None else 1
     self._split_loss = _jitted_split_loss(model, config.eval_batch_size)
     # A fixed key: every evaluation of a run (and experiments.evaluate) sees the same noise.
     self.key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 0xE7A1)
@@ -285,6 +286,7 @@ class Evaluator:
         out["twins"][name] = {"success": ts["success"].tolist(), "performance": ts["performance"].tolist(),
                               "per_config": eval_lib.per_config_metrics(tf)}
     out["eval_s"] = time.perf_counter() - t0
+    out["rollout_sets"] = self.rollout_sets  # batches of rollouts timed in eval_s (the head's + its twins')
     out["first_eval_includes_compile"] = not self.compiled
     self.compiled = True
     return out
@@ -345,8 +347,7 @@ def train_and_evaluate(config: TrainConfig, workdir: str | os.PathLike,
     state, _ = ckpt.restore(start, state)
     log(f"resumed from the checkpoint of epoch {start}")
   metrics.truncate_after(start)
-  # Expected evaluation cost for the time budget: the slowest evaluation recorded so far (any process).
-  eval_times = [float(r["eval_s"]) for r in metrics.read() if r.get("kind") == "eval" and "eval_s" in r]
+  eval_records = [r for r in metrics.read() if r.get("kind") == "eval" and "eval_s" in r]
   state = jax.device_put(state, repl)
 
   # ---- compile (timed apart)
@@ -362,6 +363,10 @@ def train_and_evaluate(config: TrainConfig, workdir: str | os.PathLike,
 
   evaluator = Evaluator(env, model, config, eval_params, {"train": train_data, "test": test_data},
                         ds.meta.get("points_per_wall"))
+  # Expected evaluation cost for the time budget: the slowest evaluation recorded so far (any process),
+  # scaled to this evaluator's number of rollout batches (eval_twins may have changed since it was timed;
+  # an overestimate, as the split losses in eval_s do not scale).
+  eval_times = [float(r["eval_s"]) * evaluator.rollout_sets / r.get("rollout_sets", 1) for r in eval_records]
   last_good = start
   epoch_times: list[float] = []
   save_times: list[float] = []
