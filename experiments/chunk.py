@@ -33,6 +33,12 @@ writes the cache's files as one tar (atomically), or writes nothing and says how
 would exceed --max_mib; `cache-load` extracts it into the cache directory (made if missing; entries already
 there are kept). JAX keys each entry by the program, the jax version, the device kind and the flags, so on
 another card the entries are simply not used.
+  python -m experiments.chunk after --files=F --logs=results/gpu/session7/call1
+
+`after` does all of it for one device call's reply (F: its files_at folder) in a second or two, since the
+machine stays warm only ~30 s: verifies every returned pack before using any, copies each into
+`carry/ckpt_<tag>/` and records it, puts `jax_cache.tar` into `carry/`, copies the logs, and prints the next
+call's carry list with its size against the 64 MiB limit (unfinished packs only).
 Exit status 0, or 1 with the reason on stderr.
 """
 
@@ -387,6 +393,89 @@ def cache_load(src: str | os.PathLike, cache: str | os.PathLike) -> int:
   return added
 
 
+def _tracked_bytes(repo: Path) -> int | None:
+  """Bytes of the files git tracks in `repo` (they travel with every device call), or None without git."""
+  import subprocess
+  try:
+    names = subprocess.run(["git", "ls-files", "-z"], cwd=repo, capture_output=True, check=True).stdout
+  except (OSError, subprocess.CalledProcessError):
+    return None
+  return sum((repo / n).stat().st_size for n in names.decode().split("\0") if n and (repo / n).is_file())
+
+
+def _path_bytes(p: Path) -> int:
+  return sum(f.stat().st_size for f in p.rglob("*") if f.is_file()) if p.is_dir() else p.stat().st_size
+
+
+def after(files_at: str | os.PathLike, *, carry: str | os.PathLike = "carry",
+          records: str | os.PathLike = "results/runs/table1_paper", logs: str | os.PathLike | None = None,
+          repo: str | os.PathLike = ".") -> dict:
+  """Everything to do with a device call's returned files, in one step (the machine stays warm ~30 s):
+  verifies every returned pack `files_at/ckpt_<tag>/` (all before any is used) and copies it into
+  `carry/ckpt_<tag>/` (atomically; refused when carry holds a newer epoch), records it under `records`,
+  puts a readable `jax_cache.tar` at `carry/jax_cache.tar`, copies the call's top-level logs into `logs`,
+  and returns what the next call should carry: the pre-installed MuJoCo (`carry/site.tar.xz`, else
+  `.whl`), every unfinished pack in carry, the cache, with their sizes (+ the tracked files) against the
+  64 MiB a call carries. Paths in the result are relative to `repo`.
+  """
+  files_at, carry, repo = Path(files_at), Path(carry), Path(repo)
+  if not files_at.is_dir():
+    raise ChunkError(f"{files_at} is not a directory (pass the reply's files_at folder)")
+  packs = sorted(d for d in files_at.glob("ckpt_*") if d.is_dir())
+  manifests = {d.name: verify(d) for d in packs}  # every pack checked before anything is replaced
+  carry.mkdir(parents=True, exist_ok=True)
+  out: dict = {"packs": [], "cache": None, "logs": []}
+  for d in packs:
+    m, target = manifests[d.name], carry / d.name
+    have = [json.loads(f.read_text()).get("epoch", -1) for f in target.glob("*.manifest.json")] if target.is_dir() else []
+    if have and max(have) > int(m["epoch"]):
+      raise ChunkError(f"{target} holds epoch {max(have)}, newer than the returned pack's {m['epoch']}: not "
+                       "replaced (are these the files of an older call?)")
+    tmp = carry / f".{d.name}.after-{uuid.uuid4().hex[:8]}"
+    try:
+      shutil.copytree(d, tmp)
+      for f in [tmp, *tmp.iterdir()]:
+        f.chmod(f.stat().st_mode | 0o200)  # the reply's files and folder are read-only; ours must not be
+      replace_dir(tmp, target)
+    finally:
+      if tmp.exists():
+        shutil.rmtree(tmp, ignore_errors=True)
+    rec = record(target, records)
+    out["packs"].append({"tag": d.name, "epoch": int(m["epoch"]), "complete": bool(m.get("complete")),
+                         "record": str(rec)})
+  cache = files_at / "jax_cache.tar"
+  if cache.is_file():
+    with tarfile.open(cache, "r") as tar:
+      n = sum(1 for t in tar if t.isfile())  # readable to the end, or TarError
+    tmp = carry / f".jax_cache.tar.{uuid.uuid4().hex[:8]}"
+    shutil.copyfile(cache, tmp)
+    os.replace(tmp, carry / "jax_cache.tar")
+    out["cache"] = {"files": n, "bytes": cache.stat().st_size}
+  if logs is not None:
+    logs = Path(logs)
+    for f in sorted(files_at.iterdir()):
+      if f.is_file() and f.suffix in (".log", ".txt", ".json", ".tgz", ".md") and f.name != "jax_cache.tar":
+        logs.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(f, logs / f.name)
+        out["logs"].append(str(logs / f.name))
+  nxt = []
+  site = carry / "site.tar.xz"
+  nxt.append(site if site.is_file() else repo / ".whl")
+  for d in sorted(carry.glob("ckpt_*")):
+    ms = sorted(d.glob("*.manifest.json"))
+    if d.is_dir() and ms and not json.loads(ms[0].read_text()).get("complete"):
+      nxt.append(d)
+  if (carry / "jax_cache.tar").is_file():
+    nxt.append(carry / "jax_cache.tar")
+  nxt = [p for p in nxt if p.exists()]
+  rel = lambda p: os.path.relpath(p, repo)
+  out["next_carry"] = [rel(p) for p in nxt]
+  out["next_carry_bytes"] = {rel(p): _path_bytes(p) for p in nxt}
+  out["tracked_bytes"] = _tracked_bytes(repo)
+  out["next_total_bytes"] = sum(out["next_carry_bytes"].values()) + (out["tracked_bytes"] or 0)
+  return out
+
+
 # ------------------------------------------------------------------------------------------------ CLI
 
 def main(argv: list[str] | None = None) -> int:
@@ -415,8 +504,31 @@ def main(argv: list[str] | None = None) -> int:
   cl = sub.add_parser("cache-load", help="one tar -> the compilation cache (entries there are kept)")
   cl.add_argument("--src", required=True)
   cl.add_argument("--cache", required=True)
+  af = sub.add_parser("after", help="a device call's returned files -> carry/, records, logs; the next carry")
+  af.add_argument("--files", required=True, help="the reply's files_at folder")
+  af.add_argument("--logs", default=None, help="copy the call's logs here, e.g. results/gpu/session7/call1")
+  af.add_argument("--carry", default="carry")
+  af.add_argument("--records", default="results/runs/table1_paper")
   args = p.parse_args(argv)
   try:
+    if args.cmd == "after":
+      r = after(args.files, carry=args.carry, records=args.records, logs=args.logs)
+      for q in r["packs"]:
+        print(f"{q['tag']}: epoch {q['epoch']} (complete: {q['complete']}) -> {args.carry}/{q['tag']}, "
+              f"recorded in {q['record']}")
+      if r["cache"]:
+        print(f"compilation cache: {r['cache']['files']} files, {r['cache']['bytes'] / MiB:.1f} MiB -> "
+              f"{args.carry}/jax_cache.tar")
+      for f in r["logs"]:
+        print(f"log: {f}")
+      total = r["next_total_bytes"] / MiB
+      sizes = ", ".join(f"{k} {v / MiB:.1f}" for k, v in r["next_carry_bytes"].items())
+      print(f"next carry: {json.dumps(r['next_carry'])}  ({sizes}; + tracked files "
+            f"{(r['tracked_bytes'] or 0) / MiB:.1f} = {total:.1f} MiB of {MAX_BYTES / MiB:.0f})")
+      if total > MAX_BYTES / MiB:
+        print(f"warning: {total:.1f} MiB is over the {MAX_BYTES / MiB:.0f} MiB a call carries: leave "
+              f"{args.carry}/jax_cache.tar (or a pack) out", file=sys.stderr)
+      return 0
     if args.cmd == "cache-save":
       r = cache_save(args.cache, args.out, int(args.max_mib * MiB))
       if not r["saved"]:

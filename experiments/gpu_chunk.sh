@@ -17,7 +17,10 @@
 #
 # Bringing the checkpoint back for the next call (lead's machine, in the repo root):
 #   once:        mkdir -p carry && echo /carry/ >> .git/info/exclude
-#   after a call (the reply's files lie read-only under its files_at folder, F below):
+#   after a call (the reply's files lie read-only under its files_at folder, F below), in one step:
+#                python -m experiments.chunk after --files=F --logs=results/gpu/sessionN/callK
+#                (verifies and copies every pack into carry/, records it, keeps the cache and the logs, and
+#                prints the next call's carry list with its size); by hand, the same is:
 #                rm -rf carry/ckpt_rp_dense && cp -r F/ckpt_rp_dense carry/ && chmod -R u+w carry/ckpt_rp_dense
 #                python -m experiments.chunk unpack --src=carry/ckpt_rp_dense --workdir=runs/table1_paper/rp_dense
 #                (the last line is optional: a local copy to evaluate or inspect; `carry/` stays as it is)

@@ -6,6 +6,7 @@ Trains the `test` preset on the synthetic dataset of test_train (real orbax chec
 
 import dataclasses
 import json
+import shutil
 
 import jax
 import numpy as np
@@ -146,3 +147,57 @@ def test_compilation_cache_round_trip_and_size_limit(tmp_path, capsys):
   assert chunk.main(["cache-save", f"--cache={cache}", f"--out={big}", "--max_mib=0.001"]) == 0
   assert "not saved: 3 file(s)" in capsys.readouterr().out and not big.exists()
   assert not [p for p in tar.parent.iterdir() if p.name.startswith(".")]
+
+
+def test_after_brings_a_calls_files_into_carry_records_and_lists_the_next_carry(chunked, tmp_path, capsys):
+  import os
+  import stat
+  cfg, straight, work = chunked
+  files = tmp_path / "reply"  # a device reply's files_at folder: read-only, like the real one
+  assert chunk.main(["pack", f"--workdir={work}", f"--out={files}/ckpt_rp_dense"]) == 0
+  cache_dir = tmp_path / "cache"
+  cache_dir.mkdir()
+  (cache_dir / "entry-1").write_bytes(b"x" * 100)
+  assert chunk.cache_save(cache_dir, files / "jax_cache.tar", 1 << 20)["saved"]
+  (files / "queue.log").write_text("== gpu_queue: done\n")
+  for p in [files, *files.rglob("*")]:
+    p.chmod(p.stat().st_mode & ~(stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH))
+  repo = tmp_path / "repo"
+  carry, records, logs = repo / "carry", repo / "results" / "runs", repo / "results" / "gpu" / "call1"
+  carry.mkdir(parents=True)
+  (carry / "site.tar.xz").write_bytes(b"site")
+  argv = ["after", f"--files={files}", f"--carry={carry}", f"--records={records}", f"--logs={logs}"]
+  cwd = os.getcwd()
+  os.chdir(repo)  # the next-carry paths are relative to the repository root
+  try:
+    assert chunk.main(argv) == 0
+  finally:
+    os.chdir(cwd)
+  out = capsys.readouterr().out
+  assert "ckpt_rp_dense: epoch 2 (complete: False)" in out
+  assert 'next carry: ["carry/site.tar.xz", "carry/ckpt_rp_dense", "carry/jax_cache.tar"]' in out
+  assert chunk.verify(carry / "ckpt_rp_dense")["epoch"] == 2
+  assert os.access(carry / "ckpt_rp_dense", os.W_OK)  # ours to replace next time
+  assert json.loads((records / "rp_dense" / chunk.RECORD_MANIFEST).read_text())["epoch"] == 2
+  assert (carry / "jax_cache.tar").read_bytes() == (files / "jax_cache.tar").read_bytes()
+  assert (logs / "queue.log").read_text() == "== gpu_queue: done\n"
+  assert not [p for p in carry.iterdir() if p.name.startswith(".")]
+
+  # Again with the same reply: replaced in place. A pack older than the carried one is refused.
+  assert chunk.after(files, carry=carry, records=records, repo=repo)["packs"][0]["epoch"] == 2
+  m = next((carry / "ckpt_rp_dense").glob("*.manifest.json"))
+  m.write_text(json.dumps({**json.loads(m.read_text()), "epoch": 3}))
+  with pytest.raises(chunk.ChunkError, match="holds epoch 3, newer than the returned pack's 2"):
+    chunk.after(files, carry=carry, records=records, repo=repo)
+
+  # A corrupted part is refused before anything in carry changes.
+  bad = tmp_path / "bad"
+  shutil.copytree(files, bad)
+  for p in [bad, *bad.rglob("*")]:
+    p.chmod(p.stat().st_mode | stat.S_IWUSR)
+  part = sorted((bad / "ckpt_rp_dense").glob("*.part*"))[0]
+  part.write_bytes(part.read_bytes()[:-10])
+  before = {p.name: p.read_bytes() for p in (carry / "ckpt_rp_dense").iterdir()}
+  assert chunk.main(["after", f"--files={bad}", f"--carry={carry}", f"--records={records}"]) == 1
+  assert "truncated or corrupted" in capsys.readouterr().err
+  assert {p.name: p.read_bytes() for p in (carry / "ckpt_rp_dense").iterdir()} == before
