@@ -6,12 +6,9 @@
 # bench_backbone --profile trace and HLO from PROFDIR as bb_trace.json.gz / bb_step_hlo.txt.gz.
 OUT=${OUT:-./gpu_out}; mkdir -p "$OUT"; OUT=$(cd "$OUT" && pwd)
 export PYTHONUNBUFFERED=1
-if [ -z "${NO_WHEELS:-}" ] && [ -f carry/site.tar.xz ]; then  # pre-installed wheels (experiments.site_pack)
-  rm -rf "$PWD/.site" && mkdir -p "$PWD/.site" && tar -xJf carry/site.tar.xz -C "$PWD/.site" || exit 1
-  export PYTHONPATH="$PWD/.site:$PWD"
-elif [ -z "${NO_WHEELS:-}" ] && ls .whl/*.whl >/dev/null 2>&1; then
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$PWD/.site" .whl/*.whl || exit 1
-  export PYTHONPATH="$PWD/.site:$PWD"
+. "$(dirname "${BASH_SOURCE[0]}")/../experiments/_mujoco_site.sh"
+if [ -z "${NO_WHEELS:-}" ] && { [ -f carry/site.tar.xz ] || ls .whl/*.whl >/dev/null 2>&1; }; then
+  install_mujoco || exit 1
 fi
 nvidia-smi -L > "$OUT/gpu.txt" 2>&1; python -c "import jax; print(jax.__version__, jax.devices())" >> "$OUT/gpu.txt" 2>&1
 part() {  # part NAME TIMEOUT_S CMD...

@@ -61,34 +61,16 @@ OUTROOT=${OUT:-out}
 mkdir -p "$OUTROOT"
 LOG=${CHUNK_LOG:-$OUTROOT/$TAG.log}  # CHUNK_LOG: append to this file instead (experiments/gpu_queue.sh)
 
+. "$(dirname "$0")/_mujoco_site.sh"
+
 chunk() {
   local tstart=$SECONDS
   echo "== gpu_chunk preset=$PRESET $HEAD seeds=$SEEDS first_seed=$SEED budget=${BUDGET}s tag=$TAG workdir=$WORKDIR $(date -u +%FT%TZ)"
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null || true
   if [ -n "${NO_WHEELS:-}" ]; then
     export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
-  elif PYTHONPATH="$PWD/.site" python3 -c "import mujoco.mjx" 2>/dev/null; then
-    export PYTHONPATH="$PWD/.site:$PWD${PYTHONPATH:+:$PYTHONPATH}"  # installed by an earlier chunk on this machine
   else
-    local site_ok=
-    if [ -f carry/site.tar.xz ]; then
-      # The wheels pre-installed and pruned on the lead's machine (python -m experiments.site_pack): 5.6 MiB
-      # to carry instead of .whl/'s 17 MiB, which leaves room for a 3-seed pack.
-      rm -rf "$PWD/.site" && mkdir -p "$PWD/.site" && tar -xJf carry/site.tar.xz -C "$PWD/.site" \
-        && PYTHONPATH="$PWD/.site" python3 -c "import mujoco, mujoco.mjx" 2>/dev/null && site_ok=1
-      if [ -n "$site_ok" ]; then
-        echo "== MuJoCo from carry/site.tar.xz ($(du -k carry/site.tar.xz | cut -f1) KiB): $(PYTHONPATH="$PWD/.site" python3 -c 'import mujoco; print(mujoco.__file__, mujoco.__version__)' 2>/dev/null | tail -1)"
-      else
-        echo "== import mujoco.mjx fails with carry/site.tar.xz: trying the wheels in .whl/"
-        rm -rf "$PWD/.site"
-      fi
-    fi
-    if [ -z "$site_ok" ]; then
-      ls .whl/*.whl >/dev/null 2>&1 || { echo "== no MuJoCo: carry carry/site.tar.xz (python -m experiments.site_pack) or .whl/"; exit 1; }
-      python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$PWD/.site" .whl/*.whl || exit 1
-      PYTHONPATH="$PWD/.site" python3 -c "import mujoco, mujoco.mjx" 2>/dev/null || { echo "== import mujoco.mjx fails with the wheels in .whl/ ($(ls .whl | tr '\n' ' ')): carry the full set (BUILD_NOTES 'Dependencies')"; exit 1; }
-    fi
-    export PYTHONPATH="$PWD/.site:$PWD${PYTHONPATH:+:$PYTHONPATH}"
+    install_mujoco || exit 1  # experiments/_mujoco_site.sh
   fi
   export PYTHONUNBUFFERED=1
   # XLA's compiled executables persist in an ignored folder: a second chunk on the same warm machine
@@ -167,12 +149,15 @@ w, o = pathlib.Path(sys.argv[1]), pathlib.Path(sys.argv[2])
 s = json.loads((w / "summary.json").read_text()) if (w / "summary.json").is_file() else {}
 m = json.loads(next(o.glob("*.manifest.json")).read_text())
 mib = m["bytes"] / 2**20
-whl = sum(p.stat().st_size for p in pathlib.Path(".whl").glob("*.whl")) / 2**20
+site = pathlib.Path("carry/site.tar.xz")  # the MuJoCo that travels: site.tar.xz if carried, else .whl/
+mj, mj_name = ((site.stat().st_size, site.name) if site.is_file() else
+               (sum(p.stat().st_size for p in pathlib.Path(".whl").glob("*.whl")), ".whl"))
+mj /= 2**20
 print(f"== chunk result: epoch {m['epoch']}/{s.get('epochs', '?')} | complete: {s.get('complete')} | pack "
       f"{mib:.1f} MiB in {len(m['parts'])} part(s) -> bring {o.name}/ back into carry/ for the next call")
-if mib + whl + 4 > 64:
-  print(f"WARNING: this pack ({mib:.1f} MiB) + .whl ({whl:.1f} MiB) + the repo exceed the 64 MiB working tree "
-        "a call can carry: train fewer seeds per work directory")
+if mib + mj + 4 > 64:
+  print(f"WARNING: this pack ({mib:.1f} MiB) + {mj_name} ({mj:.1f} MiB) + the repo exceed the 64 MiB working "
+        "tree a call can carry: train fewer seeds per work directory")
 EOF
   if [ -z "${IN_QUEUE:-}" ]; then save_cache; fi  # gpu_queue.sh saves it once, after its runs
   return $rc

@@ -174,9 +174,11 @@ def assemble(root: Path, heads: Sequence[str], seeds: Sequence[int], base) -> tu
     found, src = find_seed_runs(root, head, seeds), head
     if not found:  # no run of its own: a twin's runs evaluated with this head's readout (config.eval_twins)
       for other in heads_lib.readout_twins(head, **dict(base.head_options)):
-        if find_seed_runs(root, other, seeds):
-          found, src = find_seed_runs(root, other, seeds), other
+        found, src = find_seed_runs(root, other, seeds), other
+        if found:
           break
+      else:
+        src = head
     missing = [s for s in seeds if s not in found]
     per_seed, waiting = {}, []
     for seed, (d, i) in sorted(found.items()):

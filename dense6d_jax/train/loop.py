@@ -272,19 +272,15 @@ class Evaluator:
       losses = jax.device_get(self._split_loss(variables, data))
       out[f"{name}_loss"] = np.asarray(losses["loss"]).tolist()
     if self.eval_params is not None:
-      final, _ = self._rollouts(variables, self.eval_params, self.key)
-      final = jax.device_get(final)
-      summ = eval_lib.summarize_rollouts(final)
-      out["success"] = summ["success"].tolist()
-      out["performance"] = summ["performance"].tolist()
-      out["per_config"] = eval_lib.per_config_metrics(final)  # (seeds, configurations) per metric
-      if self._twin_rollouts:
-        out["twins"] = {}
-      for name, fn in self._twin_rollouts.items():  # same key: the same noise as the head's own rollouts
-        tf = jax.device_get(fn(variables, self.eval_params, self.key)[0])
-        ts = eval_lib.summarize_rollouts(tf)
-        out["twins"][name] = {"success": ts["success"].tolist(), "performance": ts["performance"].tolist(),
-                              "per_config": eval_lib.per_config_metrics(tf)}
+      def rollout_results(fn) -> dict:  # success, performance per seed; per_config (seeds, configurations)
+        final = jax.device_get(fn(variables, self.eval_params, self.key)[0])
+        summ = eval_lib.summarize_rollouts(final)
+        return {"success": summ["success"].tolist(), "performance": summ["performance"].tolist(),
+                "per_config": eval_lib.per_config_metrics(final)}
+
+      out.update(rollout_results(self._rollouts))
+      if self._twin_rollouts:  # same key: the same noise as the head's own rollouts
+        out["twins"] = {name: rollout_results(fn) for name, fn in self._twin_rollouts.items()}
     out["eval_s"] = time.perf_counter() - t0
     out["rollout_sets"] = self.rollout_sets  # batches of rollouts timed in eval_s (the head's + its twins')
     out["first_eval_includes_compile"] = not self.compiled
