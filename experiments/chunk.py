@@ -29,8 +29,8 @@ tabulates them, and `experiments/gpu_queue.sh` / `gpu_chunk.sh` read a complete 
 
 JAX's persistent compilation cache (`JAX_COMPILATION_CACHE_DIR`) carried to the next machine: a fresh one
 otherwise recompiles the demo rollout, the epoch and the evaluation (~2.5 min on an H200). `cache-save`
-writes the cache's files as one tar (atomically), or writes nothing and says how big the cache is when it
-would exceed --max_mib; `cache-load` extracts it into the cache directory (made if missing; entries already
+writes the cache's files as one tar (atomically); over --max_mib it keeps the newest entries that fit
+(the oldest, compiled for earlier runs, go first), and writes nothing when none fits; `cache-load` extracts it into the cache directory (made if missing; entries already
 there are kept). JAX keys each entry by the program, the jax version, the device kind and the flags, so on
 another card the entries are simply not used.
   python -m experiments.chunk after --files=F --logs=results/gpu/session7/call1
@@ -38,7 +38,9 @@ another card the entries are simply not used.
 `after` does all of it for one device call's reply (F: its files_at folder) in a second or two, since the
 machine stays warm only ~30 s: verifies every returned pack before using any, copies each into
 `carry/ckpt_<tag>/` and records it, puts `jax_cache.tar` into `carry/`, copies the logs, and prints the next
-call's carry list with its size against the 64 MiB limit (unfinished packs only).
+call's carry list with its size against the 64 MiB limit (unfinished packs only). When the list would
+exceed 64 MiB (less 1 MiB of margin), `carry/jax_cache.tar` is trimmed to its newest entries that fit, or
+left out.
 Exit status 0, or 1 with the reason on stderr.
 """
 
@@ -64,6 +66,7 @@ MiB = 1 << 20
 PART_BYTES = 15 * MiB
 MAX_FILES = 8
 MAX_BYTES = 64 * MiB
+CARRY_MARGIN = 1 * MiB  # kept free in a call's carry (the working tree changes a little between calls)
 FORMAT = "dense6d_jax.chunk"
 _MANIFEST_RESERVE = 16 * 1024  # bytes counted for the manifest when checking the total
 _NAME_OK = re.compile(r"^[A-Za-z0-9._-]+$")
@@ -357,26 +360,76 @@ def record(src: str | os.PathLike, dest: str | os.PathLike, *, name: str | None 
   return target
 
 
-def cache_save(cache: str | os.PathLike, out: str | os.PathLike, max_bytes: int) -> dict:
-  """Tars the files of the compilation cache `cache` into `out` (atomically), unless there are none or the
-  tar would exceed `max_bytes` (then nothing is written). Returns {"saved", "files", "bytes"} (bytes: of
-  the tar when saved, else of the cache's files)."""
-  cache, out = Path(cache), Path(out)
-  files = sorted(f for f in cache.rglob("*") if f.is_file()) if cache.is_dir() else []
-  total = sum(f.stat().st_size for f in files)
-  if not files or total + 512 * (2 * len(files) + 4) > max_bytes:
-    return {"saved": False, "files": len(files), "bytes": total}
+def _tar_entry_bytes(name: str, size: int) -> int:
+  """Bytes one regular file takes in a GNU-format tar: its header, a long-name record when the name needs
+  one, and the data padded to 512."""
+  long_name = 0 if len(name.encode()) < 100 else 512 + -(-(len(name.encode()) + 1) // 512) * 512
+  return 512 + long_name + -(-size // 512) * 512
+
+
+def _tar_total_bytes(entry_bytes: int) -> int:
+  """A tar's size from its entries' bytes: two zero blocks at the end, padded to tarfile's 10240 record."""
+  return -(-(entry_bytes + 1024) // tarfile.RECORDSIZE) * tarfile.RECORDSIZE
+
+
+def _write_newest(entries: list[tuple[str, float, int, object]], out: Path, max_bytes: int) -> dict:
+  """Writes the newest `entries` (arcname, mtime, size, open_fn) that fit in `max_bytes` as one GNU tar at
+  `out` (atomically; integer mtimes, so no per-file pax records), dropping the oldest first. Returns
+  {"saved", "files", "bytes", "dropped"}; nothing is written when no entry fits."""
+  entries = sorted(entries, key=lambda e: (-e[1], e[0]))  # newest first; ties by name, deterministic
+  keep, used = [], 0
+  for e in entries:
+    b = _tar_entry_bytes(e[0], e[2])
+    if _tar_total_bytes(used + b) > max_bytes:
+      break
+    keep.append(e)
+    used += b
+  if not keep:
+    return {"saved": False, "files": len(entries), "bytes": sum(e[2] for e in entries), "dropped": len(entries)}
   out.parent.mkdir(parents=True, exist_ok=True)
   tmp = out.parent / f".{out.name}.{uuid.uuid4().hex[:8]}"
   try:
-    with tarfile.open(tmp, "w") as tar:
-      for f in files:
-        tar.add(f, arcname=str(f.relative_to(cache)), recursive=False)
+    with tarfile.open(tmp, "w", format=tarfile.GNU_FORMAT) as tar:
+      for name, mtime, size, open_fn in keep:
+        info = tarfile.TarInfo(name)
+        info.size, info.mtime, info.mode = size, int(mtime), 0o644
+        with open_fn() as f:
+          tar.addfile(info, f)
+    if tmp.stat().st_size > max_bytes:  # the size model above is exact for regular files; never trust it blindly
+      raise ChunkError(f"the cache tar came out at {tmp.stat().st_size} bytes, over its {max_bytes} limit")
     os.replace(tmp, out)
   finally:
     if tmp.exists():
       tmp.unlink()
-  return {"saved": True, "files": len(files), "bytes": out.stat().st_size}
+  return {"saved": True, "files": len(keep), "bytes": out.stat().st_size, "dropped": len(entries) - len(keep)}
+
+
+def cache_save(cache: str | os.PathLike, out: str | os.PathLike, max_bytes: int) -> dict:
+  """Tars the files of the compilation cache `cache` into `out` (atomically). When they would exceed
+  `max_bytes`, the newest that fit are written and the oldest dropped (an entry's mtime is when it was
+  compiled, or when the carried tar recorded that: the oldest belong to runs that are probably done);
+  nothing is written when there are none or not even one fits. Returns {"saved", "files", "bytes",
+  "dropped"} (bytes: of the tar when saved, else of the cache's files)."""
+  cache, out = Path(cache), Path(out)
+  files = sorted(f for f in cache.rglob("*") if f.is_file()) if cache.is_dir() else []
+  entries = [(str(f.relative_to(cache)), f.stat().st_mtime, f.stat().st_size, (lambda f=f: open(f, "rb")))
+             for f in files]
+  if not entries:
+    return {"saved": False, "files": 0, "bytes": 0, "dropped": 0}
+  return _write_newest(entries, out, max_bytes)
+
+
+def cache_trim(src: str | os.PathLike, out: str | os.PathLike, max_bytes: int) -> dict:
+  """Rewrites the cache tar `src` as `out` (may be the same path) holding its newest entries that fit in
+  `max_bytes` (as `cache_save`). Returns the same dict."""
+  src, out = Path(src), Path(out)
+  with tarfile.open(src, "r") as tar:
+    members = [m for m in tar if m.isfile()]
+    data = {m.name: tar.extractfile(m).read() for m in members}
+  entries = [(m.name, m.mtime, m.size, (lambda b=data[m.name]: io.BytesIO(b))) for m in members]
+  if not entries:
+    return {"saved": False, "files": 0, "bytes": 0, "dropped": 0}
+  return _write_newest(entries, out, max_bytes)
 
 
 def cache_load(src: str | os.PathLike, cache: str | os.PathLike) -> int:
@@ -468,10 +521,19 @@ def after(files_at: str | os.PathLike, *, carry: str | os.PathLike = "carry",
   if (carry / "jax_cache.tar").is_file():
     nxt.append(carry / "jax_cache.tar")
   nxt = [p for p in nxt if p.exists()]
+  tracked = _tracked_bytes(repo)
+  cache_path = carry / "jax_cache.tar"
+  if cache_path in nxt:  # the cache is the one optional item: trimmed (oldest entries out) to fit, or left out
+    room = MAX_BYTES - CARRY_MARGIN - (tracked or 0) - sum(_path_bytes(p) for p in nxt if p != cache_path)
+    if _path_bytes(cache_path) > room:
+      t = cache_trim(cache_path, cache_path, room) if room > 0 else {"saved": False, "files": 0, "dropped": 0}
+      if not t["saved"]:
+        nxt.remove(cache_path)
+      out["cache_trimmed"] = {"room_bytes": max(room, 0), **t}
   rel = lambda p: os.path.relpath(p, repo)
   out["next_carry"] = [rel(p) for p in nxt]
   out["next_carry_bytes"] = {rel(p): _path_bytes(p) for p in nxt}
-  out["tracked_bytes"] = _tracked_bytes(repo)
+  out["tracked_bytes"] = tracked
   out["next_total_bytes"] = sum(out["next_carry_bytes"].values()) + (out["tracked_bytes"] or 0)
   return out
 
@@ -519,6 +581,11 @@ def main(argv: list[str] | None = None) -> int:
       if r["cache"]:
         print(f"compilation cache: {r['cache']['files']} files, {r['cache']['bytes'] / MiB:.1f} MiB -> "
               f"{args.carry}/jax_cache.tar")
+      t = r.get("cache_trimmed")
+      if t:
+        print(f"compilation cache trimmed to fit the carry ({t['room_bytes'] / MiB:.1f} MiB free): "
+              + (f"kept the newest {t['files']} files, {t['bytes'] / MiB:.1f} MiB, dropped {t['dropped']}"
+                 if t["saved"] else "nothing fits, left out of the next carry"))
       for f in r["logs"]:
         print(f"log: {f}")
       total = r["next_total_bytes"] / MiB
@@ -535,7 +602,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"compilation cache {args.cache} not saved: {r['files']} file(s), {r['bytes'] / MiB:.1f} MiB "
               f"(limit {args.max_mib:g} MiB)")
       else:
-        print(f"saved the compilation cache {args.cache} ({r['files']} files) to {args.out}: {r['bytes'] / MiB:.1f} MiB")
+        dropped = f", the {r['dropped']} oldest dropped to fit" if r["dropped"] else ""
+        print(f"saved the compilation cache {args.cache} ({r['files']} files{dropped}) to {args.out}: "
+              f"{r['bytes'] / MiB:.1f} MiB")
     elif args.cmd == "cache-load":
       n = cache_load(args.src, args.cache)
       print(f"loaded {n} compilation cache file(s) from {args.src} into {args.cache}")

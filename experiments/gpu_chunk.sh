@@ -13,7 +13,9 @@
 # the latest checkpoint into $OUT/ckpt_<tag>/ -> log to $OUT/<tag>.log. <tag> is HEAD, or HEAD_s<FIRST_SEED>
 # when FIRST_SEED is not 0; the work directory is runs/table1_paper/<tag>. Training is hard-stopped (SIGINT)
 # at LEFT + 60 s, and the pack runs anyway, so keep BUDGET_S <= ~540 for the 600 s command limit (pack and
-# the final evaluation's overrun ~10-30 s). Several runs in one call: experiments/gpu_queue.sh.
+# the final evaluation's overrun ~10-30 s). Until a run has an evaluation on record, the budget reserves
+# EVAL_ESTIMATE_S (default 20 + 55 x SEEDS s: an H100's first evaluation with the SFP-Dense twin took 74 s
+# for 1 seed and 131 s for 2, compile included) for it. Several runs in one call: experiments/gpu_queue.sh.
 #
 # Bringing the checkpoint back for the next call (lead's machine, in the repo root):
 #   once:        mkdir -p carry && echo /carry/ >> .git/info/exclude
@@ -138,7 +140,8 @@ EOF
   else
     echo "== training with max_train_seconds=$left (of BUDGET_S=$BUDGET)"
     timeout --signal=INT --kill-after=20 $(( left + 60 )) "$PY" -m experiments.train --preset="$PRESET" --head="$HEAD" \
-        --workdir="$WORKDIR" --set num_seeds="$SEEDS" --set seed="$SEED" --set max_train_seconds="$left" "$@"
+        --workdir="$WORKDIR" --set num_seeds="$SEEDS" --set seed="$SEED" --set max_train_seconds="$left" \
+        --set eval_estimate_s="${EVAL_ESTIMATE_S:-$(( 20 + 55 * SEEDS ))}" "$@"
     rc=$?
   fi
   echo "== experiments.train exit status $rc after $(( SECONDS - t0 ))s"

@@ -75,6 +75,22 @@ def test_resume_equals_uninterrupted(tmp_path):
   assert epochs == [1, 2, 3]
 
 
+def test_time_budget_reserves_eval_estimate_until_an_evaluation_is_recorded(tmp_path):
+  """eval_estimate_s: with no evaluation on record, the budget reserves it before an evaluation epoch (a
+  stop after epoch 1 of 3 when epoch 2 evaluates); once one is recorded (eval_every=1: epoch 1 evaluates),
+  the recorded time replaces it and the same budget runs to the end."""
+  ds_path = synthetic_dataset(tmp_path / "ds")
+  cfg = synthetic_config(ds_path, epochs=3, ckpt_every=5, max_to_keep=5,
+                         max_train_seconds=1e5, eval_estimate_s=1e6)
+  stopped = loop.train_and_evaluate(dataclasses.replace(cfg, eval_every=2), tmp_path / "a", log=quiet)
+  assert (stopped["complete"], stopped["epoch"]) == (False, 1)
+  assert stopped["next_epoch_s"] >= 1e6
+  done = loop.train_and_evaluate(dataclasses.replace(cfg, eval_every=1), tmp_path / "b", log=quiet)
+  assert (done["complete"], done["epoch"]) == (True, 3)
+  with pytest.raises(ValueError, match="eval_estimate_s"):
+    dataclasses.replace(cfg, eval_estimate_s=-1.0)
+
+
 def test_time_budget_stops_off_grid_and_resuming_equals_uninterrupted(tmp_path, capsys):
   """max_train_seconds: a stop after epoch 1 and one after epoch 2 (both off the ckpt_every=5 grid), each
   with a checkpoint, no final evaluation and "complete": false; the same command without a budget then

@@ -6,7 +6,9 @@ Trains the `test` preset on the synthetic dataset of test_train (real orbax chec
 
 import dataclasses
 import json
+import os
 import shutil
+import tarfile
 
 import jax
 import numpy as np
@@ -129,9 +131,10 @@ def test_record_keeps_the_small_files_and_refuses_an_older_epoch(chunked, tmp_pa
 def test_compilation_cache_round_trip_and_size_limit(tmp_path, capsys):
   cache = tmp_path / "jax_cache"
   (cache / "sub").mkdir(parents=True)
-  blobs = {"a-cache": b"x" * 3000, "b-cache": bytes(range(256)) * 40, "sub/c-atime": b"1"}
-  for name, data in blobs.items():
+  blobs = {"a-cache": b"x" * 12000, "b-cache": bytes(range(256)) * 40, "sub/c-atime": b"1"}
+  for t, (name, data) in enumerate(blobs.items()):  # a-cache oldest, sub/c-atime newest
     (cache / name).write_bytes(data)
+    os.utime(cache / name, (1e9 + t, 1e9 + t))
   tar = tmp_path / "OUT" / "jax_cache.tar"
   assert chunk.main(["cache-save", f"--cache={cache}", f"--out={tar}"]) == 0
   assert "saved the compilation cache" in capsys.readouterr().out and tar.is_file()
@@ -146,7 +149,42 @@ def test_compilation_cache_round_trip_and_size_limit(tmp_path, capsys):
   big = tmp_path / "OUT" / "big.tar"
   assert chunk.main(["cache-save", f"--cache={cache}", f"--out={big}", "--max_mib=0.001"]) == 0
   assert "not saved: 3 file(s)" in capsys.readouterr().out and not big.exists()
+  # Over the limit but room for some: the newest that fit are kept, the oldest dropped; the tar is no
+  # bigger than the limit (GNU headers, no per-file pax records) and reads back.
+  some = tmp_path / "OUT" / "some.tar"
+  assert chunk.main(["cache-save", f"--cache={cache}", f"--out={some}", f"--max_mib={20480 / 2**20}"]) == 0
+  assert "(2 files, the 1 oldest dropped to fit)" in capsys.readouterr().out
+  assert some.stat().st_size <= 20480
+  with tarfile.open(some) as t:
+    assert sorted(m.name for m in t) == ["b-cache", "sub/c-atime"]
+    assert t.extractfile("b-cache").read() == blobs["b-cache"]
+  assert chunk.cache_save(cache, tmp_path / "OUT" / "all.tar", 1 << 20)["bytes"] == 30720  # the size model
   assert not [p for p in tar.parent.iterdir() if p.name.startswith(".")]
+
+
+def test_after_trims_the_cache_to_fit_the_carry_or_leaves_it_out(tmp_path, monkeypatch, capsys):
+  cache = tmp_path / "cache"
+  cache.mkdir()
+  for t in range(4):  # four 5000-byte entries, entry-3 the newest
+    (cache / f"entry-{t}").write_bytes(bytes([t]) * 5000)
+    os.utime(cache / f"entry-{t}", (1e9 + t, 1e9 + t))
+  files = tmp_path / "reply"
+  assert chunk.cache_save(cache, files / "jax_cache.tar", 1 << 20)["files"] == 4
+  carry = tmp_path / "repo" / "carry"
+  carry.mkdir(parents=True)
+  (carry / "site.tar.xz").write_bytes(b"s" * 4000)
+  monkeypatch.setattr(chunk, "CARRY_MARGIN", 0)
+  monkeypatch.setattr(chunk, "MAX_BYTES", 4000 + 20480)  # room for a 20480-byte tar: three entries
+  r = chunk.after(files, carry=carry, records=tmp_path / "rec", repo=tmp_path / "repo")
+  assert r["next_carry"] == ["carry/site.tar.xz", "carry/jax_cache.tar"]
+  assert r["cache_trimmed"]["files"] == 3 and r["cache_trimmed"]["dropped"] == 1
+  assert r["next_total_bytes"] <= chunk.MAX_BYTES
+  with tarfile.open(carry / "jax_cache.tar") as t:
+    assert sorted(m.name for m in t) == ["entry-1", "entry-2", "entry-3"]
+    assert t.extractfile("entry-3").read() == bytes([3]) * 5000
+  monkeypatch.setattr(chunk, "MAX_BYTES", 4000 + 5000)  # not even one entry fits: left out
+  r = chunk.after(files, carry=carry, records=tmp_path / "rec", repo=tmp_path / "repo")
+  assert r["next_carry"] == ["carry/site.tar.xz"] and not r["cache_trimmed"]["saved"]
 
 
 def test_after_brings_a_calls_files_into_carry_records_and_lists_the_next_carry(chunked, tmp_path, capsys):

@@ -31,7 +31,7 @@ LR_SCHEDULES = ("constant", "cosine")
 # often things happen, not what one training step computes.
 _MAPPING_FIELDS = ("env", "backbone_overrides", "collect_overrides", "head_options")
 RESUMABLE_FIELDS = frozenset({"epochs", "eval_every", "ckpt_every", "max_to_keep", "log_every", "preset",
-                              "max_train_seconds", "eval_twins"})
+                              "max_train_seconds", "eval_twins", "eval_estimate_s"})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,6 +81,10 @@ class TrainConfig:
       epoch, a checkpoint save, and an evaluation if that epoch has one) would exceed it, saves a checkpoint
       of that epoch (also off the `ckpt_every` grid), skips the final evaluation and writes summary.json
       with "complete": false. Running the same command again resumes (BUILD_NOTES "Chunked training").
+    eval_estimate_s: the seconds the time budget reserves for an evaluation while the work directory has
+      none recorded yet (a new run's first evaluation, compile included); once one is recorded, the
+      slowest recorded one is used instead. 0 = reserve nothing. `experiments/gpu_chunk.sh` sets it from
+      the H100 figures (BUILD_NOTES "Session 7").
   """
 
   head: str = "rp_dense"
@@ -115,6 +119,7 @@ class TrainConfig:
   max_to_keep: int = 2
   log_every: int = 1
   max_train_seconds: float = 0.0
+  eval_estimate_s: float = 0.0
 
   def __post_init__(self):
     validate(self)
@@ -172,10 +177,10 @@ def validate(c: TrainConfig) -> None:
       raise ValueError(f"config field {name!r} must be a non-negative integer, got {v!r}")
   if not (isinstance(c.lr, (int, float)) and c.lr > 0):
     raise ValueError(f"config field 'lr' must be a positive number, got {c.lr!r}")
-  if (not isinstance(c.max_train_seconds, (int, float)) or isinstance(c.max_train_seconds, bool)
-      or not c.max_train_seconds >= 0):
-    raise ValueError(f"config field 'max_train_seconds' must be a non-negative number (0 = no limit), got "
-                     f"{c.max_train_seconds!r}")
+  for name, zero in (("max_train_seconds", "no limit"), ("eval_estimate_s", "none")):
+    v = getattr(c, name)
+    if not isinstance(v, (int, float)) or isinstance(v, bool) or not v >= 0:
+      raise ValueError(f"config field {name!r} must be a non-negative number (0 = {zero}), got {v!r}")
   if not isinstance(c.eval_twins, bool):
     raise ValueError(f"config field 'eval_twins' must be true or false, got {c.eval_twins!r}")
   if c.lr_schedule not in LR_SCHEDULES:

@@ -375,6 +375,9 @@ def train_and_evaluate(config: TrainConfig, workdir: str | os.PathLike,
     ckpt.save(epoch, state, config)
     save_times.append(time.perf_counter() - t0)
 
+  def eval_reserve() -> float:  # the expected cost of the next evaluation
+    return max(eval_times) if eval_times else float(config.eval_estimate_s)
+
   def is_eval_epoch(e: int) -> bool:
     return bool(config.eval_every and e % config.eval_every == 0) or e == config.epochs
 
@@ -414,7 +417,7 @@ def train_and_evaluate(config: TrainConfig, workdir: str | os.PathLike,
       # has one, still end inside the budget? If not, stop here with a checkpoint of this epoch.
       elapsed = time.perf_counter() - t_start
       need = (max(epoch_times[-3:]) + (max(save_times) if save_times else DEFAULT_SAVE_S)
-              + (max(eval_times) if is_eval_epoch(epoch + 1) and eval_times else 0.0))
+              + (eval_reserve() if is_eval_epoch(epoch + 1) else 0.0))
       if elapsed + need > budget:
         if last_good != epoch:
           save(epoch)  # off the ckpt_every grid
