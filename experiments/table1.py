@@ -131,12 +131,29 @@ def per_config_lines(summaries: dict[str, dict]) -> list[str]:
       paired = "n/a (other configurations)"
     extra = ", ".join(f"{k} {float(np.mean(pc[k])):.3f}" for k in ("spilled", "in_tool", "rejected", "nan_action")
                       if k in pc)
+    extra += failure_kinds(pc)
     rows.append(f"| {PAPER[head][0]} | `{counts}` | {paired} | {extra} |")
   return ["Per held-out configuration (digit i: how many seeds succeeded on configuration i; the success "
           f"difference to {PAPER[ref][0]} paired over the same configurations, ± its standard error over "
-          "configurations; means of the final water fractions and of the rejection / non-finite-action flags):",
+          "configurations; means of the final water fractions and of the rejection / non-finite-action flags; "
+          "the failed episodes by kind: stuck = the last move was rejected (the box pressed against the target "
+          "box, the floor or the domain's edge), spilled = over a quarter of the water outside both boxes, "
+          "under-poured = the rest, water left in the pouring box):",
           "", f"| method | successes per configuration | success - {PAPER[ref][0]} (paired) | final state |",
           "|---|---|---|---|", *rows, ""]
+
+
+def failure_kinds(pc: dict) -> str:
+  """'; failures: a stuck, b spilled, c under-poured' over every (seed, configuration) episode of a
+  per-configuration record that failed (see `per_config_lines`); '' without the fields it needs."""
+  if not all(k in pc for k in ("success", "rejected", "spilled")):
+    return ""
+  fail = np.asarray(pc["success"], np.float64) < 0.5
+  stuck = fail & (np.asarray(pc["rejected"], np.float64) > 0.5)
+  spilled = fail & ~stuck & (np.asarray(pc["spilled"], np.float64) > 0.25)
+  under = fail & ~stuck & ~spilled
+  return (f"; failures: {int(stuck.sum())} stuck, {int(spilled.sum())} spilled, {int(under.sum())} "
+          f"under-poured of {fail.size} episodes")
 
 
 def find_seed_runs(root: Path, head: str, seeds: Sequence[int]) -> dict[int, tuple[Path, int]]:

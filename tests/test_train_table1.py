@@ -45,12 +45,14 @@ def test_an_unfinished_table_lists_the_pending_heads():
 
 def test_per_configuration_outcomes_are_tabulated():
   hw = {"devices": ["cpu"], "backend": "cpu", "num_devices": 1, "cpu": "x", "cpu_count": 2, "jax": "0"}
-  pc = {"success": [[1, 0, 1], [1, 1, 0]], "spilled": [[0.1, 0.2, 0.0], [0.0, 0.3, 0.0]],
-        "rejected": [[0, 0, 0], [0, 1, 0]], "performance": [[0.9, 0.1, 0.8], [0.9, 0.8, 0.2]]}
+  pc = {"success": [[1, 0, 1], [1, 1, 0]], "spilled": [[0.1, 0.3, 0.0], [0.0, 0.3, 0.0]],
+        "rejected": [[0, 0, 0], [0, 0, 1]], "performance": [[0.9, 0.1, 0.8], [0.9, 0.8, 0.2]]}
   s = {"train_loss": [0.5, 0.7], "test_loss": [0.6, 0.8], "success": [2 / 3, 2 / 3], "seeds": [0, 1], "epoch": 3,
        "per_config": pc}
   md = table1.render_table({"flow": s, "sfp_dense": {**s, "per_config": None}}, "cmd", hw, "cfg")
-  assert "| ToolFlowNet | `211` | reference | spilled 0.100, rejected 0.167 |" in md  # seeds succeeding per config
+  # seeds succeeding per config; failed episodes: (0, 1) spilled 0.3, (1, 2) stuck (its last move rejected)
+  assert ("| ToolFlowNet | `211` | reference | spilled 0.117, rejected 0.167; failures: 1 stuck, 1 spilled, "
+          "0 under-poured of 6 episodes |") in md
   assert "| SFP-Dense | `" not in md  # no per-configuration record: no row
   rp = {**s, "per_config": {"success": [[0, 0, 1], [0, 1, 1]]}}
   md = table1.render_table({"flow": s, "rp_dense": rp}, "cmd", hw, "cfg")
