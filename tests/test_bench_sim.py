@@ -15,17 +15,27 @@ def _run_main(argv):
   bench_sim.main(["bench_sim"], fl)
 
 
-def test_main_prints_a_table_and_writes_json(tmp_path, capsys):
+def _main_table(tmp_path, capsys, searches):
   out = tmp_path / "bench.json"
-  _run_main(["--preset=smoke", "--batches=2", "--searches=all_pairs,grid", "--env=unroll_walls=false",
+  _run_main(["--preset=smoke", "--batches=2", f"--searches={','.join(searches)}", "--env=unroll_walls=false",
              f"--out={out}"])
   text = capsys.readouterr().out
   lines = [ln for ln in text.splitlines() if ln.startswith("| ")]
   assert lines[0].startswith("| batch | particles | search | substeps x iters | compile s")
-  assert len(lines) == 4  # per search: header + one batch
+  assert len(lines) == 2 * len(searches)  # per search: header + one batch
   data = json.loads(out.read_text())
-  assert [r["search"] for r in data["rows"]] == ["all_pairs", "grid"]  # side by side, in the asked order
-  assert set(data["cost_models"]) == {"2/all_pairs", "2/grid"}
+  assert [r["search"] for r in data["rows"]] == list(searches)  # side by side, in the asked order
+  assert set(data["cost_models"]) == {f"2/{s}" for s in searches}
+  return text, data
+
+
+@pytest.mark.slow
+def test_main_puts_two_searches_side_by_side(tmp_path, capsys):
+  _main_table(tmp_path, capsys, ("all_pairs", "grid"))
+
+
+def test_main_prints_a_table_and_writes_json(tmp_path, capsys):
+  text, data = _main_table(tmp_path, capsys, ("all_pairs",))
   row = data["rows"][0]
   assert row["batch"] == 2 and row["particles"] == 32 and row["dims"] == 2
   # internal consistency of the reported rates (what each column means)

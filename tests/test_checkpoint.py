@@ -53,8 +53,7 @@ def test_round_trip_rebuilds_the_policy_and_gives_identical_actions(tmp_path):
     a_ckpt = act(policy.variables, *obs, key)
     assert a_mem.shape == (6,) and np.all(np.isfinite(a_mem))
     np.testing.assert_array_equal(np.asarray(a_ckpt), np.asarray(a_mem))
-    # Policy.act runs op by op (no jit): same function, XLA-vs-eager rounding only.
-    np.testing.assert_allclose(np.asarray(policy.act(*obs, key)), np.asarray(a_mem), rtol=1e-4, atol=1e-8)
+    np.testing.assert_array_equal(np.asarray(policy.act(*obs, key)), np.asarray(a_mem))  # jitted: same program
 
 
 def test_resume_equals_uninterrupted(tmp_path):

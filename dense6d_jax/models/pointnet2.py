@@ -108,6 +108,11 @@ class PointNet2Config:
     (B S1 K, 64) pre-activation, would be the largest array of the step, written and read in both
     directions). Same parameters and math; SA1's path then passes no gradient to `features` (the
     one-hot classes are data; positions never had one); FP1's use of them still does.
+  fps_impl: `ops.farthest_point_sample`'s `impl` for both SA levels' sampling (in
+    `precompute_indices` and on the fly): "xla" (the default: the lax.fori_loop), "pallas" (one
+    Triton kernel per cloud, GPU), "interpret" (that kernel interpreted, CPU tests) or "auto"
+    (Pallas on GPU, XLA elsewhere). Same semantics; the indices can differ from XLA's only between
+    near-equidistant points (rounding of the squared distances, see `ops._fps_pallas`).
   """
   sa1: SetAbstractionConfig = SetAbstractionConfig(0.5, 0.2, 64, (64, 64, 128))
   sa2: SetAbstractionConfig = SetAbstractionConfig(0.25, 0.4, 64, (128, 128, 256))
@@ -125,6 +130,7 @@ class PointNet2Config:
   fused: bool = False
   fused_impl: str = "auto"
   fused_first_layer: bool = True
+  fps_impl: str = "xla"
 
   def __post_init__(self):
     for name in ("global_mlp", "fp3_mlp", "fp2_mlp", "fp1_mlp"):
@@ -153,6 +159,9 @@ class PointNet2Config:
     if self.fused_impl not in _fused_mlp.IMPLS:
       raise ValueError(f"PointNet2Config.fused_impl must be one of {_fused_mlp.IMPLS}, "
                        f"got {self.fused_impl!r}")
+    if self.fps_impl not in ops.FPS_IMPLS:
+      raise ValueError(f"PointNet2Config.fps_impl must be one of {ops.FPS_IMPLS}, "
+                       f"got {self.fps_impl!r}")
 
   def replace(self, **changes) -> "PointNet2Config":
     """A copy with fields changed; unknown names raise ValueError naming them."""
@@ -222,9 +231,9 @@ class PointNet2Indices:
   fp1_neighbors: jax.Array
 
 
-def _sample(pos, mask, ratio):
+def _sample(pos, mask, ratio, impl="xla"):
   s = _num_samples(ratio, pos.shape[0])
-  idx, valid = ops.farthest_point_sample(pos, s, mask)
+  idx, valid = ops.farthest_point_sample(pos, s, mask, impl=impl)
   valid = valid & (jnp.arange(s) < _num_samples(ratio, jnp.sum(mask, dtype=jnp.int32)))
   return jnp.where(valid, idx, idx[0]), valid
 
@@ -236,7 +245,7 @@ def precompute_indices(points: jax.Array, mask: jax.Array | None,
   Args:
     points: (N, 3) float, world frame, metres.
     mask: (N,) bool, True for real points (None: all real).
-    config: the network's config (ratios, radii, K, k, position_scale are used).
+    config: the network's config (ratios, radii, K, k, position_scale, fps_impl are used).
 
   Returns:
     PointNet2Indices for this cloud. For a dataset: `jax.vmap(lambda p, m: precompute_indices(p, m,
@@ -256,10 +265,10 @@ def precompute_indices(points: jax.Array, mask: jax.Array | None,
     raise ValueError(f"N = {n} points give S1 = {s1}, S2 = {s2} samples, fewer than the kNN sizes "
                      f"fp1_k = {config.fp1_k}, fp2_k = {config.fp2_k}; use more points")
   pos = jax.lax.stop_gradient(jnp.asarray(points, jnp.float32)) * config.position_scale
-  c1, v1 = _sample(pos, mask, config.sa1.ratio)
+  c1, v1 = _sample(pos, mask, config.sa1.ratio, config.fps_impl)
   p1 = ops.gather(pos, c1)
   nb1, _ = ops.ball_query(pos, p1, config.sa1.radius, config.sa1.max_neighbors, mask)
-  c2, v2 = _sample(p1, v1, config.sa2.ratio)
+  c2, v2 = _sample(p1, v1, config.sa2.ratio, config.fps_impl)
   p2 = ops.gather(p1, c2)
   nb2, _ = ops.ball_query(p1, p2, config.sa2.radius, config.sa2.max_neighbors, v1)
   fp2, _ = ops.knn_indices(p2, p1, config.fp2_k, v2)

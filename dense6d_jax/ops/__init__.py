@@ -6,9 +6,11 @@ batch. All indices returned are in range (padding repeats a real index), so gath
 
 from dense6d_jax.ops._grouping import ball_query, gather
 from dense6d_jax.ops._interpolation import interpolation_weights, knn_indices, knn_interpolate
+from dense6d_jax.ops._sampling import IMPLS as FPS_IMPLS
 from dense6d_jax.ops._sampling import farthest_point_sample
 
 __all__ = [
+    "FPS_IMPLS",
     "ball_query",
     "farthest_point_sample",
     "gather",

@@ -2,14 +2,32 @@
 
 from __future__ import annotations
 
+from typing import Any, Mapping
+
 import jax
 import jax.numpy as jnp
 
-from dense6d_jax.ops import _checks
+from dense6d_jax.ops import _checks, _fps_pallas
+
+# "xla": the lax.fori_loop below (the reference; the default everywhere). "pallas": one Pallas
+# (Triton) kernel per cloud (`_fps_pallas`, GPU). "interpret": that kernel in the Pallas
+# interpreter (CPU tests). "auto": "pallas" on a GPU backend, "xla" elsewhere.
+IMPLS = ("xla", "pallas", "interpret", "auto")
+
+
+def resolve_impl(impl: str) -> str:
+  """"auto" -> "pallas" on a GPU backend, else "xla"; other names are checked and returned."""
+  if impl not in IMPLS:
+    raise ValueError(f"farthest_point_sample impl must be one of {IMPLS}, got {impl!r}")
+  if impl == "auto":
+    return "pallas" if jax.default_backend() in ("gpu", "cuda", "rocm") else "xla"
+  return impl
 
 
 def farthest_point_sample(points: jax.Array, num_samples: int, mask: jax.Array | None = None,
-                          start_index: int | jax.Array = 0) -> tuple[jax.Array, jax.Array]:
+                          start_index: int | jax.Array = 0, impl: str = "xla",
+                          pallas_options: Mapping[str, Any] | None = None
+                          ) -> tuple[jax.Array, jax.Array]:
   """Greedy farthest point sampling of one cloud.
 
   Args:
@@ -18,6 +36,12 @@ def farthest_point_sample(points: jax.Array, num_samples: int, mask: jax.Array |
     mask: (N,) bool, True for real points; masked points are never chosen. None means all valid.
     start_index: index of the first sample. If that point is masked, the first valid point is used
       instead (PyG's `fps(random_start=False)` starts at the cloud's first point).
+    impl: "xla" (default), "pallas", "interpret" or "auto" (see IMPLS). Every impl has these
+      semantics; "pallas" computes the greedy loop in one Triton kernel per cloud and needs finite
+      points (see `_fps_pallas` for when its indices can differ from XLA's: near-equidistant
+      points, where the backend's rounding of the squared distances decides).
+    pallas_options: keyword arguments for `_fps_pallas.farthest_point_sample_pallas` (num_warps,
+      dist_order, coords, argmax) with impl "pallas" / "interpret" (or "auto" on a GPU).
 
   Returns:
     indices: (S,) int32 into `points`. Slot j holds the point farthest (Euclidean) from the
@@ -25,20 +49,38 @@ def farthest_point_sample(points: jax.Array, num_samples: int, mask: jax.Array |
     valid: (S,) bool, `j < min(S, number of valid points)`. Padding slots (valid False) repeat
       `indices[0]`, so they are always safe to gather. With no valid point at all, every slot is 0.
 
-  The loop over samples is a `lax.fori_loop` whose body is one fused distance update plus one argmax
-  reduction over N; `vmap` it over a batch of clouds to get one loop over all of them. A prefix
-  `indices[:s]` is exactly FPS with `s` samples, which is how PyG's ratio-based sample count is
-  applied on top of a static S (see `models.pointnet2`).
+  The XLA loop over samples is a `lax.fori_loop` whose body is one fused distance update plus one
+  argmax reduction over N; `vmap` it over a batch of clouds to get one loop over all of them (the
+  Pallas kernel becomes one program per cloud). A prefix `indices[:s]` is exactly FPS with `s`
+  samples, which is how PyG's ratio-based sample count is applied on top of a static S (see
+  `models.pointnet2`).
   """
+  impl = resolve_impl(impl)
   _checks.points("points", points)
   num_samples = _checks.positive_int("num_samples", num_samples)
   n = points.shape[0]
   mask = _checks.mask("mask", mask, n)
+  if pallas_options and impl == "xla":
+    raise ValueError(f"pallas_options {sorted(pallas_options)} given with impl 'xla'")
   points = jnp.asarray(points, jnp.float32)
   start_index = jnp.asarray(start_index, jnp.int32)
   first_valid = jnp.argmax(mask).astype(jnp.int32)
   start = jnp.where(mask[start_index], start_index, first_valid)
 
+  if impl == "xla":
+    out = _greedy_xla(points, num_samples, mask, start)
+  else:
+    out = _fps_pallas.farthest_point_sample_pallas(
+        points, num_samples, mask, start, interpret=impl == "interpret", **(pallas_options or {}))
+  num_valid = jnp.sum(mask, dtype=jnp.int32)
+  valid = jnp.arange(num_samples) < num_valid
+  out = jnp.where(valid, out, out[0])
+  out = jnp.where(num_valid > 0, out, 0)
+  return out, valid
+
+
+def _greedy_xla(points, num_samples, mask, start):
+  """The raw greedy sequence (S,) int32 from `start` as a lax.fori_loop (before padding rules)."""
   # min squared distance to the chosen set; masked points sit at -1 so argmax never picks them
   # while any valid point remains (valid distances are >= 0).
   dist = jnp.where(mask, jnp.inf, -1.0).astype(jnp.float32)
@@ -52,8 +94,4 @@ def farthest_point_sample(points: jax.Array, num_samples: int, mask: jax.Array |
     return out.at[j].set(nxt), dist, nxt
 
   out, _, _ = jax.lax.fori_loop(1, num_samples, body, (out, dist, start))
-  num_valid = jnp.sum(mask, dtype=jnp.int32)
-  valid = jnp.arange(num_samples) < num_valid
-  out = jnp.where(valid, out, out[0])
-  out = jnp.where(num_valid > 0, out, 0)
-  return out, valid
+  return out

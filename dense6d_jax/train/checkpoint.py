@@ -15,6 +15,7 @@ config alone.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import tempfile
@@ -133,8 +134,14 @@ class Policy:
   seed: int
 
   def act(self, points: jax.Array, classes: jax.Array, mask: jax.Array, key: jax.Array) -> jax.Array:
-    """Action `(6,)` for one observation `points (N,3)`, `classes (N,3)`, `mask (N,)` (eval mode)."""
-    return self.model.act(self.variables, points, classes, mask, key)
+    """Action `(6,)` for one observation `points (N,3)`, `classes (N,3)`, `mask (N,)` (eval mode).
+    Jitted (compiled once per model and observation shape); `self.model.act` is the pure function."""
+    return _jitted_act(self.model)(self.variables, points, classes, mask, key)
+
+
+@functools.lru_cache(maxsize=8)
+def _jitted_act(model: Model):
+  return jax.jit(model.act)
 
 
 def abstract_state(model: Model, config: TrainConfig):

@@ -1,0 +1,483 @@
+r"""Where an evaluation's time goes: the trainer's policy-in-the-loop rollouts, timed as cumulative stages.
+
+  python -m experiments.bench_eval --out=results/bench_eval_gpu.json          # GPU: paper preset, C = 25
+  python -m experiments.bench_eval --batches=64 --repeats=2 --out=results/bench_eval_gpu_64.json
+  python -m experiments.bench_eval --stages=policy --profile_dir=/tmp/eval_trace   # + a trace of stage 4
+  python -m experiments.bench_eval --set num_seeds=2 --head=flow --set backbone_overrides.fused=False  # variants
+  python -m experiments.bench_eval --preset=test --batches=2 --steps=2 --split_samples=8   # CPU, ~1 min (compiles)
+
+What is timed. For a training preset (`--preset`, `--head`, `--set key=value` as in experiments.train), C
+held-out configurations (`--batches`, default the preset's num_eval) sampled from the preset's env the way
+`data.collect` samples the dataset's (seed `eval_seed_start + i`), and a network with freshly initialised
+parameters (`train.step.init_state`, the preset's seeds), one jitted `lax.scan` of `--steps` policy steps
+(default the preset's num_steps), vmapped over the S x C episodes (S = num_seeds), per cumulative stage:
+
+  reset                 `env.reset_from_params` only (its settle steps); every stage below includes it
+  sim                   + `env.step` with a zero action in every step
+  sim+observe           + `observation.observe` (N points) every step, summed into the scan's carry
+  sim+observe+indices   + `pointnet2.precompute_indices` (FPS, ball queries, kNN) of that observation
+  policy                the Evaluator's own rollout: `evaluate.evaluate_rollouts` with `make_policy_fn`
+                        (observe -> model.act -> env.step), jitted as `Evaluator` jits it
+  split_loss            apart: the Evaluator's split-loss pass (`loop._jitted_split_loss`, chunks of
+                        eval_batch_size) over `--split_samples` synthetic samples of N points (0: skip)
+
+Per stage: compile seconds (`lower().compile()`), run seconds (best of `--repeats` calls, each ending in
+`block_until_ready`; no untimed warm-up, the first call's seconds are in the JSON), ms per policy step
+(run seconds / steps: the whole batch of episodes advancing one step, the reset amortised over the episode)
+and its increment over the stage before it in `--stages`. `policy`'s run seconds are one rollout set of the
+Evaluator (its eval_twins readouts are further sets of the same cost). The split-loss rows give ms per sample.
+The JSON (`--out`) is rewritten after every stage, so a run cut short keeps what it measured. Stages 0-3 hold
+the tool still (zero action); the simulator's shapes are static (fixed neighbour and stencil capacities), so
+its cost should not depend on the motion, and `policy` - `sim+observe+indices` is the network and the head.
+
+On a GPU machine (the image has no MuJoCo; carry ["carry/site.tar.xz"]), as one device command:
+  bash -c '. experiments/_mujoco_site.sh && install_mujoco && python -m experiments.bench_eval \
+      --out=$OUT/bench_eval.json'
+
+`--profile_dir=DIR` traces one more call of stage 4 (first batch size) with jax.profiler (perfetto JSON) and
+writes its compiled HLO as DIR/policy_hlo.txt.gz; the GPU's command buffers are then switched off for the
+whole process (they would hide the kernels), so that run's timings are not the headline figures. Per-kernel
+device time per policy step, offline:
+  python -m experiments.bench_backbone --summarize_trace=DIR/plugins/profile/*/*.perfetto_trace.json.gz \
+      --summarize_hlo=DIR/policy_hlo.txt.gz --summarize_updates=STEPS
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import gzip
+import json
+import os
+import shlex
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ROLLOUT_STAGES = ("reset", "sim", "sim+observe", "sim+observe+indices", "policy")
+STAGES = ROLLOUT_STAGES + ("split_loss",)
+_MULTI_FLAGS = ("set", "compiler_option")  # repeatable flags
+
+
+class UsageError(ValueError):
+  """A bad flag, stage or --set override (the CLI prints it without a traceback)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchConfig:
+  """One benchmark run. ``batches``: the C values (None: the preset's num_eval); ``steps`` None: its
+  num_steps; ``stages``: a subset of STAGES, measured in STAGES' order."""
+  preset: str = "paper"
+  head: str | None = None
+  overrides: tuple[str, ...] = ()
+  batches: tuple[int, ...] | None = None
+  steps: int | None = None
+  repeats: int = 3
+  stages: tuple[str, ...] = STAGES
+  split_samples: int = 1000
+  profile_dir: str | None = None
+  compiler_options: tuple[tuple[str, object], ...] = ()  # XLA options of every timed program's compile
+
+
+def train_config(cfg: BenchConfig):
+  """The TrainConfig of ``cfg``: preset, head, --set overrides (ValueError naming a bad one)."""
+  from dense6d_jax.train import config as config_lib
+  try:
+    config = config_lib.get_preset(cfg.preset)
+  except ValueError as e:
+    raise UsageError(str(e)) from None
+  overrides = ([f"head={cfg.head}"] if cfg.head is not None else []) + list(cfg.overrides)
+  try:
+    return config_lib.apply_overrides(config, overrides)
+  except ValueError as e:
+    raise UsageError(str(e)) from None
+
+
+def validate(cfg: BenchConfig) -> None:
+  unknown = [s for s in cfg.stages if s not in STAGES]
+  if unknown or not cfg.stages:
+    raise UsageError(f"unknown stage(s) {unknown or '(none given)'}; valid stages: {', '.join(STAGES)}")
+  if cfg.batches is not None and (not cfg.batches or min(cfg.batches) < 1):
+    raise UsageError(f"--batches must be positive integers, got {cfg.batches}")
+  if cfg.steps is not None and cfg.steps < 1:
+    raise UsageError(f"--steps must be >= 1, got {cfg.steps}")
+  if cfg.repeats < 1 or cfg.split_samples < 0:
+    raise UsageError(f"--repeats must be >= 1 and --split_samples >= 0, got {cfg.repeats}, {cfg.split_samples}")
+
+
+# ------------------------------------------------------------------------------------------ setup
+@dataclasses.dataclass(frozen=True)
+class Setup:
+  config: object       # TrainConfig
+  env: object
+  model: object        # train._model.Model
+  variables: dict      # stacked over the S seeds, as the Evaluator passes them
+  num_seeds: int
+  steps: int
+  points_per_wall: int
+
+
+def build(cfg: BenchConfig) -> Setup:
+  """Env, model and freshly initialised (seed-stacked) variables of ``cfg``'s preset."""
+  from dense6d_jax import envs
+  from dense6d_jax.data import observation
+  from dense6d_jax.train import loop, step as step_lib
+  config = train_config(cfg)
+  model = loop.build_model(config)
+  env = envs.make("pour_water", **dict(config.env))
+  # step_lib.init_state's own jitted function (the parameters training starts from), compiled with the
+  # benchmark's compiler options.
+  seeds = jnp.asarray(config.seeds, jnp.uint32)
+  init, _, _ = _compile(step_lib._jitted_init(model, step_lib.make_optimizer(config.lr), config.num_points),
+                        (seeds,), cfg.compiler_options)
+  state = init(seeds)
+  variables = {"params": state.params, **state.model_state}
+  ppw = int(config.collect_overrides.get("points_per_wall", observation.DEFAULT_POINTS_PER_WALL))
+  return Setup(config=config, env=env, model=model, variables=variables, num_seeds=config.num_seeds,
+               steps=cfg.steps or config.num_steps, points_per_wall=ppw)
+
+
+def eval_params(setup: Setup, num: int, options=()):
+  """``num`` held-out configurations, sampled as ``data.collect`` samples the dataset's (leading dim num)."""
+  from dense6d_jax.data import collect
+  start = int(setup.config.collect_overrides.get("eval_seed_start", collect.CollectConfig.eval_seed_start))
+  seeds = jnp.arange(start, start + num, dtype=jnp.int32)
+  keys = jax.vmap(lambda s: jax.random.split(jax.random.key(s))[0])(seeds)
+  sample, _, _ = _compile(jax.jit(jax.vmap(setup.env.sample_params)), (keys,), options)
+  return sample(keys)
+
+
+# ------------------------------------------------------------------------------------------ stages
+def probe_rollouts(setup: Setup, stage: str):
+  """Stages 0-3: ``fn(params (E,...), keys (E,)) -> (final metrics, performance (E, T), carry sum (E,))``,
+  jitted, vmapped over E episodes; the same scan as ``evaluate.rollout`` with a zero action, each step
+  doing the stage's extra work and summing its outputs into the carry (so none of it is dead code)."""
+  from dense6d_jax.data import observation
+  env, model = setup.env, setup.model
+  n, ppw, steps = setup.config.num_points, setup.points_per_wall, setup.steps
+  zero = jnp.zeros(6, jnp.float32)
+
+  def one(params, key):
+    state = env.reset_from_params(params)
+    if stage == "reset":
+      return state.metrics, state.metrics["performance"][None], jnp.zeros((), jnp.float32)
+
+    def body(carry, k):
+      state, acc = carry
+      if stage != "sim":
+        k_obs, _ = jax.random.split(k)  # as make_policy_fn splits its key
+        obs = observation.observe(env, state, k_obs, num_points=n, points_per_wall=ppw)
+        acc = acc + jnp.sum(obs.points) + jnp.sum(obs.classes) + jnp.sum(obs.mask, dtype=jnp.float32)
+        if stage == "sim+observe+indices":
+          idx = model.precompute_indices(obs.points, obs.mask)
+          acc = acc + sum(jnp.sum(x, dtype=jnp.float32) for x in jax.tree.leaves(idx))
+      state = env.step(state, zero)
+      return (state, acc), state.metrics["performance"]
+
+    (final, acc), perf = jax.lax.scan(body, (state, jnp.zeros((), jnp.float32)),
+                                      jax.random.split(key, steps))
+    return final.metrics, perf, acc
+
+  return jax.jit(jax.vmap(one))
+
+
+def policy_rollouts(setup: Setup):
+  """Stage 4, exactly as ``train.loop.Evaluator`` builds it: ``fn(variables, params, key)``."""
+  from dense6d_jax.train import evaluate as eval_lib
+  policy_fn = eval_lib.make_policy_fn(setup.env, setup.model, setup.config.num_points, setup.points_per_wall)
+  return jax.jit(lambda v, p, k: eval_lib.evaluate_rollouts(
+      setup.env, policy_fn, v, p, k, setup.steps, stacked_seeds=True))
+
+
+def synthetic_split(setup: Setup, num: int, options=()) -> dict:
+  """``num`` samples of scene-like clouds (N points in a 0.5 m box, point 0 a tool point, random classes
+  and actions) with their PointNet++ indices, on the device: the fields ``_inputs.device_split`` gives the
+  Evaluator (indices here from ``pointnet2.precompute_indices_batched`` instead of its chunks of 256)."""
+  n = setup.config.num_points
+  rng = np.random.default_rng(0)
+  points = rng.uniform(-0.25, 0.25, (num, n, 3)).astype(np.float32)
+  class_id = rng.integers(0, 3, (num, n))
+  class_id[:, 0] = 0
+  data = jax.tree.map(jnp.asarray, {
+      "points": points, "classes": np.eye(3, dtype=np.float32)[class_id], "mask": np.ones((num, n), bool),
+      "action": rng.normal(0.0, 0.01, (num, 6)).astype(np.float32), "pivot": points[:, 0]})
+  from dense6d_jax.models import pointnet2
+  batched = jax.jit(functools.partial(pointnet2.precompute_indices_batched, config=setup.model.backbone_config,
+                                      chunk_size=64))  # ~1 GB of distance matrices at N = 2000
+  indices, _, _ = _compile(batched, (data["points"], data["mask"]), options)
+  return dict(data, indices=indices(data["points"], data["mask"]))
+
+
+def _timed(compiled, args, repeats: int) -> tuple[float, float]:
+  """(best, first) seconds of ``repeats`` calls, each ending in ``block_until_ready``."""
+  times = []
+  for _ in range(repeats):
+    t0 = time.perf_counter()
+    jax.block_until_ready(compiled(*args))
+    times.append(time.perf_counter() - t0)
+  return min(times), times[0]
+
+
+def _compile(fn, args, options=()) -> tuple[object, float, float]:
+  """(compiled, lower seconds, lower + compile seconds); ``options``: XLA (key, value) compile options."""
+  t0 = time.perf_counter()
+  lowered = fn.lower(*args)
+  t1 = time.perf_counter()
+  compiled = lowered.compile(compiler_options=dict(options)) if options else lowered.compile()
+  return compiled, t1 - t0, time.perf_counter() - t0
+
+
+def _is_oom(err: Exception) -> bool:
+  text = str(err)
+  return "RESOURCE_EXHAUSTED" in text or "out of memory" in text.lower()
+
+
+def _profile(compiled, args, outdir: str) -> str:
+  """One traced call of ``compiled`` into ``outdir`` (+ its HLO); returns the trace's path (or "")."""
+  import glob
+  os.makedirs(outdir, exist_ok=True)
+  with gzip.open(os.path.join(outdir, "policy_hlo.txt.gz"), "wt") as f:
+    f.write(compiled.as_text())
+  with jax.profiler.trace(outdir, create_perfetto_trace=True):
+    jax.block_until_ready(compiled(*args))
+  found = sorted(glob.glob(os.path.join(outdir, "**", "*perfetto_trace.json.gz"), recursive=True),
+                 key=os.path.getmtime)
+  return found[-1] if found else ""
+
+
+# ------------------------------------------------------------------------------------------ run
+def run(cfg: BenchConfig, log=print, on_row=None) -> dict:
+  """Every (C, stage) of ``cfg``. Returns {"setup": what was measured, "rows": one dict per row}; calls
+  ``on_row(result)`` after every row (to save partial results)."""
+  validate(cfg)
+  setup = build(cfg)
+  config, env = setup.config, setup.env
+  batches = cfg.batches or (config.num_eval,)
+  if min(batches) < 1:
+    raise UsageError(f"the preset's num_eval is {config.num_eval}: give --batches")
+  s = setup.num_seeds
+  dev = jax.devices()[0]
+  out = {"setup": {
+      "device": getattr(dev, "device_kind", str(dev)), "backend": jax.default_backend(),
+      "num_devices": jax.device_count(), "jax": jax.__version__, "preset": cfg.preset, "head": config.head,
+      "backbone": config.backbone, "backbone_overrides": dict(config.backbone_overrides),
+      "num_points": config.num_points, "points_per_wall": setup.points_per_wall,
+      "particles": env.config.num_particles, "water_dim_range": list(env.config.water_dim_range),
+      "steps": setup.steps, "action_repeat": env.config.action_repeat, "substeps": env.config.substeps,
+      "iterations": env.config.iterations, "settle_steps": env.config.settle_steps,
+      "neighbour_search": env.config.neighbour_mode(), "kernels": env.config.kernels, "seeds": s,
+      "repeats": cfg.repeats, "eval_batch_size": config.eval_batch_size,
+      "command_buffers_off": bool(cfg.profile_dir), "compiler_options": dict(cfg.compiler_options),
+      "config": config.to_dict()},
+      "rows": []}
+
+  def add(row):
+    out["rows"].append(row)
+    if on_row:
+      on_row(out)
+
+  key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 0xE7A1)  # the Evaluator's key
+  for c in batches:
+    params = eval_params(setup, c, cfg.compiler_options)
+    water = np.asarray(params.num_water)
+    episodes = s * c
+    tiled = jax.tree.map(lambda x: jnp.tile(x, (s,) + (1,) * (x.ndim - 1)), params)  # (S*C, ...)
+    keys = jax.random.split(key, episodes)
+    prev = None
+    for stage in (st for st in ROLLOUT_STAGES if st in cfg.stages):
+      row = {"stage": stage, "batch": c, "episodes": episodes, "steps": setup.steps,
+             "mean_water": float(water.mean()), "increment_over": prev["stage"] if prev else None}
+      if stage == "policy":
+        fn, args = policy_rollouts(setup), (setup.variables, params, key)
+      else:
+        fn, args = probe_rollouts(setup, stage), (tiled, keys)
+      try:
+        compiled, row["lower_s"], row["compile_s"] = _compile(fn, args, cfg.compiler_options)
+        row["run_s"], row["first_s"] = _timed(compiled, args, cfg.repeats)
+      except Exception as err:  # noqa: BLE001 -- an OOM at a large C is a result, not a crash
+        if not _is_oom(err):
+          raise
+        row["error"] = "out of memory"
+        log(f"[C={c} {stage}] out of memory")
+        add(row)
+        continue
+      row["ms_per_step"] = 1e3 * row["run_s"] / setup.steps
+      row["increment_ms_per_step"] = row["ms_per_step"] - (prev["ms_per_step"] if prev else 0.0)
+      if stage == "policy" and cfg.profile_dir and c == batches[0]:
+        row["trace"] = _profile(compiled, args, cfg.profile_dir)
+        log(f"[C={c} policy] trace: {row['trace'] or '(none found)'} (HLO: "
+            f"{os.path.join(cfg.profile_dir, 'policy_hlo.txt.gz')})")
+      log(f"[C={c} {stage}] compile {row['compile_s']:.1f} s, run {row['run_s']:.3f} s "
+          f"(first {row['first_s']:.3f} s), {row['ms_per_step']:.3f} ms/step")
+      prev = row
+      add(row)
+    policy = next((r for r in out["rows"] if r["batch"] == c and r["stage"] == "policy" and "run_s" in r), None)
+    for r in out["rows"]:
+      if policy and r.get("batch") == c and "increment_ms_per_step" in r:
+        r["share_of_policy"] = r["increment_ms_per_step"] / policy["ms_per_step"]
+  if "split_loss" in cfg.stages and cfg.split_samples:
+    from dense6d_jax.train import loop
+    m, chunk = cfg.split_samples, config.eval_batch_size
+    row = {"stage": "split_loss", "samples": m, "chunk": chunk, "seeds": s}
+    try:
+      t0 = time.perf_counter()
+      data = jax.block_until_ready(synthetic_split(setup, m, cfg.compiler_options))
+      row["indices_s"] = time.perf_counter() - t0
+      args = (setup.variables, data)
+      compiled, row["lower_s"], row["compile_s"] = _compile(loop._jitted_split_loss(setup.model, chunk), args,
+                                                           cfg.compiler_options)
+      row["run_s"], row["first_s"] = _timed(compiled, args, cfg.repeats)
+      row["ms_per_sample"] = 1e3 * row["run_s"] / m
+      log(f"[M={m} split_loss] compile {row['compile_s']:.1f} s, run {row['run_s']:.3f} s, "
+          f"{row['ms_per_sample']:.4f} ms/sample")
+    except Exception as err:  # noqa: BLE001
+      if not _is_oom(err):
+        raise
+      row["error"] = "out of memory"
+      log(f"[M={m} split_loss] out of memory")
+    add(row)
+  return out
+
+
+# ------------------------------------------------------------------------------------------ output
+def markdown(result: dict) -> str:
+  """The header (hardware, preset, sizes) and one table per kind of row."""
+  su = result["setup"]
+  overrides = f" {su['backbone_overrides']}" if su["backbone_overrides"] else ""
+  lines = [
+      f"device: {su['device']} x{su['num_devices']} ({su['backend']}); jax {su['jax']}; preset {su['preset']}, "
+      f"head {su['head']}, backbone {su['backbone']}{overrides}; N = {su['num_points']} "
+      f"points ({su['points_per_wall']} per wall); P = {su['particles']} particle slots per env (water_dim_range "
+      f"{tuple(su['water_dim_range'])}, {su['neighbour_search']} search, kernels {su['kernels']}); "
+      f"{su['steps']} policy steps x {su['action_repeat']} simulator steps x {su['substeps']} substeps x "
+      f"{su['iterations']} iterations, reset settles {su['settle_steps']} steps; {su['seeds']} seed(s) x C "
+      f"episodes per call; best of {su['repeats']} calls"
+      + ("; GPU command buffers OFF (--profile_dir)" if su["command_buffers_off"] else "")
+      + (f"; compiler options {su['compiler_options']}" if su["compiler_options"] else ""),
+      "",
+      "| C | episodes | stage | compile s | run s | ms/step | +ms/step | share of policy |",
+      "|---|---|---|---|---|---|---|---|",
+  ]
+  rollouts = [r for r in result["rows"] if r["stage"] in ROLLOUT_STAGES]
+  for r in rollouts:
+    if "error" in r:
+      lines.append(f"| {r['batch']} | {r['episodes']} | {r['stage']} | {r['error']} | - | - | - | - |")
+      continue
+    share = f"{100 * r['share_of_policy']:.1f}%" if "share_of_policy" in r else "-"
+    lines.append(f"| {r['batch']} | {r['episodes']} | {r['stage']} | {r['compile_s']:.1f} | {r['run_s']:.3f} | "
+                 f"{r['ms_per_step']:.3f} | {r['increment_ms_per_step']:+.3f} | {share} |")
+  splits = [r for r in result["rows"] if r["stage"] == "split_loss"]
+  if splits:
+    lines += ["", f"split loss (the Evaluator's pass over one split, eval mode, chunks of "
+                  f"{splits[0]['chunk']}; synthetic samples, indices precomputed apart):", "",
+              "| M | seeds | compile s | run s | ms/sample | samples/s |", "|---|---|---|---|---|---|"]
+    for r in splits:
+      if "error" in r:
+        lines.append(f"| {r['samples']} | {r['seeds']} | {r['error']} | - | - | - |")
+      else:
+        lines.append(f"| {r['samples']} | {r['seeds']} | {r['compile_s']:.1f} | {r['run_s']:.3f} | "
+                     f"{r['ms_per_sample']:.4f} | {r['samples'] / r['run_s']:,.0f} |")
+  return "\n".join(lines) + "\n"
+
+
+# ------------------------------------------------------------------------------------------ CLI
+def define_flags(flag_values=None):
+  """The CLI's flags, defined on ``flag_values`` (default absl's global FLAGS) only when called."""
+  from absl import flags
+  from dense6d_jax.train import config as config_lib
+  fv = {"flag_values": flags.FLAGS if flag_values is None else flag_values}
+  return {
+      "preset": flags.DEFINE_enum("preset", "paper", list(config_lib.PRESETS), "Training preset.", **fv),
+      "head": flags.DEFINE_string("head", None, "Action head (default: the preset's).", **fv),
+      "set": flags.DEFINE_multi_string("set", [], "Config override key=value (repeatable), as "
+                                       "experiments.train's, e.g. --set num_seeds=2 --set env.settle_steps=20.",
+                                       **fv),
+      "batches": flags.DEFINE_list("batches", None, "Held-out configuration counts C, e.g. 25,64 "
+                                   "(default: the preset's num_eval).", **fv),
+      "steps": flags.DEFINE_integer("steps", None, "Policy steps per rollout (default: the preset's "
+                                    "num_steps).", **fv),
+      "repeats": flags.DEFINE_integer("repeats", 3, "Timed calls per stage (best reported).", **fv),
+      "stages": flags.DEFINE_list("stages", list(STAGES), "Stages to measure: " + ", ".join(STAGES) + ".",
+                                  **fv),
+      "split_samples": flags.DEFINE_integer("split_samples", 1000, "Samples M of the split-loss pass "
+                                            "(0: skip it).", **fv),
+      "profile_dir": flags.DEFINE_string("profile_dir", None, "Trace one call of stage 4 into DIR "
+                                         "(switches the GPU's command buffers off).", **fv),
+      "compiler_option": flags.DEFINE_multi_string(
+          "compiler_option", [], "XLA option key=value for every timed compile (repeatable), e.g. "
+          "xla_backend_optimization_level=0 (the test's, for short CPU compiles).", **fv),
+      "out": flags.DEFINE_string("out", None, "Also write the results to FILE.json (after every stage).", **fv),
+  }
+
+
+def compiler_options(items) -> tuple[tuple[str, object], ...]:
+  """``["key=value", ...]`` -> ((key, value), ...), values as Python literals (``_cli.parse_overrides``)."""
+  from experiments._cli import parse_overrides
+  try:
+    return tuple(parse_overrides(list(items)).items())
+  except ValueError as e:
+    raise UsageError(f"--compiler_option: {e}") from None
+
+
+def config_from_flags(fl) -> BenchConfig:
+  """BenchConfig of the parsed flags; UsageError naming a bad value."""
+  def ints(name):
+    try:
+      return tuple(int(b) for b in fl[name].value)
+    except ValueError:
+      raise UsageError(f"--{name} must be integers, got {fl[name].value}") from None
+  cfg = BenchConfig(preset=fl["preset"].value, head=fl["head"].value, overrides=tuple(fl["set"].value),
+                    batches=ints("batches") if fl["batches"].value else None, steps=fl["steps"].value,
+                    repeats=fl["repeats"].value, stages=tuple(fl["stages"].value),
+                    split_samples=fl["split_samples"].value, profile_dir=fl["profile_dir"].value,
+                    compiler_options=compiler_options(fl["compiler_option"].value))
+  validate(cfg)
+  train_config(cfg)  # unknown head / field, malformed --set: UsageError now, before anything is built
+  return cfg
+
+
+def main(argv, fl) -> None:
+  if len(argv) > 1:
+    raise UsageError(f"unexpected arguments {argv[1:]}")
+  cfg = config_from_flags(fl)
+  out = fl["out"].value
+  if out and not out.endswith(".json"):
+    raise UsageError(f"--out must end in .json, got {out!r}")
+  if cfg.profile_dir and "xla_gpu_enable_command_buffer" not in os.environ.get("XLA_FLAGS", ""):
+    # As bench_backbone --profile: CUDA graphs would hide the kernels from the trace. Read when the
+    # backend starts, which is below (nothing has touched a device yet).
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_gpu_enable_command_buffer=").strip()
+  parts = []
+  for name in fl:
+    if fl[name].present:
+      v = fl[name].value
+      parts += [f"--{name}={x}" for x in v] if name in _MULTI_FLAGS else [
+          f"--{name}={','.join(v) if isinstance(v, list) else v}"]
+  command = " ".join(["python -m experiments.bench_eval", *map(shlex.quote, parts)])
+
+  def save(result):
+    if out:
+      from dense6d_jax.train.checkpoint import write_text_atomic
+      write_text_atomic(out, json.dumps({"command": command, **result}, indent=1) + "\n")
+
+  result = run(cfg, log=lambda s: print(s, flush=True), on_row=save)
+  print(f"\n`{command}`\n\n" + markdown(result), flush=True)
+  if out:
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+  from absl import app
+  _FL = define_flags()
+
+  def _main(argv):
+    try:
+      main(argv, _FL)
+    except UsageError as e:  # a bad flag or --set: the reason, without a traceback
+      print(f"error: {e}", file=sys.stderr)
+      sys.exit(1)
+
+  app.run(_main)

@@ -1,0 +1,94 @@
+"""bench_eval at the test preset, shrunk further with --set: the CLI prints a consistent table and writes
+every stage to the JSON (no timing asserts beyond "positive"); bad flags are named."""
+
+import json
+
+import pytest
+from absl import flags
+
+from experiments import bench_eval
+
+# The test preset with the cheapest simulator and network shapes that still run every stage, compiled with
+# LLVM optimisation off (CPU compiles dominate: ~17 s of the ~22 s on 2 cores).
+_TINY = ["--preset=test", "--batches=2", "--steps=2", "--repeats=2", "--split_samples=6",
+         "--compiler_option=xla_backend_optimization_level=0",
+         "--set=num_points=32", "--set=eval_batch_size=4", "--set", "env.settle_steps=0",
+         "--set=env.action_repeat=1", "--set=env.substeps=1", "--set=env.iterations=1",
+         "--set=env.neighbour_search=all_pairs", "--set=env.water_dim_range=(2, 2)",
+         "--set=env.num_particles=32",
+         "--set=backbone_overrides.norm=none", "--set=backbone_overrides.global_mlp=(8,)",
+         "--set=backbone_overrides.fp3_mlp=(8,)", "--set=backbone_overrides.fp2_mlp=(8,)",
+         "--set=backbone_overrides.fp1_mlp=(8,)", "--set=backbone_overrides.head_mlp=(8,)"]
+
+
+def _run_main(argv):
+  fv = flags.FlagValues()
+  fl = bench_eval.define_flags(fv)
+  fv(["bench_eval"] + argv)
+  bench_eval.main(["bench_eval"], fl)
+
+
+def test_main_prints_every_stage_and_writes_json(tmp_path, capsys):
+  out = tmp_path / "sub" / "bench_eval.json"
+  _run_main(_TINY + [f"--out={out}"])
+  text = capsys.readouterr().out
+  table = [ln for ln in text.splitlines() if ln.startswith("| ")]
+  assert table[0] == "| C | episodes | stage | compile s | run s | ms/step | +ms/step | share of policy |"
+  rows = [ln.split(" | ") for ln in table[1:6]]
+  assert [r[2] for r in rows] == list(bench_eval.ROLLOUT_STAGES)
+  assert all(r[0] == "| 2" and r[1] == "2" for r in rows)
+  assert table[6] == "| M | seeds | compile s | run s | ms/sample | samples/s |"
+  assert table[7].startswith("| 6 | 1 | ")
+  assert len(table) == 8
+  assert "device: cpu" in text and "jax " in text and "preset test" in text and "N = 32 points" in text
+  assert "P = 32 particle slots per env" in text and "2 policy steps x 1 simulator steps" in text
+
+  data = json.loads(out.read_text())
+  assert data["command"].startswith("python -m experiments.bench_eval --preset=test")
+  assert "--set=env.settle_steps=0" in data["command"]
+  su = data["setup"]
+  assert su["particles"] == 32 and su["num_points"] == 32 and su["steps"] == 2 and su["seeds"] == 1
+  assert su["jax"] and su["backend"] == "cpu" and su["config"]["num_points"] == 32
+  assert su["compiler_options"] == {"xla_backend_optimization_level": 0}
+  assert su["config"]["env"]["water_dim_range"] == [2, 2] and su["config"]["backbone_overrides"]["norm"] == "none"
+  assert [r["stage"] for r in data["rows"]] == list(bench_eval.STAGES)
+  for r in data["rows"]:
+    assert "error" not in r
+    assert r["compile_s"] > 0 and r["run_s"] > 0 and r["first_s"] >= r["run_s"]
+  rollouts = data["rows"][:5]
+  prev = 0.0
+  for r in rollouts:
+    assert r["batch"] == 2 and r["episodes"] == 2 and r["steps"] == 2
+    assert r["ms_per_step"] == pytest.approx(1e3 * r["run_s"] / 2)
+    assert r["increment_ms_per_step"] == pytest.approx(r["ms_per_step"] - prev)
+    prev = r["ms_per_step"]
+  assert sum(r["increment_ms_per_step"] for r in rollouts) == pytest.approx(rollouts[-1]["ms_per_step"])
+  assert sum(r["share_of_policy"] for r in rollouts) == pytest.approx(1.0)
+  assert [r["increment_over"] for r in rollouts] == [None, *bench_eval.ROLLOUT_STAGES[:4]]
+  split = data["rows"][5]
+  assert split["samples"] == 6 and split["chunk"] == 4
+  assert split["ms_per_sample"] == pytest.approx(1e3 * split["run_s"] / 6)
+  # the printed increments are the JSON's (3 decimals)
+  for r, cells in zip(rollouts, rows):
+    assert float(cells[6]) == pytest.approx(r["increment_ms_per_step"], abs=1e-3)
+
+
+def test_bad_head_set_and_stage_are_named():
+  with pytest.raises(bench_eval.UsageError, match="unknown head 'nope'; valid heads: flow"):
+    _run_main(["--preset=test", "--head=nope"])
+  with pytest.raises(bench_eval.UsageError, match="unknown config field 'no_such_field'"):
+    _run_main(["--preset=test", "--set=no_such_field=3"])
+  with pytest.raises(bench_eval.UsageError, match="not of the form key=value"):
+    _run_main(["--preset=test", "--set=num_steps"])
+  with pytest.raises(bench_eval.UsageError, match="'num_points' expects an integer"):
+    _run_main(["--preset=test", "--set=num_points=abc"])
+  with pytest.raises(bench_eval.UsageError, match="unknown stage"):
+    _run_main(["--preset=test", "--stages=sim,physics"])
+  with pytest.raises(bench_eval.UsageError, match="--batches must be integers"):
+    _run_main(["--preset=test", "--batches=2,x"])
+  with pytest.raises(bench_eval.UsageError, match="must end in .json"):
+    _run_main(["--preset=test", "--out=x.md"])
+  with pytest.raises(bench_eval.UsageError, match="--compiler_option: override 'O0' is not of the form"):
+    _run_main(["--preset=test", "--compiler_option=O0"])
+  with pytest.raises(bench_eval.UsageError, match="unknown preset|not one of"):
+    bench_eval.run(bench_eval.BenchConfig(preset="huge"))
