@@ -1,9 +1,26 @@
-"""Shared test fixtures."""
+"""Shared test fixtures, and one compilation cache for the whole test session."""
+
+import atexit
+import os
+import shutil
+import tempfile
 
 import jax
 import pytest
 
 from dense6d_jax.models import _fused_mlp
+
+# JAX's persistent compilation cache in a fresh directory for this session only (removed at exit): tests
+# that build the same program through different jit objects (each Evaluator, each CLI run, the subprocess
+# tests) compile it once. Never shared between sessions, so no test sees another run's cache; set
+# DENSE6D_TEST_NO_CACHE=1 to run without it.
+if not os.environ.get("DENSE6D_TEST_NO_CACHE") and not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+  _CACHE = tempfile.mkdtemp(prefix="dense6d_test_jax_cache_")
+  atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+  os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE  # subprocesses too
+  jax.config.update("jax_compilation_cache_dir", _CACHE)
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+  jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 # Errors that mean "this jax cannot target CUDA on this machine" (a skip), not a lowering bug.
 _NO_CUDA = ("Unknown backend", "platform", "No supported GPU", "not supported for platform")
