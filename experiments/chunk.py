@@ -559,10 +559,11 @@ def main(argv: list[str] | None = None) -> int:
   rc.add_argument("--src", required=True, help="directory holding the parts and the manifest")
   rc.add_argument("--dest", required=True, help="root of the records, e.g. results/runs/table1_paper")
   rc.add_argument("--name", default=None, help="which manifest, when --src holds several")
-  cs = sub.add_parser("cache-save", help="the compilation cache -> one tar, if it is small enough")
+  cs = sub.add_parser("cache-save", help="the compilation cache -> one tar (its newest entries within --max_mib)")
   cs.add_argument("--cache", required=True)
   cs.add_argument("--out", required=True)
-  cs.add_argument("--max_mib", type=float, default=12.0, help="write nothing above this size (default 12)")
+  cs.add_argument("--max_mib", type=float, default=12.0,
+                  help="largest tar, MiB: over it the oldest entries are dropped (default 12)")
   cl = sub.add_parser("cache-load", help="one tar -> the compilation cache (entries there are kept)")
   cl.add_argument("--src", required=True)
   cl.add_argument("--cache", required=True)
