@@ -37,11 +37,9 @@ import argparse
 import functools
 import json
 import os
-import subprocess
 import sys
 import tempfile
 import time
-import traceback
 
 import jax
 import jax.numpy as jnp
@@ -50,6 +48,7 @@ import numpy as np
 from dense6d_jax import ops
 from dense6d_jax.models import pointnet2
 from dense6d_jax.ops import _fps_pallas
+from experiments import _gpu_check
 
 # (name, N, S) of the two SA levels at the network's size (ratios 0.5 and 0.25 of N = 2000).
 LEVELS = (("sa1", 2000, 1000), ("sa2", 1000, 250))
@@ -113,13 +112,7 @@ def timed(fn, *args, repeats: int):
   return compile_s, best, out
 
 
-def _guard(what, f, *args, **kwargs):
-  try:
-    return f(*args, **kwargs)
-  except Exception as e:  # noqa: BLE001 - report and carry on (GPU time is paid per minute)
-    msg = "".join(traceback.format_exception_only(type(e), e)).strip()
-    print(f"  !! {what} failed: {msg[:1500]}", flush=True)
-    return None
+_guard = _gpu_check.guard
 
 
 def orders_to_check(kernel_impl: str, wanted=None) -> tuple[str, ...]:
@@ -284,49 +277,14 @@ def table(device, rows, kernel_impl, pre=None) -> str:
   return "\n".join(lines)
 
 
-_TRITON_COMPILE = r"""
-import re, subprocess, sys, warnings
-warnings.filterwarnings("ignore")
-import triton
-from triton.backends.compiler import GPUTarget
-from triton.backends.nvidia.compiler import get_ptxas
-try:
-  p = get_ptxas(90)
-except TypeError:
-  p = get_ptxas()
-ptxas = getattr(p, "path", p)
-for line in sys.stdin:
-  path, warps = line.split()
-  try:
-    c = triton.compile(path, target=GPUTarget("cuda", 90, 32),
-                       options={"num_warps": int(warps), "num_stages": 1})
-  except Exception as e:
-    print(path, "ERROR", str(e).splitlines()[0][:200], flush=True); continue
-  open(path + ".ptx", "w").write(c.asm["ptx"])
-  r = subprocess.run([ptxas, "-v", "--gpu-name=sm_90a", path + ".ptx", "-o", path + ".cubin"],
-                     capture_output=True, text=True)
-  regs = re.search(r"Used (\d+) registers", r.stderr)
-  sp = re.search(r"(\d+) bytes spill stores", r.stderr)
-  print(path, regs.group(1) if regs else "?", sp.group(1) if sp else "?", flush=True)
-"""
-
 
 def lower_only(levels, b, triton_python):
   """Lowers every variant for CUDA at the real sizes (no GPU needed); with a Triton install,
   compiles each kernel for sm_90 and prints its registers and spill bytes."""
-  from jax._src.pallas.triton import pallas_call_registration as reg  # noqa: PLC0415
   from dense6d_jax.models import _fused_mlp  # noqa: PLC0415 - its lower_for_cuda
-  captured, orig = [], reg.lowering.lower_jaxpr_to_triton_module
-
-  def capture(*args, **kwargs):
-    res = orig(*args, **kwargs)
-    captured.append(res.module.operation.get_asm(enable_debug_info=False))
-    return res
-
   tmp = tempfile.mkdtemp(prefix="fps_lower_")
   jobs = []
-  reg.lowering.lower_jaxpr_to_triton_module = capture
-  try:
+  with _gpu_check.capture_triton_modules() as captured:
     for level, n, s in levels:
       pts = jax.ShapeDtypeStruct((b, n, 3), jnp.float32)
       mask = jax.ShapeDtypeStruct((b, n), jnp.bool_)
@@ -349,19 +307,13 @@ def lower_only(levels, b, triton_python):
               with open(path, "w") as fh:
                 fh.write(mod)
               jobs.append((name, path, w))
-  finally:
-    reg.lowering.lower_jaxpr_to_triton_module = orig
   if not triton_python:
     return
-  r = subprocess.run([triton_python, "-c", _TRITON_COMPILE], capture_output=True, text=True,
-                     input="".join(f"{p} {w}\n" for _, p, w in jobs))
-  if r.returncode != 0:
-    print("  !! triton compile failed: " + (r.stderr.strip().splitlines() or ["?"])[-1])
-  res = {ln.split()[0]: ln.split()[1:] for ln in r.stdout.splitlines() if ln.strip()}
+  res = _gpu_check.compile_for_sm90(triton_python, [(p, w, 1) for _, p, w in jobs])
   print("| kernel | registers | spill B |\n|---|---|---|")
   for name, path, _ in jobs:
-    v = res.get(path, ["?", "?"])
-    print(f"| {name} | {' '.join(v[:-1]) if v[0] == 'ERROR' else v[0]} | {v[-1]} |", flush=True)
+    v = res.get(path, ["?", "?", "?"])  # [shared, registers, spills] or ["ERROR", words...]
+    print(f"| {name} | {' '.join(v[1:]) if v[0] == 'ERROR' else v[1]} | {v[-1]} |", flush=True)
 
 
 def parse_args(argv):

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -43,6 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dense6d_jax.models import _fused_mlp as fm
+from experiments import _gpu_check
 
 _REPEATS = flags.DEFINE_integer("repeats", 20, "timed calls per measurement (best is reported)")
 _SWEEP = flags.DEFINE_bool("sweep", True, "sweep the candidate kernel configs")
@@ -124,13 +124,7 @@ def _first_line(e):
   return (lines[0] if lines else repr(e))[:300]
 
 
-def _guard(what, f, *args, **kwargs):
-  try:
-    return f(*args, **kwargs)
-  except Exception as e:  # noqa: BLE001 - report and carry on (GPU time is paid per minute)
-    msg = "".join(traceback.format_exception_only(type(e), e)).strip()
-    print(f"  !! {what} failed: {msg[:1500]}", flush=True)
-    return None
+_guard = _gpu_check.guard
 
 
 def _errors(a, b):
@@ -321,48 +315,12 @@ def summary(name, g, k, widths, repeats):
 
 # ----------------------------------------------------------------------------- CPU: lowering only
 
-_TRITON_COMPILE = r"""
-import os, re, subprocess, sys, warnings
-warnings.filterwarnings("ignore")
-os.environ.setdefault("TRITON_DEFAULT_FP_FUSION", "1")
-import triton
-from triton.backends.compiler import GPUTarget
-try:
-  from triton.backends.nvidia.compiler import get_ptxas
-  p = get_ptxas(90)
-except TypeError:
-  p = get_ptxas()
-ptxas = getattr(p, "path", p)
-for line in sys.stdin:
-  path, warps, stages = line.split()
-  try:
-    c = triton.compile(path, target=GPUTarget("cuda", 90, 32),
-                       options={"num_warps": int(warps), "num_stages": int(stages)})
-  except Exception as e:
-    print(path, "ERROR", str(e).splitlines()[0][:200], flush=True); continue
-  open(path + ".ptx", "w").write(c.asm["ptx"])
-  r = subprocess.run([ptxas, "-v", "--gpu-name=sm_90a", path + ".ptx", "-o", path + ".cubin"],
-                     capture_output=True, text=True)
-  regs = re.search(r"Used (\d+) registers", r.stderr)
-  sp = re.search(r"(\d+) bytes spill stores", r.stderr)
-  print(path, c.metadata.shared, regs.group(1) if regs else "?", sp.group(1) if sp else "?",
-        flush=True)
-"""
 
 
 def lower_only(name, g, k, widths, triton_python):
   """Lowers fwd and fwd+bwd of every candidate for CUDA on this (CPU) machine; with a Triton
   install, compiles each Triton kernel for sm_90 (Triton's own pipeline, as XLA's GPU compiler
   runs it) and prints its shared memory, registers and spill bytes next to the estimate."""
-  from jax._src.pallas.triton import pallas_call_registration as reg  # noqa: PLC0415
-  captured = []
-  orig = reg.lowering.lower_jaxpr_to_triton_module
-
-  def capture(*args, **kwargs):
-    res = orig(*args, **kwargs)
-    captured.append(res.module.operation.get_asm(enable_debug_info=False))
-    return res
-
   f32 = jnp.float32
   h0 = jax.ShapeDtypeStruct((g, k, _FIRST.value or widths[0]), f32)
   norms = [(jax.ShapeDtypeStruct((a,), f32),) * 2 for a in widths[:-1]]
@@ -383,17 +341,15 @@ def lower_only(name, g, k, widths, triton_python):
       return out, vjp(jnp.ones_like(out))
 
     t0 = time.perf_counter()
-    reg.lowering.lower_jaxpr_to_triton_module = capture
-    try:
-      fm.lower_for_cuda(fwd, h0, norms, denses)
-      captured.clear()   # keep fwd+bwd's kernels (its forward also writes the argmax)
-      text = fm.lower_for_cuda(fwd_bwd, h0, norms, denses).mlir_module()
-      n_calls = text.count("__gpu$xla.gpu.triton") + text.count("triton_kernel_call")
-      status = f"ok ({n_calls} Triton calls in fwd+bwd, {time.perf_counter() - t0:.1f} s)"
-    except Exception as e:  # noqa: BLE001
-      status = "FAILED: " + _first_line(e)
-    finally:
-      reg.lowering.lower_jaxpr_to_triton_module = orig
+    with _gpu_check.capture_triton_modules() as captured:
+      try:
+        fm.lower_for_cuda(fwd, h0, norms, denses)
+        captured.clear()   # keep fwd+bwd's kernels (its forward also writes the argmax)
+        text = fm.lower_for_cuda(fwd_bwd, h0, norms, denses).mlir_module()
+        n_calls = text.count("__gpu$xla.gpu.triton") + text.count("triton_kernel_call")
+        status = f"ok ({n_calls} Triton calls in fwd+bwd, {time.perf_counter() - t0:.1f} s)"
+      except Exception as e:  # noqa: BLE001
+        status = "FAILED: " + _first_line(e)
     print(f"  [{i}] {_short(kc, k)}: {status} | est {_smem(widths, k, kc)}", flush=True)
     warps = {"grouped_mlp_max_fwd": kc.fwd_warps, "grouped_mlp_max_bwd": kc.bwd_warps,
              "grouped_mlp_max_wgrad": kc.wgrad_warps or kc.bwd_warps}
@@ -406,12 +362,7 @@ def lower_only(name, g, k, widths, triton_python):
   if not triton_python:
     return
   print(f"  compiling {len(jobs)} Triton kernels for sm_90 with {triton_python} ...", flush=True)
-  inp = "".join(f"{p} {w} {s}\n" for _, _, p, w, s in jobs)
-  r = subprocess.run([triton_python, "-c", _TRITON_COMPILE], input=inp, capture_output=True,
-                     text=True)
-  res = {ln.split()[0]: ln.split()[1:] for ln in r.stdout.splitlines() if ln.strip()}
-  if r.returncode != 0:
-    print("  !! triton compile failed: " + (r.stderr.strip().splitlines() or ["?"])[-1])
+  res = _gpu_check.compile_for_sm90(triton_python, [(p, w, s) for _, _, p, w, s in jobs])
   cands = fm.candidate_configs(widths, k)
   print("| # | kernel | triton smem KiB | estimate KiB | registers | spill B |")
   print("|---|---|---|---|---|---|")

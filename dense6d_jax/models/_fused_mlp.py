@@ -69,16 +69,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-try:  # Pallas is optional at import time: the XLA path must work without it.
-  from jax.experimental import pallas as pl
-except ImportError:  # pragma: no cover
-  pl = None
-try:
-  from jax.experimental.pallas import triton as _pltriton
-  _TritonParams = getattr(_pltriton, "CompilerParams", None) or getattr(
-      _pltriton, "TritonCompilerParams")
-except (ImportError, AttributeError):  # pragma: no cover
-  _TritonParams = None
+from dense6d_jax import _pallas_compat
+from dense6d_jax._pallas_compat import pl
 
 IMPLS = ("auto", "xla", "pallas", "interpret")
 
@@ -635,10 +627,7 @@ def _full_spec(shape, grid_rank=1):
   return pl.BlockSpec(block_shape=tuple(shape), index_map=lambda i, j, _n=nd: (0,) * _n)
 
 
-def _compiler_params(warps, stages, interpret):
-  if interpret or _TritonParams is None:
-    return {}
-  return {"compiler_params": _TritonParams(num_warps=warps, num_stages=stages)}
+_compiler_params = _pallas_compat.compiler_params
 
 
 def _flat_params(norms, denses):
@@ -876,11 +865,7 @@ def lower_for_cuda(fn, *args, device_kind: str = "NVIDIA H100 80GB HBM3"):
 
 def resolve_impl(impl: str) -> str:
   """"auto" -> "pallas" on a GPU backend, else "xla"; other names are checked and returned."""
-  if impl not in IMPLS:
-    raise ValueError(f"impl must be one of {IMPLS}, got {impl!r}")
-  if impl == "auto":
-    return "pallas" if jax.default_backend() in ("gpu", "cuda", "rocm") else "xla"
-  return impl
+  return _pallas_compat.resolve_impl(impl, IMPLS)
 
 
 # With the first Dense on chip, its input's channels are zero-padded to a power of two >= this

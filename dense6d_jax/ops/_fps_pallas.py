@@ -62,17 +62,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-try:  # Pallas is optional at import time: the XLA path must work without it.
-  from jax.experimental import pallas as pl
-except ImportError:  # pragma: no cover
-  pl = None
-try:
-  from jax.experimental.pallas import triton as _pltriton
-  _TritonParams = getattr(_pltriton, "CompilerParams", None) or getattr(
-      _pltriton, "TritonCompilerParams")
-except (ImportError, AttributeError):  # pragma: no cover
-  _pltriton = None
-  _TritonParams = None
+from dense6d_jax import _pallas_compat
+from dense6d_jax._pallas_compat import pl, pltriton as _pltriton
 
 _PERMS = ("xyz", "xzy", "yxz", "yzx", "zxy", "zyx")
 # Rounding sequences of d = dx^2 + dy^2 + dz^2 (module docstring); "auto": "fma_xyz" for the GPU
@@ -98,7 +89,7 @@ def resolve_dist_order(dist_order: str, interpret: bool = False) -> str:
   if dist_order not in DIST_ORDERS:
     raise ValueError(f"dist_order must be one of {DIST_ORDERS}, got {dist_order!r}")
   if dist_order == "auto":
-    gpu = not interpret and jax.default_backend() in ("gpu", "cuda", "rocm")
+    gpu = not interpret and _pallas_compat.on_gpu()
     return "fma_xyz" if gpu else "xyz"
   return dist_order
 
@@ -174,9 +165,7 @@ def _fps_kernel(start_ref, x_ref, y_ref, z_ref, d0_ref, out_ref, *, num_samples,
 
 
 def _compiler_params(num_warps, interpret):
-  if interpret or _TritonParams is None:
-    return {}
-  return {"compiler_params": _TritonParams(num_warps=num_warps, num_stages=1)}
+  return _pallas_compat.compiler_params(num_warps, 1, interpret)
 
 
 def farthest_point_sample_pallas(points: jax.Array, num_samples: int, mask: jax.Array,

@@ -7,6 +7,7 @@ from typing import Any, Mapping
 import jax
 import jax.numpy as jnp
 
+from dense6d_jax import _pallas_compat
 from dense6d_jax.ops import _checks, _fps_pallas
 
 # "xla": the lax.fori_loop below (the reference; the default everywhere). "pallas": one Pallas
@@ -17,11 +18,7 @@ IMPLS = ("xla", "pallas", "interpret", "auto")
 
 def resolve_impl(impl: str) -> str:
   """"auto" -> "pallas" on a GPU backend, else "xla"; other names are checked and returned."""
-  if impl not in IMPLS:
-    raise ValueError(f"farthest_point_sample impl must be one of {IMPLS}, got {impl!r}")
-  if impl == "auto":
-    return "pallas" if jax.default_backend() in ("gpu", "cuda", "rocm") else "xla"
-  return impl
+  return _pallas_compat.resolve_impl(impl, IMPLS, "farthest_point_sample impl")
 
 
 def farthest_point_sample(points: jax.Array, num_samples: int, mask: jax.Array | None = None,

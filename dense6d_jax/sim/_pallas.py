@@ -43,12 +43,8 @@ from jax import lax
 
 from dense6d_jax.sim import _grid
 
-try:  # Pallas is optional at import time: the XLA path must work without it.
-  from jax.experimental import pallas as pl
-  from jax.experimental.pallas import triton as plt
-  _TritonParams = getattr(plt, "CompilerParams", None) or getattr(plt, "TritonCompilerParams")
-except (ImportError, AttributeError):  # pragma: no cover
-  pl = plt = _TritonParams = None
+from dense6d_jax import _pallas_compat
+from dense6d_jax._pallas_compat import pl, pltriton as plt
 
 
 @dataclasses.dataclass(frozen=True)
@@ -142,7 +138,7 @@ def _call(kernel, name, args, out_shapes, block: int, warps: int, interpret: boo
       return pl.BlockSpec(tuple(shape), lambda i: (0,) * nd)
     return pl.BlockSpec((block,) + tuple(shape[1:]), lambda i: (i,) + (0,) * (nd - 1))
 
-  params = {} if interpret else {"compiler_params": _TritonParams(num_warps=warps, num_stages=1)}
+  params = _pallas_compat.compiler_params(warps, 1, interpret)
   return pl.pallas_call(
       kernel, grid=(pp // block,), name=name, interpret=interpret,
       in_specs=[spec(a.shape, how) for a, how in args],

@@ -27,9 +27,9 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from dense6d_jax import _pallas_compat
+from dense6d_jax._pallas_compat import pl, pltriton as plt
 from dense6d_jax.sim import _pallas, walls as walls_lib
-
-pl, plt = _pallas.pl, _pallas.plt
 
 # One row of the wall table, in order: c0 (3), r0 (9, row-major: r[j, k] at 3 j + k), c1 (3), r1 (9),
 # e = half_size1 + margin (3), valid (1: 1.0 or 0.0).
@@ -110,7 +110,7 @@ def collide_pallas(x: jax.Array, p: jax.Array, walls0: walls_lib.Walls, walls1: 
   kern = functools.partial(_kernel, num=num, num_walls=walls1.center.shape[0], block=block,
                            unroll=unroll)
   whole = lambda n: pl.BlockSpec((n,), lambda g: (0,))
-  params = {} if interpret else {"compiler_params": _pallas._TritonParams(num_warps=warps, num_stages=1)}
+  params = _pallas_compat.compiler_params(warps, 1, interpret)
   out = pl.pallas_call(
       kern, grid=(-(-num // block),), name="pbf_walls", interpret=interpret,
       in_specs=[whole(3 * num), whole(3 * num), whole(num), whole(table.shape[0])],
