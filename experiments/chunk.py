@@ -29,8 +29,8 @@ tabulates them, and `experiments/gpu_queue.sh` / `gpu_chunk.sh` read a complete 
 
 JAX's persistent compilation cache (`JAX_COMPILATION_CACHE_DIR`) carried to the next machine: a fresh one
 otherwise recompiles the demo rollout, the epoch and the evaluation (~2.5 min on an H200). `cache-save`
-writes the cache's files as one tar (atomically); over --max_mib it keeps the newest entries that fit
-(the oldest, compiled for earlier runs, go first), and writes nothing when none fits; `cache-load` extracts it into the cache directory (made if missing; entries already
+writes the cache's files as one tar (atomically); over --max_mib it keeps the most recently used entries
+that fit (last compiled or hit: an entry's atime counts; those of earlier runs go first), and writes nothing when none fits; `cache-load` extracts it into the cache directory (made if missing; entries already
 there are kept). JAX keys each entry by the program, the jax version, the device kind and the flags, so on
 another card the entries are simply not used.
   python -m experiments.chunk after --files=F --logs=results/gpu/session7/call1
@@ -47,7 +47,9 @@ Exit status 0, or 1 with the reason on stderr.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime
+import functools
 import hashlib
 import io
 import json
@@ -406,14 +408,35 @@ def _write_newest(entries: list[tuple[str, float, int, object]], out: Path, max_
 
 def cache_save(cache: str | os.PathLike, out: str | os.PathLike, max_bytes: int) -> dict:
   """Tars the files of the compilation cache `cache` into `out` (atomically). When they would exceed
-  `max_bytes`, the newest that fit are written and the oldest dropped (an entry's mtime is when it was
-  compiled, or when the carried tar recorded that: the oldest belong to runs that are probably done);
-  nothing is written when there are none or not even one fits. Returns {"saved", "files", "bytes",
-  "dropped"} (bytes: of the tar when saved, else of the cache's files)."""
+  `max_bytes`, the most recently used that fit are written and the rest dropped; nothing is written when
+  there are none or not even one fits. Returns {"saved", "files", "bytes", "dropped"} (bytes: of the tar
+  when saved, else of the cache's files).
+
+  "Used" is the later of an entry's mtime (when it was compiled, or the time the carried tar recorded, which
+  `cache_load` restores as both mtime and atime) and its atime: JAX's cache (without its LRU eviction, the
+  default) never touches an entry it hits, but reading it moves the file's atime past its mtime on the usual
+  relatime/strictatime mounts. Ranking by mtime alone dropped exactly the entries every call hits (the demo
+  rollout, compiled once and loaded ever after) in favour of new compiles. The tar records that time as the
+  entry's mtime, so `cache_trim` and the next machine keep the ranking; our own reads here restore each
+  file's atime, so a second save on a warm machine still sees only JAX's hits. On a noatime mount this falls
+  back to mtime order."""
   cache, out = Path(cache), Path(out)
   files = sorted(f for f in cache.rglob("*") if f.is_file()) if cache.is_dir() else []
-  entries = [(str(f.relative_to(cache)), f.stat().st_mtime, f.stat().st_size, (lambda f=f: open(f, "rb")))
-             for f in files]
+  stats = {f: f.stat() for f in files}
+
+  @contextlib.contextmanager
+  def read(f, st):
+    try:
+      with open(f, "rb") as fh:
+        yield fh
+    finally:
+      try:  # undo our own read's atime update
+        os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns))
+      except OSError:
+        pass
+
+  entries = [(str(f.relative_to(cache)), max(st.st_mtime, st.st_atime), st.st_size, functools.partial(read, f, st))
+             for f, st in stats.items()]
   if not entries:
     return {"saved": False, "files": 0, "bytes": 0, "dropped": 0}
   return _write_newest(entries, out, max_bytes)

@@ -239,3 +239,26 @@ def test_after_brings_a_calls_files_into_carry_records_and_lists_the_next_carry(
   assert chunk.main(["after", f"--files={bad}", f"--carry={carry}", f"--records={records}"]) == 1
   assert "truncated or corrupted" in capsys.readouterr().err
   assert {p.name: p.read_bytes() for p in (carry / "ckpt_rp_dense").iterdir()} == before
+
+
+def test_cache_save_keeps_the_entries_last_used_not_only_the_last_compiled(tmp_path):
+  """An entry JAX hit (atime past its mtime) outranks newer compiles that were never used again; the tar
+  records the time of last use, our own read leaves every atime as it was, and cache_load restores it."""
+  cache = tmp_path / "cache"
+  cache.mkdir()
+  times = {"rollout-cache": (1e9 + 10, 1e9), "old-run-cache": (1e9 + 5, 1e9 + 5), "epoch-cache": (1e9 + 8, 1e9 + 8)}
+  for name, (atime, mtime) in times.items():  # (atime, mtime): the rollout compiled first, hit since
+    (cache / name).write_bytes(name.encode() * 1000)
+    os.utime(cache / name, (atime, mtime))
+  out = tmp_path / "OUT" / "jax_cache.tar"
+  entry = chunk._tar_entry_bytes("rollout-cache", len(b"rollout-cache" * 1000))
+  r = chunk.cache_save(cache, out, chunk._tar_total_bytes(2 * entry))
+  assert r["saved"] and r["files"] == 2 and r["dropped"] == 1
+  with tarfile.open(out) as t:
+    assert {m.name: m.mtime for m in t} == {"rollout-cache": 1e9 + 10, "epoch-cache": 1e9 + 8}
+  for name, (atime, mtime) in times.items():  # reading them for the tar changed no atime
+    assert (cache / name).stat().st_atime == atime and (cache / name).stat().st_mtime == mtime
+  fresh = tmp_path / "fresh"
+  assert chunk.cache_load(out, fresh) == 2
+  st = (fresh / "rollout-cache").stat()
+  assert st.st_mtime == st.st_atime == 1e9 + 10 and (fresh / "rollout-cache").read_bytes() == b"rollout-cache" * 1000
