@@ -36,13 +36,12 @@ part). Measured on XLA:CPU (jax 0.10.2, x86) on lattice clouds, where the roundi
     which is also what XLA:CPU makes of the interpreted kernel's (dx*dx + dy*dy) + dz*dz;
   * N = 500 in a vmap over 4, and N = 2000 in a vmap over 1 or 2 (a YNNPACK fusion: a pairwise
     tree, not contracted): (dx^2 + dz^2) + dy^2.
-So even the XLA version is not bit-stable across shapes and batch sizes on the CPU. On XLA:GPU a
-row reduction of 3 elements is emitted elementally (a loop per output: 3 is below the warp size and
-does not divide it) and LLVM contracts multiply-adds (XLA sets AllowFPOpFusion = Fast for NVPTX),
-so it most likely computes fma(dz, dz, fma(dy, dy, dx^2)): `dist_order="fma_xyz"`, "auto"'s choice
-for the GPU kernel. NOT YET VERIFIED ON A GPU: `experiments/check_fps_gpu.py` identifies XLA's
-order and measures, per kernel order, the fraction of index arrays equal to XLA's on random and on
-lattice (rounding-sensitive) clouds.
+So even the XLA version is not bit-stable across shapes and batch sizes on the CPU. On XLA:GPU
+(measured on an NVIDIA H100 80GB HBM3, jax 0.11.2, `python -m experiments.check_fps_gpu`, session 8)
+the numpy emulation that reproduces XLA's indices on lattice clouds is (dx^2 + dy^2) + dz^2 with
+every operation rounded, no FMA: the kernel with `dist_order="xyz"` gave XLA's index arrays on
+25 of 25 lattice clouds (N = 2000, S = 1000) and on 25 of 25 random ones, while "fma_xyz" (the
+guess before that measurement) matched 0 of 25 lattice clouds. So "auto" is "xyz" on every backend.
 
 `dist_order` names the rounding sequence: "abc" (a permutation of x, y, z) is (a^2 + b^2) + c^2 with
 every operation rounded; "fma_abc" is fma(c, c, fma(b, b, a^2)). In the GPU kernel every operation
@@ -66,8 +65,8 @@ from dense6d_jax import _pallas_compat
 from dense6d_jax._pallas_compat import pl, pltriton as _pltriton
 
 _PERMS = ("xyz", "xzy", "yxz", "yzx", "zxy", "zyx")
-# Rounding sequences of d = dx^2 + dy^2 + dz^2 (module docstring); "auto": "fma_xyz" for the GPU
-# kernel, "xyz" for the interpreter.
+# Rounding sequences of d = dx^2 + dy^2 + dz^2 (module docstring); "auto": "xyz", XLA's order on the
+# CPU for the expression as written and, measured, on XLA:GPU.
 DIST_ORDERS = ("auto",) + _PERMS + tuple("fma_" + p for p in _PERMS)
 COORDS = ("sum", "load")
 ARGMAX = ("maxmin", "fused")
@@ -84,13 +83,13 @@ def default_num_warps(n_pad: int) -> int:
 
 
 def resolve_dist_order(dist_order: str, interpret: bool = False) -> str:
-  """"auto" -> "fma_xyz" for the kernel on a GPU backend, else (interpreter, CPU) "xyz"; other
-  names are checked and returned."""
+  """"auto" -> "xyz" (XLA:GPU's order, measured on an H100, and the interpreter's; `interpret` is
+  kept for callers that resolve per backend); other names are checked and returned."""
   if dist_order not in DIST_ORDERS:
     raise ValueError(f"dist_order must be one of {DIST_ORDERS}, got {dist_order!r}")
   if dist_order == "auto":
-    gpu = not interpret and _pallas_compat.on_gpu()
-    return "fma_xyz" if gpu else "xyz"
+    del interpret
+    return "xyz"
   return dist_order
 
 
@@ -171,7 +170,7 @@ def _compiler_params(num_warps, interpret):
 def farthest_point_sample_pallas(points: jax.Array, num_samples: int, mask: jax.Array,
                                  start: jax.Array, *, interpret: bool = False,
                                  num_warps: int | None = None, dist_order: str = "auto",
-                                 coords: str = "sum", argmax: str = "maxmin") -> jax.Array:
+                                 coords: str = "load", argmax: str = "fused") -> jax.Array:
   """Raw greedy FPS sequence of one cloud, computed by one `pl.pallas_call` (one Triton program).
 
   Args:
@@ -182,12 +181,14 @@ def farthest_point_sample_pallas(points: jax.Array, num_samples: int, mask: jax.
       masked start to the first valid point, as `farthest_point_sample` does).
     interpret: run the kernel in the Pallas interpreter (CPU tests).
     num_warps: Triton warps of the program (None: `default_num_warps(N_pad)`).
-    dist_order: rounding sequence of the squared distances (module docstring); "auto" matches the
-      XLA version on the current backend (on the GPU: to be verified, see check_fps_gpu).
-    coords: "sum" (chosen point's coordinates as masked sums over the register vectors) or
-      "load" (scalar loads from the kernel's input block).
-    argmax: "maxmin" (max, then the lowest index attaining it: two reductions) or "fused" (one
-      (value, index) reduction, lax.argmax's Triton lowering, same first-index tie-break).
+    dist_order: rounding sequence of the squared distances (module docstring); "auto" ("xyz")
+      matches the XLA version: measured on an H100 (module docstring).
+    coords: "load" (scalar loads from the kernel's input block; the default) or "sum" (the chosen
+      point's coordinates as masked sums over the register vectors).
+    argmax: "fused" (one (value, index) reduction, lax.argmax's Triton lowering; the default) or
+      "maxmin" (max, then the lowest index attaining it: two reductions); same first-index
+      tie-break. The defaults were the fastest of check_fps_gpu's sweep on an H100 (B = 64,
+      N = 2000, S = 1000: 0.61 ms at 4 warps, against 0.86 ms for "sum" + "maxmin").
 
   Returns:
     (S,) int32: idx[0] = start; idx[j] = argmax over points of the min squared distance to
