@@ -1,25 +1,25 @@
 #!/usr/bin/env bash
-# One device call (written in session 7, issues #3 and #6): where an evaluation's time goes, and the Pallas
-# farthest-point-sampling kernel against the XLA loop, on the same card.
-# Parts, each with its own timeout (T1..T3, seconds):
-#   fps        python -m experiments.check_fps_gpu: (a) which rounding order XLA's squared distances use on
-#              this card and which kernel order reproduces its indices, (b) XLA loop vs kernel for B = 25 /
-#              64 / 160 clouds (2000 -> 1000 and 1000 -> 250), (c) the kernel's variant sweep, (d)
-#              precompute_indices_batched on 160 clouds with each impl (fraction of equal index arrays)
-#   eval_xla   python -m experiments.bench_eval (paper preset, rp_dense, C = 25, 100 steps): the Evaluator's
-#              rollout in cumulative stages (reset, sim, +observe, +indices, policy) and the split loss
-#   eval_fps   the same for the stages that run FPS, with backbone_overrides.fps_impl=pallas: the
-#              evaluation's time with the kernel (the same networks; indices equal or differing only at
-#              near-ties, see (a)/(d))
+# One device call for issue #3's open GPU measurements (rewritten in session 8, after the first run of the FPS
+# kernel and of bench_eval's FPS stages; see BUILD_NOTES "Session 8"). Parts, each with its own timeout
+# (T1..T3, seconds):
+#   fps      python -m experiments.check_fps_gpu: the FPS kernel with its new defaults (dist_order auto = xyz,
+#            coords=load, argmax=fused): (a) index equality with XLA on random and lattice clouds, (b) XLA loop
+#            vs kernel for B = 25 / 64 / 160, (c) the variant sweep, (d) precompute_indices_batched (~20 s)
+#   sa2      python -m experiments.check_fused_gpu --sizes=sa2: the fused SA2 kernels (G = 4000, K = 64,
+#            128 -> 128 -> 256) against XLA, values, gradients and the sweep of its 9 candidate configs (never
+#            reached in session 3, whose default config was 0.70x XLA's fwd + bwd)
+#   policy   python -m experiments.bench_eval --stages=policy: the whole evaluation rollout (simulation,
+#            observation, indices, network and head) at the paper preset, XLA FPS; session 8's call timed
+#            the stages before it (16.0 ms/step with XLA FPS, 7.9 with the kernel) but ran out of time here
 #   device run:  bash benchmarks/gpu_eval.sh     (carry: ["carry/site.tar.xz"]; results in $OUT: the JSONs,
 #                logs.tgz)
 set -u
 . "$(dirname "$0")/_gpu_common.sh"
-part fps ${T1:-150} python -m experiments.check_fps_gpu --out="$OUT/fps_gpu.json"
-part eval_xla ${T2:-270} python -m experiments.bench_eval --repeats=2 --out="$OUT/bench_eval_xla.json"
-part eval_fps ${T3:-150} python -m experiments.bench_eval --repeats=2 --split_samples=0 \
-  --stages=reset,sim+observe+indices,policy --set 'backbone_overrides.fps_impl=pallas' \
-  --out="$OUT/bench_eval_fps.json"
-grep -h "^|\|device\|error\|Error" "$OUT"/fps.log "$OUT"/eval_xla.log "$OUT"/eval_fps.log 2>/dev/null | cut -c1-200 | head -120
+part fps ${T1:-90} python -m experiments.check_fps_gpu --out="$OUT/fps_gpu.json"
+part sa2 ${T2:-260} python -m experiments.check_fused_gpu --sizes=sa2 --sweep_budget_s=200 --repeats=10
+part policy ${T3:-200} python -m experiments.bench_eval --repeats=2 --split_samples=0 --stages=policy \
+  --out="$OUT/bench_eval_policy.json"
+grep -h "^|\|BEST\|SUMMARY\|device\|error\|Error" "$OUT"/fps.log "$OUT"/sa2.log "$OUT"/policy.log 2>/dev/null \
+  | cut -c1-200 | head -120
 pack_out "$OUT/none"
 ls -la "$OUT"
