@@ -415,8 +415,8 @@ def cache_save(cache: str | os.PathLike, out: str | os.PathLike, max_bytes: int)
   "Used" is the later of an entry's mtime (when it was compiled, or the time the carried tar recorded, which
   `cache_load` restores as both mtime and atime) and its atime: JAX's cache (without its LRU eviction, the
   default) never touches an entry it hits, but reading it moves the file's atime past its mtime on the usual
-  relatime/strictatime mounts. Ranking by mtime alone dropped exactly the entries every call hits (the demo
-  rollout, compiled once and loaded ever after) in favour of new compiles. The tar records that time as the
+  relatime/strictatime mounts. Ranking by mtime alone would drop first exactly the entries every call hits
+  (the demo rollout, compiled once and loaded ever after) in favour of new compiles. The tar records that time as the
   entry's mtime, so `cache_trim` and the next machine keep the ranking; our own reads here restore each
   file's atime, so a second save on a warm machine still sees only JAX's hits. On a noatime mount this falls
   back to mtime order."""
