@@ -78,6 +78,10 @@ chunk() {
   # XLA's compiled executables persist in an ignored folder: a second chunk on the same warm machine
   # (whose ignored data/ and runs/ also stay) then skips the epoch and evaluation compiles.
   export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$PWD/.jax_cache}
+  # A Pallas kernel is embedded as Triton IR with source locations, which the cache key keeps: without this,
+  # any edit that moves lines in a kernel's file (sim/_pallas*.py, models/_fused_mlp.py) makes the next fresh
+  # machine recompile the rollout / epoch / evaluation (BUILD_NOTES "Session 8"). No locations, same keys.
+  export JAX_TRACEBACK_IN_LOCATIONS_LIMIT=${JAX_TRACEBACK_IN_LOCATIONS_LIMIT:-0}
   # ... and a fresh machine starts from the cache an earlier call brought back (carry/jax_cache.tar).
   if [ -f carry/jax_cache.tar ]; then
     "$PY" -m experiments.chunk cache-load --src=carry/jax_cache.tar --cache="$JAX_COMPILATION_CACHE_DIR" || true
