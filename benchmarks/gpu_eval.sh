@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One device call for issue #3's open GPU measurements (rewritten in session 8, after the first run of the FPS
 # kernel and of bench_eval's FPS stages; see BUILD_NOTES "Session 8"). Parts, each with its own timeout
-# (T1..T3, seconds):
+# (T1..T4, seconds; T4 for each inside run; ~9.5 min in all with the install):
 #   fps      python -m experiments.check_fps_gpu: the FPS kernel with its new defaults (dist_order auto = xyz,
 #            coords=load, argmax=fused): (a) index equality with XLA on random and lattice clouds, (b) XLA loop
 #            vs kernel for B = 25 / 64 / 160, (c) the variant sweep, (d) precompute_indices_batched (~20 s)
@@ -11,15 +11,23 @@
 #   policy   python -m experiments.bench_eval --stages=policy: the whole evaluation rollout (simulation,
 #            observation, indices, network and head) at the paper preset, XLA FPS; session 8's call timed
 #            the stages before it (16.0 ms/step with XLA FPS, 7.9 with the kernel) but ran out of time here
+#   inside   python -m experiments.bench_backbone --modes inside, XLA FPS then the kernel (two processes, one
+#            card): the training step with FPS + ball query + kNN in every update, as a user whose clouds
+#            change each step runs it (session 1: 55.7 updates/s inside against 110 precomputed, XLA FPS)
 #   device run:  bash benchmarks/gpu_eval.sh     (carry: ["carry/site.tar.xz"]; results in $OUT: the JSONs,
 #                logs.tgz)
 set -u
 . "$(dirname "$0")/_gpu_common.sh"
-part fps ${T1:-90} python -m experiments.check_fps_gpu --out="$OUT/fps_gpu.json"
-part sa2 ${T2:-260} python -m experiments.check_fused_gpu --sizes=sa2 --sweep_budget_s=200 --repeats=10
-part policy ${T3:-200} python -m experiments.bench_eval --repeats=2 --split_samples=0 --stages=policy \
+part fps ${T1:-80} python -m experiments.check_fps_gpu --out="$OUT/fps_gpu.json"
+part sa2 ${T2:-130} python -m experiments.check_fused_gpu --sizes=sa2 --sweep_budget_s=100 --repeats=10
+part policy ${T3:-180} python -m experiments.bench_eval --repeats=2 --split_samples=0 --stages=policy \
   --out="$OUT/bench_eval_policy.json"
-grep -h "^|\|BEST\|SUMMARY\|device\|error\|Error" "$OUT"/fps.log "$OUT"/sa2.log "$OUT"/policy.log 2>/dev/null \
+for impl in xla pallas; do
+  part inside_$impl ${T4:-75} python -m experiments.bench_backbone --modes inside --out_dims 3 --repeats 3 \
+    --fused --fps_impl=$impl --out="$OUT/bb_inside_$impl.json"
+done
+grep -h "^|\|BEST\|SUMMARY\|device\|error\|Error" "$OUT"/fps.log "$OUT"/sa2.log "$OUT"/policy.log \
+  "$OUT"/inside_*.log 2>/dev/null \
   | cut -c1-200 | head -120
 pack_out "$OUT/none"
 ls -la "$OUT"

@@ -41,6 +41,8 @@ _FUSED_IMPL = flags.DEFINE_string("fused_impl", None, "override config.fused_imp
                                   "(auto | xla | pallas | interpret)")
 _FIRST = flags.DEFINE_bool("fused_first_layer", None, "override config.fused_first_layer (SA1's first "
                            "Dense inside the fused kernels)")
+_FPS_IMPL = flags.DEFINE_string("fps_impl", None, "override config.fps_impl (xla | pallas | interpret | auto): "
+                                "the sampling that the 'inside' mode runs in every update")
 _OUT_DIMS = flags.DEFINE_list("out_dims", ["3", "6"], "output widths to measure")
 _MODES = flags.DEFINE_list("modes", ["precomputed", "inside"], "index modes to measure")
 _SCAN = flags.DEFINE_integer("scan", 10, "updates per jitted call (lax.scan over distinct batches)")
@@ -282,6 +284,8 @@ def main(argv):
     cfg = cfg.replace(fused_impl=_FUSED_IMPL.value)
   if _FIRST.value is not None:
     cfg = cfg.replace(fused_first_layer=_FIRST.value)
+  if _FPS_IMPL.value is not None:
+    cfg = cfg.replace(fps_impl=_FPS_IMPL.value)
   hw = _hardware()
   b, n = _BATCH.value, _N.value
   rows = []
@@ -296,7 +300,8 @@ def main(argv):
   s1, s2 = cfg.sizes(n)
   print(f"\nPointNet++ ({_PRESET.value}, norm={cfg.norm}, dtype={cfg.dtype}, fused={cfg.fused}"
         f"{'/' + cfg.fused_impl if cfg.fused else ''}"
-        f"{', first layer on chip' if cfg.fused and cfg.fused_first_layer else ''}) fwd+bwd+Adam, "
+        f"{', first layer on chip' if cfg.fused and cfg.fused_first_layer else ''}, "
+        f"fps_impl={cfg.fps_impl}) fwd+bwd+Adam, "
         f"batch {b}, N = {n} (S1 = {s1}, S2 = {s2}, K = {cfg.sa1.max_neighbors}/"
         f"{cfg.sa2.max_neighbors}); device: {hw['device']} ({hw['backend']}), cpu: {hw['cpu']} "
         f"x{hw['cpu_cores']}, jax {hw['jax']}; {_SCAN.value} updates per call, best of "
