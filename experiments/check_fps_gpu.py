@@ -14,7 +14,7 @@ The kernel under test is impl "pallas" on a GPU backend, else "interpret" (the P
     clouds and on lattice clouds (coordinates on a 0.1 grid + 1e-7 noise: many near-equidistant
     pairs, so a different rounding of the squared distances changes the sequence). The order that
     gives 1.0 on the lattice clouds is the XLA backend's; "auto" should be it (the module docstring
-    of _fps_pallas says what was predicted). Independently of the kernel, XLA's own order is
+    of _fps_pallas has what an H100 showed: "xyz", no FMA). Independently of the kernel, XLA's own order is
     identified by numpy emulations of every order on 2 lattice clouds (printed first; a kernel
     order that equals it but not XLA's indices would be a kernel bug). On the CPU the interpreted
     kernel's arithmetic is XLA:CPU's business (it contracts the plain orders into FMAs), so its
