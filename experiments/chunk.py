@@ -30,8 +30,9 @@ tabulates them, and `experiments/gpu_queue.sh` / `gpu_chunk.sh` read a complete 
 JAX's persistent compilation cache (`JAX_COMPILATION_CACHE_DIR`) carried to the next machine: a fresh one
 otherwise recompiles the demo rollout, the epoch and the evaluation (~2.5 min on an H200). `cache-save`
 writes the cache's files as one tar (atomically); over --max_mib it keeps the most recently used entries
-that fit (last compiled or hit: an entry's atime counts; those of earlier runs go first), and writes nothing when none fits; `cache-load` extracts it into the cache directory (made if missing; entries already
-there are kept). JAX keys each entry by the program, the jax version, the device kind and the flags, so on
+that fit (last compiled or hit: an entry's atime counts; those of earlier runs go first), and writes
+nothing when none fits; `cache-load` extracts it into the cache directory (made if missing; entries
+already there are kept). JAX keys each entry by the program, the jax version, the device kind and the flags, so on
 another card the entries are simply not used.
   python -m experiments.chunk after --files=F --logs=results/gpu/session7/call1
 
@@ -39,8 +40,8 @@ another card the entries are simply not used.
 machine stays warm only ~30 s: verifies every returned pack before using any, copies each into
 `carry/ckpt_<tag>/` and records it, puts `jax_cache.tar` into `carry/`, copies the logs, and prints the next
 call's carry list with its size against the 64 MiB limit (unfinished packs only). When the list would
-exceed 64 MiB (less 1 MiB of margin), `carry/jax_cache.tar` is trimmed to its newest entries that fit, or
-left out.
+exceed 64 MiB (less 1 MiB of margin), `carry/jax_cache.tar` is trimmed to its most recently used entries
+that fit, or left out.
 Exit status 0, or 1 with the reason on stderr.
 """
 
@@ -375,9 +376,10 @@ def _tar_total_bytes(entry_bytes: int) -> int:
 
 
 def _write_newest(entries: list[tuple[str, float, int, object]], out: Path, max_bytes: int) -> dict:
-  """Writes the newest `entries` (arcname, mtime, size, open_fn) that fit in `max_bytes` as one GNU tar at
-  `out` (atomically; integer mtimes, so no per-file pax records), dropping the oldest first. Returns
-  {"saved", "files", "bytes", "dropped"}; nothing is written when no entry fits."""
+  """Writes the newest `entries` (arcname, time of last use, size, open_fn) that fit in `max_bytes` as one
+  GNU tar at `out` (atomically; the time is each entry's mtime there, as an integer, so no per-file pax
+  records), dropping the oldest first. Returns {"saved", "files", "bytes", "dropped"}; nothing is written
+  when no entry fits."""
   entries = sorted(entries, key=lambda e: (-e[1], e[0]))  # newest first; ties by name, deterministic
   keep, used = [], 0
   for e in entries:
@@ -415,9 +417,9 @@ def cache_save(cache: str | os.PathLike, out: str | os.PathLike, max_bytes: int)
   "Used" is the later of an entry's mtime (when it was compiled, or the time the carried tar recorded, which
   `cache_load` restores as both mtime and atime) and its atime: JAX's cache (without its LRU eviction, the
   default) never touches an entry it hits, but reading it moves the file's atime past its mtime on the usual
-  relatime/strictatime mounts. Ranking by mtime alone would drop first exactly the entries every call hits
-  (the demo rollout, compiled once and loaded ever after) in favour of new compiles. The tar records that time as the
-  entry's mtime, so `cache_trim` and the next machine keep the ranking; our own reads here restore each
+  relatime/strictatime mounts. Ranking by mtime alone would drop first exactly the entries every call
+  hits (the demo rollout, compiled once and loaded ever after) in favour of new compiles. The tar records
+  that time as the entry's mtime, so `cache_trim` and the next machine keep the ranking; our own reads here restore each
   file's atime, so a second save on a warm machine still sees only JAX's hits. On a noatime mount this falls
   back to mtime order."""
   cache, out = Path(cache), Path(out)
@@ -435,16 +437,16 @@ def cache_save(cache: str | os.PathLike, out: str | os.PathLike, max_bytes: int)
       except OSError:
         pass
 
-  entries = [(str(f.relative_to(cache)), max(st.st_mtime, st.st_atime), st.st_size, functools.partial(read, f, st))
-             for f, st in stats.items()]
+  entries = [(str(f.relative_to(cache)), max(st.st_mtime, st.st_atime), st.st_size,
+              functools.partial(read, f, st)) for f, st in stats.items()]
   if not entries:
     return {"saved": False, "files": 0, "bytes": 0, "dropped": 0}
   return _write_newest(entries, out, max_bytes)
 
 
 def cache_trim(src: str | os.PathLike, out: str | os.PathLike, max_bytes: int) -> dict:
-  """Rewrites the cache tar `src` as `out` (may be the same path) holding its newest entries that fit in
-  `max_bytes` (as `cache_save`). Returns the same dict."""
+  """Rewrites the cache tar `src` as `out` (may be the same path) holding its most recently used entries
+  (the tar's mtimes, as `cache_save` wrote them) that fit in `max_bytes`. Returns the same dict."""
   src, out = Path(src), Path(out)
   with tarfile.open(src, "r") as tar:
     members = [m for m in tar if m.isfile()]
@@ -608,7 +610,7 @@ def main(argv: list[str] | None = None) -> int:
       t = r.get("cache_trimmed")
       if t:
         print(f"compilation cache trimmed to fit the carry ({t['room_bytes'] / MiB:.1f} MiB free): "
-              + (f"kept the newest {t['files']} files, {t['bytes'] / MiB:.1f} MiB, dropped {t['dropped']}"
+              + (f"kept the {t['files']} most recently used files, {t['bytes'] / MiB:.1f} MiB, dropped {t['dropped']}"
                  if t["saved"] else "nothing fits, left out of the next carry"))
       for f in r["logs"]:
         print(f"log: {f}")

@@ -85,12 +85,10 @@ def default_num_warps(n_pad: int) -> int:
 def resolve_dist_order(dist_order: str, interpret: bool = False) -> str:
   """"auto" -> "xyz" (XLA:GPU's order, measured on an H100, and the interpreter's; `interpret` is
   kept for callers that resolve per backend); other names are checked and returned."""
+  del interpret  # the same order on every backend (measured)
   if dist_order not in DIST_ORDERS:
     raise ValueError(f"dist_order must be one of {DIST_ORDERS}, got {dist_order!r}")
-  if dist_order == "auto":
-    del interpret
-    return "xyz"
-  return dist_order
+  return "xyz" if dist_order == "auto" else dist_order
 
 
 # ------------------------------------------------------------------------------------------------
