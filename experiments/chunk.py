@@ -42,6 +42,16 @@ machine stays warm only ~30 s: verifies every returned pack before using any, co
 call's carry list with its size against the 64 MiB limit (unfinished packs only). When the list would
 exceed 64 MiB (less 1 MiB of margin), `carry/jax_cache.tar` is trimmed to its most recently used entries
 that fit, or left out.
+
+  python -m experiments.chunk stash carry/ckpt_flow carry/jax_cache.tar
+  python -m experiments.chunk restore [ckpt_flow jax_cache.tar]
+
+`carry/` is untracked, and a new checkout of the repository has only what was committed: session 9
+started without the packs of session 8. `stash` keeps carry items in git history without leaving them in
+the working tree (which travels with every device call): one commit adds them under `ckpt_store/`, the
+next removes them and updates `results/ckpt_store.json` (name -> that commit, epoch, size, sha256).
+`restore` reads them back from that commit into `carry/`, checked against the sha256 and, for a pack,
+its manifest. Stash the packs and the cache after the last device call of a session.
 Exit status 0, or 1 with the reason on stderr.
 """
 
@@ -563,6 +573,131 @@ def after(files_at: str | os.PathLike, *, carry: str | os.PathLike = "carry",
   return out
 
 
+# ------------------------------------------------------------------- durable copies in git history
+
+STORE = "ckpt_store"  # where `stash` puts the files in the one commit that holds them
+STORE_INDEX = "results/ckpt_store.json"  # tracked: name -> the commit holding it
+
+
+def _git(repo: Path, *args: str) -> str:
+  import subprocess
+  try:
+    r = subprocess.run(["git", *args], cwd=repo, capture_output=True, text=True)
+  except OSError as e:
+    raise ChunkError(f"git cannot be run: {e}") from None
+  if r.returncode:
+    raise ChunkError(f"`git {' '.join(args)}` failed in {repo}: {r.stderr.strip() or r.stdout.strip()}")
+  return r.stdout
+
+
+def _tree_sha256(p: Path) -> str:
+  """sha256 over a file, or over a folder's files (their relative names and bytes, in sorted order)."""
+  digest = hashlib.sha256()
+  for f in sorted(f for f in ([p] if p.is_file() else p.rglob("*")) if f.is_file()):
+    digest.update(f.relative_to(p.parent).as_posix().encode() + b"\0" + f.read_bytes())
+  return digest.hexdigest()
+
+
+def stash(paths: list[str | os.PathLike], *, repo: str | os.PathLike = ".") -> dict:
+  """Keeps carry/ items (packs `ckpt_<tag>/`, `jax_cache.tar`) in git history, out of the working tree.
+
+  The carry folder is untracked, so a new checkout of the repository does not have it (session 9 lost the
+  packs that way), and a tracked pack would travel with every device call (64 MiB in all). So two commits:
+  the first adds the items under `ckpt_store/<name>` (a pack is verified first); the second removes them
+  again and writes `results/ckpt_store.json` naming, for each, the first commit, its epoch, size and
+  sha256. `restore` brings them back from there. Both commits name only these paths (`git commit --
+  <paths>`), so anything else staged stays staged. Returns the index entries written.
+  """
+  repo = Path(repo).resolve()
+  items = []
+  for p in map(Path, paths):
+    p = p.resolve()
+    if not p.exists():
+      raise ChunkError(f"{p} does not exist")
+    if not _NAME_OK.match(p.name):
+      raise ChunkError(f"{p.name!r} is not a plain file name")
+    m = verify(p) if p.is_dir() else None
+    items.append((p, m))
+  if not items:
+    raise ChunkError("nothing to stash")
+  store = repo / STORE
+  if store.exists() and _git(repo, "ls-files", STORE).strip():
+    raise ChunkError(f"{store} is tracked already (an earlier stash half-done?): commit or remove it first")
+  shutil.rmtree(store, ignore_errors=True)
+  store.mkdir()
+  names = []
+  for p, _ in items:
+    (shutil.copytree if p.is_dir() else shutil.copyfile)(p, store / p.name)
+    names.append(f"{STORE}/{p.name}")
+  _git(repo, "add", "-f", "--", *names)
+  _git(repo, "commit", "-q", "-m", f"ckpt_store: {', '.join(p.name for p, _ in items)} (durable copy; "
+       "the next commit takes it out of the working tree)", "--", *names)
+  commit = _git(repo, "rev-parse", "HEAD").strip()
+  index_path = repo / STORE_INDEX
+  index = json.loads(index_path.read_text()) if index_path.is_file() else {}
+  now = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+  for p, m in items:
+    index[p.name] = {"commit": commit, "stored": now, "bytes": _path_bytes(p), "sha256": _tree_sha256(p),
+                     **({"epoch": int(m["epoch"]), "complete": bool(m.get("complete"))} if m else {})}
+  _git(repo, "rm", "-r", "-q", "--", *names)
+  shutil.rmtree(store, ignore_errors=True)
+  write_text_atomic(index_path, json.dumps(index, indent=1, sort_keys=True) + "\n")
+  _git(repo, "add", "--", STORE_INDEX)
+  _git(repo, "commit", "-q", "-m", f"ckpt_store: {', '.join(p.name for p, _ in items)} out of the working tree "
+       f"(kept in {commit[:12]}; {STORE_INDEX} says where)", "--", *names, STORE_INDEX)
+  return {p.name: index[p.name] for p, _ in items}
+
+
+def restore(names: list[str] | None = None, *, carry: str | os.PathLike = "carry",
+            repo: str | os.PathLike = ".") -> dict:
+  """Brings stashed items back from git history into `carry/` (atomically, each verified), as named in
+  `results/ckpt_store.json`; default: every unfinished pack and the compilation cache. An item already in
+  carry is replaced only by a newer or equal epoch. Returns {name: index entry} of what was restored.
+  """
+  import subprocess
+  repo, carry = Path(repo).resolve(), Path(carry).resolve()
+  index_path = repo / STORE_INDEX
+  if not index_path.is_file():
+    raise ChunkError(f"{index_path} does not exist: nothing was stashed in this repository")
+  index = json.loads(index_path.read_text())
+  if names is None:
+    names = sorted(n for n, e in index.items() if not e.get("complete", False))
+  unknown = [n for n in names if n not in index]
+  if unknown:
+    raise ChunkError(f"not in {STORE_INDEX}: {', '.join(unknown)} (stashed: {', '.join(sorted(index)) or 'none'})")
+  carry.mkdir(parents=True, exist_ok=True)
+  done = {}
+  for n in names:
+    e, target = index[n], carry / n
+    if target.is_dir():
+      have = [json.loads(f.read_text()).get("epoch", -1) for f in target.glob("*.manifest.json")]
+      if have and max(have) > e.get("epoch", -1):
+        raise ChunkError(f"{target} holds epoch {max(have)}, newer than the stashed {e.get('epoch')}: not replaced")
+    tmp = carry / f".{n}.restore-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir()
+    try:
+      try:
+        blob = subprocess.run(["git", "archive", "--format=tar", e["commit"], f"{STORE}/{n}"], cwd=repo,
+                              capture_output=True, check=True).stdout
+      except subprocess.CalledProcessError as err:
+        raise ChunkError(f"commit {e['commit'][:12]} does not hold {STORE}/{n} (a shallow clone? `git fetch "
+                         f"--unshallow`): {err.stderr.decode().strip()}") from None
+      with tarfile.open(fileobj=io.BytesIO(blob), mode="r:") as tar:
+        tar.extractall(tmp, filter="data")
+      got = tmp / STORE / n
+      if _tree_sha256(got) != e["sha256"]:
+        raise ChunkError(f"{n} from commit {e['commit'][:12]} fails its sha256 check")
+      if got.is_dir():
+        verify(got)
+        replace_dir(got, target)
+      else:
+        os.replace(got, target)
+    finally:
+      shutil.rmtree(tmp, ignore_errors=True)
+    done[n] = e
+  return done
+
+
 # ------------------------------------------------------------------------------------------------ CLI
 
 def main(argv: list[str] | None = None) -> int:
@@ -597,8 +732,23 @@ def main(argv: list[str] | None = None) -> int:
   af.add_argument("--logs", default=None, help="copy the call's logs here, e.g. results/gpu/session7/call1")
   af.add_argument("--carry", default="carry")
   af.add_argument("--records", default="results/runs/table1_paper")
+  st = sub.add_parser("stash", help="carry/ items -> one commit of git history (and out of the working tree)")
+  st.add_argument("paths", nargs="+", help="e.g. carry/ckpt_flow carry/jax_cache.tar")
+  rs = sub.add_parser("restore", help="stashed items -> carry/ (default: unfinished packs and the cache)")
+  rs.add_argument("names", nargs="*", help="e.g. ckpt_flow jax_cache.tar (as in results/ckpt_store.json)")
+  rs.add_argument("--carry", default="carry")
   args = p.parse_args(argv)
   try:
+    if args.cmd == "stash":
+      for n, e in stash(args.paths).items():
+        print(f"stashed {n} ({e['bytes'] / MiB:.1f} MiB{', epoch %d' % e['epoch'] if 'epoch' in e else ''}) in "
+              f"commit {e['commit'][:12]}; out of the working tree; {STORE_INDEX} says where")
+      return 0
+    if args.cmd == "restore":
+      for n, e in restore(args.names or None, carry=args.carry).items():
+        print(f"restored {n} ({e['bytes'] / MiB:.1f} MiB{', epoch %d' % e['epoch'] if 'epoch' in e else ''}) "
+              f"from commit {e['commit'][:12]} into {args.carry}/{n}")
+      return 0
     if args.cmd == "after":
       r = after(args.files, carry=args.carry, records=args.records, logs=args.logs)
       for q in r["packs"]:

@@ -262,3 +262,62 @@ def test_cache_save_keeps_the_entries_last_used_not_only_the_last_compiled(tmp_p
   assert chunk.cache_load(out, fresh) == 2
   st = (fresh / "rollout-cache").stat()
   assert st.st_mtime == st.st_atime == 1e9 + 10 and (fresh / "rollout-cache").read_bytes() == b"rollout-cache" * 1000
+
+
+def test_stash_keeps_packs_in_git_history_and_restore_brings_them_back(chunked, tmp_path, capsys):
+  import subprocess
+  cfg, straight, work = chunked
+  repo = tmp_path / "repo"
+  git = lambda *a: subprocess.run(["git", *a], cwd=repo, check=True, capture_output=True, text=True).stdout
+  repo.mkdir()
+  git("init", "-q")
+  git("config", "user.email", "t@t"), git("config", "user.name", "t")
+  (repo / ".gitignore").write_text("/carry/\n")
+  (repo / "README.md").write_text("x\n")
+  git("add", "."), git("commit", "-q", "-m", "init")
+  (repo / "staged.txt").write_text("mine\n")
+  git("add", "staged.txt")  # staged but not ours to commit: stays staged
+  carry = repo / "carry"
+  assert chunk.main(["pack", f"--workdir={work}", f"--out={carry}/ckpt_rp_dense"]) == 0
+  (carry / "jax_cache.tar").write_bytes(b"cache" * 100)
+  cwd = os.getcwd()
+  os.chdir(repo)
+  try:
+    assert chunk.main(["stash", "carry/ckpt_rp_dense", "carry/jax_cache.tar"]) == 0
+  finally:
+    os.chdir(cwd)
+  assert "stashed ckpt_rp_dense" in capsys.readouterr().out
+  index = json.loads((repo / chunk.STORE_INDEX).read_text())
+  assert index["ckpt_rp_dense"]["epoch"] == 2 and index["ckpt_rp_dense"]["complete"] is False
+  held = index["ckpt_rp_dense"]["commit"]
+  # The pack is in that commit's tree, not in the working tree or HEAD's tree; the staged file is untouched.
+  assert "ckpt_store/ckpt_rp_dense/rp_dense.manifest.json" in git("ls-tree", "-r", "--name-only", held)
+  assert not [n for n in git("ls-tree", "-r", "--name-only", "HEAD").split() if n.startswith("ckpt_store/")]
+  assert not (repo / "ckpt_store").exists()
+  assert git("diff", "--cached", "--name-only").split() == ["staged.txt"]
+  assert len(git("log", "--format=%H").split()) == 3
+
+  before = {p.name: p.read_bytes() for p in (carry / "ckpt_rp_dense").iterdir()}
+  shutil.rmtree(carry)  # a new checkout: no carry/
+  got = chunk.restore(carry=carry, repo=repo)  # default: the unfinished pack and the cache
+  assert sorted(got) == ["ckpt_rp_dense", "jax_cache.tar"]
+  assert {p.name: p.read_bytes() for p in (carry / "ckpt_rp_dense").iterdir()} == before
+  assert (carry / "jax_cache.tar").read_bytes() == b"cache" * 100
+  back = tmp_path / "back"
+  assert chunk.unpack(carry / "ckpt_rp_dense", back)["epoch"] == 2
+  assert ckpt_lib.Checkpointer(back).all_epochs() == [2]
+  assert not [p for p in carry.iterdir() if p.name.startswith(".")]
+
+  with pytest.raises(chunk.ChunkError, match="not in results/ckpt_store.json: ckpt_flow"):
+    chunk.restore(["ckpt_flow"], carry=carry, repo=repo)
+  # A newer pack in carry is not replaced by the stashed one.
+  m = next((carry / "ckpt_rp_dense").glob("*.manifest.json"))
+  m.write_text(json.dumps({**json.loads(m.read_text()), "epoch": 3}))
+  with pytest.raises(chunk.ChunkError, match="holds epoch 3, newer than the stashed 2"):
+    chunk.restore(["ckpt_rp_dense"], carry=carry, repo=repo)
+  # A stash that cannot verify its pack commits nothing.
+  part = sorted((carry / "ckpt_rp_dense").glob("*.part*"))[0]
+  part.write_bytes(part.read_bytes()[:-1])
+  with pytest.raises(chunk.ChunkError, match="truncated or corrupted"):
+    chunk.stash([carry / "ckpt_rp_dense"], repo=repo)
+  assert len(git("log", "--format=%H").split()) == 3
