@@ -768,6 +768,10 @@ def main(argv: list[str] | None = None) -> int:
       sizes = ", ".join(f"{k} {v / MiB:.1f}" for k, v in r["next_carry_bytes"].items())
       print(f"next carry: {json.dumps(r['next_carry'])}  ({sizes}; + tracked files "
             f"{(r['tracked_bytes'] or 0) / MiB:.1f} = {total:.1f} MiB of {MAX_BYTES / MiB:.0f})")
+      keep = [c for c in r["next_carry"] if not c.endswith(("site.tar.xz", ".whl"))]
+      if keep:
+        print(f"after the session's last call, keep these in git history (carry/ does not survive the "
+              f"session): python -m experiments.chunk stash {' '.join(keep)}")
       if total > MAX_BYTES / MiB:
         print(f"warning: {total:.1f} MiB is over the {MAX_BYTES / MiB:.0f} MiB a call carries: leave "
               f"{args.carry}/jax_cache.tar (or a pack) out", file=sys.stderr)

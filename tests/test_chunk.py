@@ -214,6 +214,7 @@ def test_after_brings_a_calls_files_into_carry_records_and_lists_the_next_carry(
   out = capsys.readouterr().out
   assert "ckpt_rp_dense: epoch 2 (complete: False)" in out
   assert 'next carry: ["carry/site.tar.xz", "carry/ckpt_rp_dense", "carry/jax_cache.tar"]' in out
+  assert "python -m experiments.chunk stash carry/ckpt_rp_dense carry/jax_cache.tar" in out
   assert chunk.verify(carry / "ckpt_rp_dense")["epoch"] == 2
   assert os.access(carry / "ckpt_rp_dense", os.W_OK)  # ours to replace next time
   assert json.loads((records / "rp_dense" / chunk.RECORD_MANIFEST).read_text())["epoch"] == 2
