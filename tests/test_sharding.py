@@ -4,6 +4,11 @@ XLA_FLAGS must be set before jax is imported, so the comparison runs in a subpro
 compared after an epoch of plain SGD: the update is then linear in the gradient, whereas Adam's m / sqrt(v)
 turns last-bit differences of near-zero gradients (another summation order across devices) into
 lr-sized parameter differences. The epoch function is the same one training uses with Adam.
+
+For short CPU compiles (most of the test's time) the network is the test preset's with one-layer, 8-wide
+global / FP / head MLPs (its SA layers and LayerNorm as they are), and the init and both epochs are compiled
+with LLVM optimisation off, as in bench_eval's test: the partitioning under test is an HLO pass, before the
+backend, and both sides get the same options.
 """
 
 import os
@@ -19,8 +24,11 @@ _SCRIPT = textwrap.dedent("""
     from dense6d_jax.train._model import build_model
 
     n, m, b = 64, 8, 4
-    cfg = dataclasses.replace(config_lib.get_preset("test"), num_points=n, batch_size=b, num_seeds=2)
+    cfg = dataclasses.replace(config_lib.get_preset("test"), num_points=n, batch_size=b, num_seeds=2,
+                              backbone_overrides={"global_mlp": (8,), "fp3_mlp": (8,), "fp2_mlp": (8,),
+                                                  "fp1_mlp": (8,), "head_mlp": (8,)})
     model = build_model(cfg)
+    opts = {"xla_backend_optimization_level": 0}
     rng = np.random.default_rng(0)
     pts = rng.uniform(-0.1, 0.1, (m, n, 3)).astype(np.float32)
     cls = np.eye(3, dtype=np.float32)[rng.integers(0, 3, (m, n))]
@@ -28,14 +36,16 @@ _SCRIPT = textwrap.dedent("""
     split = {"points": pts, "classes": cls, "mask": np.ones((m, n), bool), "pivot": pts[:, 0],
              "action": rng.uniform(-0.01, 0.01, (m, 6)).astype(np.float32)}
     tx = optax.sgd(1e-2)
+    seeds = np.asarray(cfg.seeds, np.uint32)
+    init = step_lib._jitted_init(model, tx, n).lower(seeds).compile(compiler_options=opts)  # init_state's program
     results = {}
     for name, devices in (("one", jax.devices()[:1]), ("four", jax.devices())):
       mesh = step_lib.make_mesh(devices)
       repl = step_lib.replicated(mesh)
       data = _inputs.device_split(model, split, repl)
-      state = jax.device_put(step_lib.init_state(model, tx, cfg.seeds, n), repl)
+      state = jax.device_put(init(seeds), repl)
       epoch = jax.jit(step_lib.make_train_epoch(model, tx, num_samples=m, batch_size=b, mesh=mesh))
-      compiled = epoch.lower(state, data).compile()
+      compiled = epoch.lower(state, data).compile(compiler_options=opts)
       if name == "four":  # the gradients of the sharded batch are summed across devices
         hlo = compiled.as_text()
         assert "all-reduce" in hlo or "reduce-scatter" in hlo, "no cross-device reduction in the HLO"

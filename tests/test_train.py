@@ -53,13 +53,14 @@ def _synthetic_split(rng, episodes: int, seeds, poison: bool = False) -> dict:
           "episode_success": np.ones(episodes, bool), "episode_performance": np.ones(episodes, np.float32)}
 
 
-def synthetic_dataset(path, seed: int = 0, poison: bool = False, overwrite: bool = False) -> Path:
-  """A 4-episode train / 2-episode test dataset of N=64 points, no eval configurations."""
+def synthetic_dataset(path, seed: int = 0, poison: bool = False, overwrite: bool = False,
+                      test_episodes: int = 2) -> Path:
+  """A 4-episode train / `test_episodes`-episode test dataset of N=64 points, no eval configurations."""
   rng = np.random.default_rng(seed)
   train = _synthetic_split(rng, 4, range(4), poison)
-  test = _synthetic_split(rng, 2, range(100, 102))
+  test = _synthetic_split(rng, test_episodes, range(100, 100 + test_episodes))
   meta = {"num_points": N, "num_steps": STEPS, "env_name": "pour_water", "env_config": {},
-          "seeds": {"train": list(range(4)), "test": [100, 101], "eval": []}}
+          "seeds": {"train": list(range(4)), "test": list(range(100, 100 + test_episodes)), "eval": []}}
   return dataset.save(path, train, test, {"none": np.zeros((0,), np.float32)}, meta, overwrite=overwrite)
 
 

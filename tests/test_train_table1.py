@@ -84,7 +84,9 @@ def test_assemble_tabulates_per_seed_and_vmapped_runs_and_lists_the_rest(tmp_pat
   import json
   from dense6d_jax.train import loop
   from test_train import quiet, synthetic_config
-  ds = synthetic_dataset(tmp_path / "ds")
+  # A test split as large as the train split: the Evaluator's split loss then runs on one shape (compiled
+  # once per head) instead of two.
+  ds = synthetic_dataset(tmp_path / "ds", test_episodes=4)
   runs = tmp_path / "runs"
   cfg = synthetic_config(ds, epochs=2)
 
