@@ -579,15 +579,17 @@ STORE = "ckpt_store"  # where `stash` puts the files in the one commit that hold
 STORE_INDEX = "results/ckpt_store.json"  # tracked: name -> the commit holding it
 
 
-def _git(repo: Path, *args: str) -> str:
+def _git(repo: Path, *args: str, binary: bool = False):
+  """git's stdout (str, or bytes with `binary`); ChunkError with git's message when it fails."""
   import subprocess
   try:
-    r = subprocess.run(["git", *args], cwd=repo, capture_output=True, text=True)
+    r = subprocess.run(["git", *args], cwd=repo, capture_output=True)
   except OSError as e:
     raise ChunkError(f"git cannot be run: {e}") from None
   if r.returncode:
-    raise ChunkError(f"`git {' '.join(args)}` failed in {repo}: {r.stderr.strip() or r.stdout.strip()}")
-  return r.stdout
+    msg = (r.stderr or r.stdout).decode(errors="replace").strip()
+    raise ChunkError(f"`git {' '.join(args)}` failed in {repo}: {msg}")
+  return r.stdout if binary else r.stdout.decode()
 
 
 def _tree_sha256(p: Path) -> str:
@@ -654,7 +656,6 @@ def restore(names: list[str] | None = None, *, carry: str | os.PathLike = "carry
   `results/ckpt_store.json`; default: every unfinished pack and the compilation cache. An item already in
   carry is replaced only by a newer or equal epoch. Returns {name: index entry} of what was restored.
   """
-  import subprocess
   repo, carry = Path(repo).resolve(), Path(carry).resolve()
   index_path = repo / STORE_INDEX
   if not index_path.is_file():
@@ -677,11 +678,10 @@ def restore(names: list[str] | None = None, *, carry: str | os.PathLike = "carry
     tmp.mkdir()
     try:
       try:
-        blob = subprocess.run(["git", "archive", "--format=tar", e["commit"], f"{STORE}/{n}"], cwd=repo,
-                              capture_output=True, check=True).stdout
-      except subprocess.CalledProcessError as err:
+        blob = _git(repo, "archive", "--format=tar", e["commit"], f"{STORE}/{n}", binary=True)
+      except ChunkError as err:
         raise ChunkError(f"commit {e['commit'][:12]} does not hold {STORE}/{n} (a shallow clone? `git fetch "
-                         f"--unshallow`): {err.stderr.decode().strip()}") from None
+                         f"--unshallow`): {err}") from None
       with tarfile.open(fileobj=io.BytesIO(blob), mode="r:") as tar:
         tar.extractall(tmp, filter="data")
       got = tmp / STORE / n
