@@ -61,6 +61,7 @@ class BenchConfig:
   warmup: bool = True               # one untimed call after compiling
   env_overrides: tuple[tuple[str, object], ...] = ()
   searches: tuple[str, ...] = ("auto",)  # neighbour_search modes measured side by side ("auto": env's)
+  compiler_options: tuple[tuple[str, object], ...] = ()  # XLA options of the reset, step and rollout compiles
 
 
 PRESETS = {
@@ -199,6 +200,13 @@ def _policy_step(env):
   return step
 
 
+def _compile(fn, args, options=()):
+  """``fn`` (a jitted function) compiled ahead of time for ``args``, with XLA ``options`` ((key, value)
+  pairs, e.g. the test's xla_backend_optimization_level=0 for short CPU compiles) if any."""
+  lowered = fn.lower(*args)
+  return lowered.compile(compiler_options=dict(options)) if options else lowered.compile()
+
+
 def _timed(fn, *args, repeats: int):
   """(best seconds over ``repeats`` calls, last output); every call ends in block_until_ready."""
   best, out = math.inf, None
@@ -234,7 +242,7 @@ def bench_dims(cfg: BenchConfig, d: int, log=None, search: str = "auto"
   params = _full_params(env, b_max, cfg.seed + d)
 
   t0 = time.perf_counter()
-  reset = jax.jit(jax.vmap(env.reset_from_params))
+  reset = _compile(jax.jit(jax.vmap(env.reset_from_params)), (params,), cfg.compiler_options)
   states = jax.block_until_ready(reset(params))
   log(f"[d={d} P={p_cap} {mode}] reset of {b_max} envs ({c.settle_steps} settle steps) incl. compile: "
       f"{time.perf_counter() - t0:.1f} s")
@@ -246,7 +254,7 @@ def bench_dims(cfg: BenchConfig, d: int, log=None, search: str = "auto"
     step1 = jax.jit(_policy_step(env))
     one = jax.tree.map(lambda a: a[0], (states, demo0))
     t0 = time.perf_counter()
-    step1 = step1.lower(*one).compile()
+    step1 = _compile(step1, one, cfg.compiler_options)
     loop_compile = time.perf_counter() - t0
     n_loop = min(cfg.loop_envs, b_max)
     singles = [jax.tree.map(lambda a, b=b: a[b], (states, demo0)) for b in range(n_loop)]
@@ -275,11 +283,12 @@ def bench_dims(cfg: BenchConfig, d: int, log=None, search: str = "auto"
                kernels=sim.resolve_kernels(c.kernels) if mode == "grid" else "xla",
                substeps=c.substeps, iterations=c.iterations, action_repeat=c.action_repeat,
                policy_steps=cfg.policy_steps, sim_steps=sim_steps, settle_steps=c.settle_steps,
-               K=model["K"], candidates=model["candidates"], walls=model["walls"])
+               K=model["K"], candidates=model["candidates"], walls=model["walls"],
+               compiler_options=dict(cfg.compiler_options))
     try:
       s_b, ps_b = jax.tree.map(lambda a: a[:batch], (states, demo0))
       t0 = time.perf_counter()
-      compiled = jax.jit(jax.vmap(rollout)).lower(s_b, ps_b).compile()
+      compiled = _compile(jax.jit(jax.vmap(rollout)), (s_b, ps_b), cfg.compiler_options)
       row["compile_s"] = time.perf_counter() - t0
       if cfg.warmup:
         jax.block_until_ready(compiled(s_b, ps_b))
@@ -444,7 +453,8 @@ def markdown(rows: list[dict], env_model: dict | None = None) -> str:
       f"device: {r0['device']}; jax {r0['jax']} ({jax.default_backend()}); "
       f"{r0['policy_steps']} policy steps x {r0['action_repeat']} simulator steps timed per call "
       f"(demonstrator actions, vmap + lax.scan); reset settled {r0['settle_steps']} steps; "
-      f"neighbour search {r0['search']}: pair slots K={r0['K']}, stencil candidates {r0['candidates']}",
+      f"neighbour search {r0['search']}: pair slots K={r0['K']}, stencil candidates {r0['candidates']}"
+      + (f"; XLA compiler options {r0['compiler_options']}" if r0.get("compiler_options") else ""),
   ]
   if env_model:
     lines.append(
@@ -535,6 +545,9 @@ def define_flags(flag_values=None):
       "env": flags.DEFINE_string("env", "", "Env config overrides key=value,... (e.g. iterations=3).", **fv),
       "searches": flags.DEFINE_list("searches", None, "Neighbour searches measured side by side: "
                                     "auto, grid, all_pairs (default: preset's).", **fv),
+      "compiler_option": flags.DEFINE_multi_string(
+          "compiler_option", [], "XLA option key=value for the reset, step and rollout compiles "
+          "(repeatable), e.g. xla_backend_optimization_level=0 (the test's, for short CPU compiles).", **fv),
       "out": flags.DEFINE_string("out", None, "Also write the table to FILE.json or FILE.md.", **fv),
   }
 
@@ -554,6 +567,11 @@ def config_from_flags(fl) -> BenchConfig:
     up["searches"] = tuple(fl["searches"].value)
   if fl["env"].value:
     up["env_overrides"] = tuple(parse_overrides(fl["env"].value).items())
+  if fl["compiler_option"].value:
+    try:
+      up["compiler_options"] = tuple(parse_overrides(list(fl["compiler_option"].value)).items())
+    except ValueError as e:
+      raise ValueError(f"--compiler_option: {e}") from None
   return dataclasses.replace(cfg, **up)
 
 
@@ -564,9 +582,13 @@ def main(argv, fl) -> None:
   out = fl["out"].value
   if out and not out.endswith((".json", ".md")):
     raise ValueError(f"--out must end in .json or .md, got {out!r}")
+  def as_flags(name):
+    value = fl[name].value
+    if name == "compiler_option":  # repeatable: one flag per item
+      return [f"--{name}={v}" for v in value]
+    return [f"--{name}={value if not isinstance(value, list) else ','.join(value)}"]
   command = "python -m experiments.bench_sim " + " ".join(
-      f"--{name}={fl[name].value if not isinstance(fl[name].value, list) else ','.join(fl[name].value)}"
-      for name in fl if fl[name].present)
+      f for name in fl if fl[name].present for f in as_flags(name))
   results = run(cfg)
   print("\n" + report(results, command), flush=True)
   if out:

@@ -17,8 +17,10 @@ def _run_main(argv):
 
 def _main_table(tmp_path, capsys, searches):
   out = tmp_path / "bench.json"
+  # Backend optimisation level 0: the same program, compiled ~25% sooner on a CPU (its numbers are not
+  # checked here, only the table's consistency).
   _run_main(["--preset=smoke", "--batches=2", f"--searches={','.join(searches)}", "--env=unroll_walls=false",
-             f"--out={out}"])
+             "--compiler_option=xla_backend_optimization_level=0", f"--out={out}"])
   text = capsys.readouterr().out
   lines = [ln for ln in text.splitlines() if ln.startswith("| ")]
   assert lines[0].startswith("| batch | particles | search | substeps x iters | compile s")
@@ -47,6 +49,9 @@ def test_main_prints_a_table_and_writes_json(tmp_path, capsys):
   model = data["cost_models"]["2/all_pairs"]
   assert row["gflops"] == pytest.approx(row["particle_substeps_per_s"] * model["flops"] / 1e9)
   assert data["command"].startswith("python -m experiments.bench_sim --preset=smoke")
+  assert "--compiler_option=xla_backend_optimization_level=0" in data["command"]
+  assert row["compiler_options"] == {"xla_backend_optimization_level": 0}
+  assert "XLA compiler options {'xla_backend_optimization_level': 0}" in text
   assert row["overflow"] >= 0 and row["nan"] == 0 and row["compile_s"] > 0
   assert "jax " in text and "device: " in text
 
@@ -66,6 +71,8 @@ def test_cost_model_counts_follow_the_capacities():
 def test_bad_flags_are_named(tmp_path):
   with pytest.raises(ValueError, match="must end in .json or .md"):
     _run_main(["--preset=smoke", f"--out={tmp_path / 'x.txt'}"])
+  with pytest.raises(ValueError, match="--compiler_option: override 'O0' is not of the form key=value"):
+    _run_main(["--preset=smoke", "--compiler_option=O0"])
   with pytest.raises(ValueError, match="batch sizes must be >= 1"):
     bench_sim.run(bench_sim.PRESETS["smoke"].__class__(batches=(0,), dims=(2,)))
 
