@@ -2,6 +2,7 @@
 'inside' mode runs (the GPU call that times the FPS kernel inside the step must not fail on a flag)."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -10,7 +11,10 @@ def test_inside_mode_with_the_fps_kernel_interpreted(tmp_path):
   out = tmp_path / "bb.json"
   r = subprocess.run([sys.executable, "-m", "experiments.bench_backbone", "--batch=2", "--num_points=64",
                       "--preset=small", "--scan=1", "--repeats=1", "--modes=inside", "--out_dims=3",
-                      "--fps_impl=interpret", f"--out={out}"], capture_output=True, text=True, timeout=300)
+                      "--fps_impl=interpret", f"--out={out}"], capture_output=True, text=True, timeout=300,
+                     # LLVM optimisation off: a shorter CPU compile; the timings are not checked here.
+                     env=dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") +
+                                                     " --xla_backend_optimization_level=0").strip()))
   assert r.returncode == 0, r.stderr[-2000:]
   assert "fps_impl=interpret" in r.stdout
   data = json.loads(out.read_text())
