@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import shlex
 from collections.abc import Sequence
 
 
@@ -36,3 +37,24 @@ def parse_overrides(spec: str | Sequence[str]) -> dict:
     except (ValueError, SyntaxError):
       out[key.strip()] = value.strip()
   return out
+
+
+def compiler_options(items: Sequence[str]) -> tuple[tuple[str, object], ...]:
+  """``--compiler_option`` values ``["key=value", ...]`` -> ((key, value), ...), values as Python literals
+  (``parse_overrides``); a malformed item raises ValueError naming the flag and the item."""
+  try:
+    return tuple(parse_overrides(list(items)).items())
+  except ValueError as e:
+    raise ValueError(f"--compiler_option: {e}") from None
+
+
+def command_line(module: str, fl: dict, repeatable: Sequence[str] = ()) -> str:
+  """The command that reproduces an absl run: ``python -m module`` and every flag given (``fl``: name ->
+  flag holder), a repeatable flag once per value, a list flag comma-joined, each item shell-quoted."""
+  parts = []
+  for name in fl:
+    if fl[name].present:
+      v = fl[name].value
+      parts += [f"--{name}={x}" for x in v] if name in repeatable else [
+          f"--{name}={','.join(v) if isinstance(v, list) else v}"]
+  return " ".join([f"python -m {module}", *map(shlex.quote, parts)])

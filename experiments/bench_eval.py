@@ -49,7 +49,6 @@ import functools
 import gzip
 import json
 import os
-import shlex
 import sys
 import time
 
@@ -415,11 +414,11 @@ def define_flags(flag_values=None):
 
 def compiler_options(items) -> tuple[tuple[str, object], ...]:
   """``["key=value", ...]`` -> ((key, value), ...), values as Python literals (``_cli.parse_overrides``)."""
-  from experiments._cli import parse_overrides
+  from experiments import _cli
   try:
-    return tuple(parse_overrides(list(items)).items())
+    return _cli.compiler_options(items)
   except ValueError as e:
-    raise UsageError(f"--compiler_option: {e}") from None
+    raise UsageError(str(e)) from None
 
 
 def config_from_flags(fl) -> BenchConfig:
@@ -450,13 +449,8 @@ def main(argv, fl) -> None:
     # As bench_backbone --profile: CUDA graphs would hide the kernels from the trace. Read when the
     # backend starts, which is below (nothing has touched a device yet).
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_gpu_enable_command_buffer=").strip()
-  parts = []
-  for name in fl:
-    if fl[name].present:
-      v = fl[name].value
-      parts += [f"--{name}={x}" for x in v] if name in _MULTI_FLAGS else [
-          f"--{name}={','.join(v) if isinstance(v, list) else v}"]
-  command = " ".join(["python -m experiments.bench_eval", *map(shlex.quote, parts)])
+  from experiments._cli import command_line
+  command = command_line("experiments.bench_eval", fl, _MULTI_FLAGS)
 
   def save(result):
     if out:

@@ -42,7 +42,7 @@ import numpy as np
 from dense6d_jax import envs, sim
 from dense6d_jax.sim import _pallas, _reference
 from dense6d_jax.envs.pour_water import demonstrator
-from experiments._cli import parse_overrides
+from experiments._cli import command_line, compiler_options, parse_overrides
 
 
 @dataclasses.dataclass(frozen=True)
@@ -568,10 +568,7 @@ def config_from_flags(fl) -> BenchConfig:
   if fl["env"].value:
     up["env_overrides"] = tuple(parse_overrides(fl["env"].value).items())
   if fl["compiler_option"].value:
-    try:
-      up["compiler_options"] = tuple(parse_overrides(list(fl["compiler_option"].value)).items())
-    except ValueError as e:
-      raise ValueError(f"--compiler_option: {e}") from None
+    up["compiler_options"] = compiler_options(fl["compiler_option"].value)
   return dataclasses.replace(cfg, **up)
 
 
@@ -582,13 +579,7 @@ def main(argv, fl) -> None:
   out = fl["out"].value
   if out and not out.endswith((".json", ".md")):
     raise ValueError(f"--out must end in .json or .md, got {out!r}")
-  def as_flags(name):
-    value = fl[name].value
-    if name == "compiler_option":  # repeatable: one flag per item
-      return [f"--{name}={v}" for v in value]
-    return [f"--{name}={value if not isinstance(value, list) else ','.join(value)}"]
-  command = "python -m experiments.bench_sim " + " ".join(
-      f for name in fl if fl[name].present for f in as_flags(name))
+  command = command_line("experiments.bench_sim", fl, ("compiler_option",))
   results = run(cfg)
   print("\n" + report(results, command), flush=True)
   if out:
