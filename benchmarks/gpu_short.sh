@@ -16,7 +16,7 @@ part bb ${T1:-80} python -m experiments.bench_backbone --modes precomputed --out
 part torch ${T2:-60} python -m benchmarks.torch_pointnet2 --tf32 --precompute --out_dims 3
 part fps ${T3:-40} python -m experiments.check_fps_gpu --out="$OUT/fps_gpu.json"
 grep -h "updates/s\|^|\|match\|speedup\|x XLA" "$OUT"/bb.log "$OUT"/torch.log "$OUT"/fps.log 2>/dev/null | cut -c1-170 | head -60
-mkdir -p "$OUT/.empty"; pack_out "$OUT/.empty"
+pack_out "$OUT/no_profile"  # no profile directory: only the logs are packed
 left=$(( TOTAL - SECONDS ))
 if [ "$left" -ge 200 ]; then
   bash "$(dirname "$0")/../experiments/gpu_queue.sh" "$left" "${RUNS[@]}" -- --set eval_every=250
