@@ -29,8 +29,9 @@ if not os.environ.get("DENSE6D_TEST_NO_CACHE"):
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
-# Errors that mean "this jax cannot target CUDA on this machine" (a skip), not a lowering bug.
-_NO_CUDA = ("Unknown backend", "platform", "No supported GPU", "not supported for platform")
+# Errors that mean "this jax cannot target CUDA on this machine" (a skip), not a lowering bug. No bare
+# "platform": a real lowering error can name the abstract device's platform='gpu' (one did, on jax 0.11.2).
+_NO_CUDA = ("Unknown backend", "No supported GPU", "not supported for platform")
 
 
 @pytest.fixture

@@ -858,7 +858,11 @@ def lower_for_cuda(fn, *args, device_kind: str = "NVIDIA H100 80GB HBM3"):
     if "GPU" not in str(e) or not hasattr(jax.sharding, "AbstractDevice"):
       raise
     dev = jax.sharding.AbstractDevice(device_kind=device_kind, num_cores=132, platform="gpu")
-    mesh = jax.sharding.AbstractMesh((1,), ("_fused_x",), abstract_device=dev)
+    # Auto axis types: under jax 0.11's default (Explicit) every array gets a sharding in its type, and
+    # ops of the PBF substep then fail to lower ("Length of sharding.spec (2) must be equal to aval's
+    # ndim (1)"), which says nothing about the GPU path (the mesh here only names the device).
+    mesh = jax.sharding.AbstractMesh((1,), ("_fused_x",), abstract_device=dev,
+                                     axis_types=(jax.sharding.AxisType.Auto,))
     with jax.sharding.use_abstract_mesh(mesh):
       return export()
 
