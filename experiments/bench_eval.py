@@ -225,7 +225,7 @@ def _compile(fn, args, options=()) -> tuple[object, float, float]:
   t0 = time.perf_counter()
   lowered = fn.lower(*args)
   t1 = time.perf_counter()
-  compiled = lowered.compile(compiler_options=dict(options)) if options else lowered.compile()
+  compiled = lowered.compile(compiler_options=dict(options) or None)
   return compiled, t1 - t0, time.perf_counter() - t0
 
 

@@ -203,8 +203,7 @@ def _policy_step(env):
 def _compile(fn, args, options=()):
   """``fn`` (a jitted function) compiled ahead of time for ``args``, with XLA ``options`` ((key, value)
   pairs, e.g. the test's xla_backend_optimization_level=0 for short CPU compiles) if any."""
-  lowered = fn.lower(*args)
-  return lowered.compile(compiler_options=dict(options)) if options else lowered.compile()
+  return fn.lower(*args).compile(compiler_options=dict(options) or None)
 
 
 def _timed(fn, *args, repeats: int):
