@@ -20,6 +20,18 @@ from mujoco import mjx
 from dense6d_jax import sim
 from dense6d_jax.envs.pour_water import _geometry, _scene
 
+# The rules a move must pass (SoftGym's rejection), in the order `PourWater._rules` returns them. With
+# ``Config.rejection_rules`` the metrics hold ``"rejected_" + name`` for each: the move was refused because
+# the box would go below the ground, leave the fluid domain, or overlap the target box.
+REJECTION_RULES = ("ground", "domain", "target")
+
+
+def _moved_pose(pivot, quat, inc):
+  """The mocap pose (pivot (3,), unit quaternion (4,)) after one simulator-step increment inc (6,)."""
+  new_pivot = pivot + inc[:3]
+  new_quat = _geometry.quat_mul(_geometry.quat_from_rotvec(inc[3:]), quat)
+  return new_pivot, new_quat / jnp.linalg.norm(new_quat)
+
 
 @dataclasses.dataclass(frozen=True)
 class Config:
@@ -54,6 +66,9 @@ class Config:
   unroll_walls: bool = True          # False: fori_loop over walls, same results, ~2x shorter CPU compile
   kernels: str = "auto"              # grid search + neighbour passes: sim.KERNEL_IMPLS (auto: pallas on GPU)
   pallas_walls: bool = False         # with Pallas kernels: wall passes as a Pallas kernel too (sim.PBFParams)
+  # True: metrics also say which rule rejected a move (REJECTION_RULES). Off by default:
+  # it changes the compiled step, and every recorded demo set and run was made without it.
+  rejection_rules: bool = False
 
   def neighbour_mode(self) -> str:
     if self.neighbour_search != "auto":
@@ -225,9 +240,12 @@ class PourWater:
     two inflated walls, so a moving box never squeezes water into a wall."""
     return 2.0 * self._pbf.margin + 1e-3
 
-  def _allowed(self, pivot, rot, params: TaskParams):
-    """SoftGym's rejection: no overlap with the target box, nothing below the ground (both with a
-    ``_clearance()`` gap), the box inside the fluid domain."""
+  def _rules(self, pivot, rot, params: TaskParams):
+    """SoftGym's rejection, rule by rule: (above, in_domain, hit) () bools of a candidate pose (pivot
+    (3,), rot (3, 3)), in REJECTION_RULES order; a move is allowed when above & in_domain & ~hit. above:
+    every corner of the box's hull at least ``_clearance()`` above the ground; in_domain: every corner
+    inside the fluid domain less 5 cm (x, y) and below its top less 5 cm (z); hit: the hull, inflated
+    by ``_clearance()``, overlaps the target box's."""
     hc, he = _geometry.hull(params.box_size, params.box_wall)
     center = pivot + rot @ hc
     signs = jnp.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], jnp.float32)
@@ -243,7 +261,16 @@ class PourWater:
     tgt_c = jnp.stack([params.target_x, 0.0, tgt_e[2]])
     tgt_e = tgt_e + gap
     hit = _geometry.boxes_overlap(center, rot, he, tgt_c, jnp.eye(3), tgt_e)
-    return above & in_domain & ~hit
+    return above, in_domain, hit
+
+  def rejection_rules(self, state: State, inc: jax.Array):
+    """Which rules would reject moving the pouring box by one simulator-step increment ``inc`` (6,)
+    (world-frame delta about the pivot, as `step` applies it) from ``state``: a dict of () bools keyed by
+    REJECTION_RULES, True where that rule fails. The move is rejected when any is True."""
+    data = state.data
+    new_pivot, new_quat = _moved_pose(data.mocap_pos[0], data.mocap_quat[0], jnp.asarray(inc, jnp.float32))
+    above, in_domain, hit = self._rules(new_pivot, _geometry.quat_to_mat(new_quat), state.params)
+    return dict(zip(REJECTION_RULES, (~above, ~in_domain, hit)))
 
   # ------------------------------------------------------------------ reset
   def reset(self, key: jax.Array) -> State:
@@ -276,7 +303,8 @@ class PourWater:
         return self._sim_step(st, zero, model)[0], None
       state, _ = jax.lax.scan(body, state, None, length=c.settle_steps)
     state = state.replace(fluid=state.fluid.replace(overflow=jnp.int32(0)))
-    metrics = self._metrics(state, rejected=jnp.bool_(False), nan_action=jnp.bool_(False))
+    by_rule = jnp.zeros(len(REJECTION_RULES), bool) if c.rejection_rules else None
+    metrics = self._metrics(state, rejected=jnp.bool_(False), nan_action=jnp.bool_(False), by_rule=by_rule)
     return state.replace(metrics=metrics)
 
   # ------------------------------------------------------------------ step
@@ -286,10 +314,9 @@ class PourWater:
     c = self.config
     data = state.data
     pivot, quat = data.mocap_pos[0], data.mocap_quat[0]
-    new_pivot = pivot + inc[:3]
-    new_quat = _geometry.quat_mul(_geometry.quat_from_rotvec(inc[3:]), quat)
-    new_quat = new_quat / jnp.linalg.norm(new_quat)
-    ok = self._allowed(new_pivot, _geometry.quat_to_mat(new_quat), state.params)
+    new_pivot, new_quat = _moved_pose(pivot, quat, inc)
+    above, in_domain, hit = self._rules(new_pivot, _geometry.quat_to_mat(new_quat), state.params)
+    ok = above & in_domain & ~hit
     pivot = jnp.where(ok, new_pivot, pivot)
     quat = jnp.where(ok, new_quat, quat)
     data = mjx.kinematics(model, data.replace(mocap_pos=pivot[None], mocap_quat=quat[None]))
@@ -307,7 +334,8 @@ class PourWater:
       return sim.substep(fluid, lerp(k / c.substeps), lerp((k + 1) / c.substeps), sub_dt, self._pbf)
 
     fluid = jax.lax.fori_loop(0, c.substeps, substep, state.fluid)
-    return state.replace(data=data, fluid=fluid, walls=walls1), ~ok
+    failed = jnp.stack([~above, ~in_domain, hit]) if c.rejection_rules else ~ok  # (3,) by rule, or () any
+    return state.replace(data=data, fluid=fluid, walls=walls1), failed
 
   def _check_action(self, action):
     action = jnp.asarray(action)
@@ -337,7 +365,8 @@ class PourWater:
 
     st, rejected = jax.lax.scan(body, st, None, length=c.action_repeat)
     st = st.replace(step=state.step + 1)
-    metrics = self._metrics(st, rejected=jnp.any(rejected), nan_action=~jnp.all(finite))
+    by_rule = jnp.any(rejected, axis=0) if c.rejection_rules else None
+    metrics = self._metrics(st, rejected=jnp.any(rejected), nan_action=~jnp.all(finite), by_rule=by_rule)
     return st.replace(metrics=metrics)
 
   # ------------------------------------------------------------------ observations of the state
@@ -367,14 +396,14 @@ class PourWater:
     in_tool = jnp.all(jnp.abs(loc) <= he, axis=-1)
     return in_target, in_tool
 
-  def _metrics(self, state: State, rejected, nan_action):
+  def _metrics(self, state: State, rejected, nan_action, by_rule=None):
     valid = state.fluid.valid
     n = jnp.maximum(jnp.sum(valid), 1).astype(jnp.float32)
     in_target, in_tool = self.water_in_boxes(state)
     perf = jnp.sum(valid & in_target & ~in_tool) / n
     spilled = jnp.sum(valid & ~in_target & ~in_tool) / n
     bad = ~jnp.all(jnp.isfinite(state.fluid.pos) | ~valid[:, None])
-    return {
+    metrics = {
         "performance": perf.astype(jnp.float32),
         "spilled": spilled.astype(jnp.float32),
         "in_tool": (jnp.sum(valid & in_tool) / n).astype(jnp.float32),
@@ -384,6 +413,10 @@ class PourWater:
         "nan_action": jnp.asarray(nan_action, jnp.float32),
         "nan": bad.astype(jnp.float32),
     }
+    if by_rule is not None:  # Config.rejection_rules: 1.0 where that rule refused a simulator step
+      metrics.update({f"rejected_{name}": by_rule[i].astype(jnp.float32)
+                      for i, name in enumerate(REJECTION_RULES)})
+    return metrics
 
   # ------------------------------------------------------------------ rollout
   def rollout(self, state: State, policy_fn: Callable, policy_state: Any, num_steps: int):
