@@ -152,7 +152,12 @@ def failure_kinds(pc: dict) -> str:
   stuck = fail & (np.asarray(pc["rejected"], np.float64) > 0.5)
   spilled = fail & ~stuck & (np.asarray(pc["spilled"], np.float64) > 0.25)
   under = fail & ~stuck & ~spilled
-  return (f"; failures: {int(stuck.sum())} stuck, {int(spilled.sum())} spilled, {int(under.sum())} "
+  rules = [k[len("rejected_"):] for k in pc if k.startswith("rejected_")]  # the env's order
+  by_rule = ""
+  if rules:  # recorded with Config.rejection_rules: which rule refused the stuck episodes' last move
+    counts = [int((stuck & (np.asarray(pc["rejected_" + r], np.float64) > 0.5)).sum()) for r in rules]
+    by_rule = " (" + ", ".join(f"{c} {r}" for c, r in zip(counts, rules)) + ")"
+  return (f"; failures: {int(stuck.sum())} stuck{by_rule}, {int(spilled.sum())} spilled, {int(under.sum())} "
           f"under-poured of {fail.size} episodes")
 
 

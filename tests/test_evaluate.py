@@ -153,3 +153,28 @@ def test_evaluate_cli_reproduces_the_final_evaluation(tmp_path, capsys):
   assert out["epoch"] == 1 and out["train_loss"] == summary["train_loss"] and out["test_loss"] == summary["test_loss"]
   assert evaluate_cli.main([f"--workdir={tmp_path}/empty"]) == 1
   assert "holds no checkpoint" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_rejection_rules_leave_the_policy_rollouts_unchanged():
+  """evaluate_workdir(rejection_rules=True)'s env: the same rollouts, plus which rule refused a move."""
+  from dense6d_jax import envs
+  from dense6d_jax.envs import pour_water
+  cfg = config_lib.get_preset("test")
+  model = build_model(cfg)
+  variables = jax.jit(lambda k: model.init(k, cfg.num_points))(jax.random.PRNGKey(0))
+  params = jax.vmap(envs.make("pour_water", **dict(cfg.env)).sample_params)(
+      jax.random.split(jax.random.PRNGKey(1), 2))
+  finals = []
+  for rules in (False, True):
+    env = envs.make("pour_water", **dict(cfg.env), rejection_rules=rules)
+    policy_fn = eval_lib.make_policy_fn(env, model, cfg.num_points, points_per_wall=16)
+    final, _ = jax.jit(lambda v, p, k: eval_lib.evaluate_rollouts(env, policy_fn, v, p, k, 3))(
+        variables, params, jax.random.PRNGKey(2))
+    finals.append(jax.device_get(final))
+  plain, ruled = finals
+  names = [f"rejected_{r}" for r in pour_water.REJECTION_RULES]
+  assert set(ruled) == set(plain) | set(names)
+  for k, v in plain.items():
+    np.testing.assert_array_equal(np.asarray(ruled[k]), np.asarray(v), err_msg=k)
+  np.testing.assert_array_equal(np.max([ruled[n] for n in names], axis=0), ruled["rejected"])

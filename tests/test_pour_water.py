@@ -149,6 +149,44 @@ def test_rejects_moves_into_target_and_below_ground():
   assert float(pivot[0] + p.box_size[0] / 2 + p.box_wall) <= float(p.target_x - p.target_size[0] / 2 - p.target_wall)
 
 
+def test_rejection_rules_name_the_rule_and_change_nothing_else():
+  """Config.rejection_rules adds rejected_{ground,domain,target}; state and every other metric stay
+  bit-identical to the default env's, and each kind of blocked move is put down to its own rule."""
+  env, reset, step = _env()
+  env_r = envs.make("pour_water", **SMALL, rejection_rules=True)
+  reset_r, step_r = jax.jit(env_r.reset), jax.jit(env_r.step)
+  names = [f"rejected_{r}" for r in pour_water.REJECTION_RULES]
+  key = jax.random.PRNGKey(6)
+  st, st_r = reset(key), reset_r(key)
+  assert not set(names) & set(st.metrics) and all(float(st_r.metrics[n]) == 0.0 for n in names)
+
+  def same(a, b):
+    leaves = jax.tree_util.tree_leaves(a.replace(metrics={}))
+    leaves_r = jax.tree_util.tree_leaves(b.replace(metrics={}))
+    assert all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(leaves, leaves_r))
+    assert all(np.array_equal(np.asarray(b.metrics[k]), np.asarray(v)) for k, v in a.metrics.items())
+
+  same(st, st_r)
+  down = jnp.array([0, 0, -0.05, 0, 0, 0], jnp.float32)
+  right = jnp.array([0.08, 0, 0, 0, 0, 0], jnp.float32)
+  left = -right
+  # The first simulator-step increment of `down` is refused already (the box hovers at the clearance).
+  predicted = env_r.rejection_rules(st_r, down / env_r.config.action_repeat)
+  assert [bool(predicted[r]) for r in pour_water.REJECTION_RULES] == [True, False, False]
+  last = {}
+  for name, action, count in (("down", down, 1), ("right", right, 15), ("left", left, 30)):
+    for _ in range(count):
+      first = env_r.rejection_rules(st_r, action / env_r.config.action_repeat)
+      st, st_r = step(st, action), step_r(st_r, action)
+      same(st, st_r)
+      by_rule = [float(st_r.metrics[n]) for n in names]
+      assert float(st_r.metrics["rejected"]) == max(by_rule)
+      if any(bool(v) for v in first.values()):  # the first increment refused: so is the policy step
+        assert float(st_r.metrics["rejected"]) == 1.0
+    last[name] = by_rule
+  assert last == {"down": [1.0, 0.0, 0.0], "right": [0.0, 0.0, 1.0], "left": [0.0, 1.0, 0.0]}
+
+
 def test_bad_action_shape_and_dtype():
   env, reset, _ = _env()
   state = reset(jax.random.PRNGKey(7))

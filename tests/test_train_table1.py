@@ -54,6 +54,11 @@ def test_per_configuration_outcomes_are_tabulated():
   assert ("| ToolFlowNet | `211` | reference | spilled 0.117, rejected 0.167; failures: 1 stuck, 1 spilled, "
           "0 under-poured of 6 episodes |") in md
   assert "| SFP-Dense | `" not in md  # no per-configuration record: no row
+  # Recorded with pour_water's Config.rejection_rules: the stuck episodes by the rule that refused the move.
+  by_rule = {"rejected_ground": [[0, 0, 0], [0, 0, 0]], "rejected_domain": [[0, 0, 0], [0, 0, 0]],
+             "rejected_target": [[0, 0, 0], [0, 0, 1]]}
+  assert table1.failure_kinds({**pc, **by_rule}) == (
+      "; failures: 1 stuck (0 ground, 0 domain, 1 target), 1 spilled, 0 under-poured of 6 episodes")
   rp = {**s, "per_config": {"success": [[0, 0, 1], [0, 1, 1]]}}
   md = table1.render_table({"flow": s, "rp_dense": rp}, "cmd", hw, "cfg")
   d = np.array([1, 0.5, 0.5]) - np.array([0, 0.5, 1])  # flow's seed-mean success minus RP-Dense's, per config

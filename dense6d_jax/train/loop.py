@@ -459,14 +459,17 @@ def _eval_line(epoch: int, ev: dict) -> str:
 
 
 def evaluate_workdir(workdir: str | os.PathLike, epoch: int | None = None,
-                     log: Callable[[str], None] = print) -> dict:
+                     log: Callable[[str], None] = print, rejection_rules: bool = False) -> dict:
   """Evaluates checkpoint `epoch` (default: latest) of `workdir` exactly as training's evaluation does
-  (same dataset, held-out configurations and evaluation key); writes `WORKDIR/eval_<epoch>.json`."""
+  (same dataset, held-out configurations and evaluation key); writes `WORKDIR/eval_<epoch>.json`.
+  `rejection_rules`: the env also records which rule refused a move (pour_water `Config.rejection_rules`),
+  so `per_config` gains rejected_ground / rejected_domain / rejected_target (of the last move, as
+  `rejected`); the simulation itself is the same."""
   config, model, state, epoch = ckpt_lib.load_state(workdir, epoch)
   ds = get_dataset(config, log)
   _inputs.check_dataset(ds, config)
   from dense6d_jax import envs
-  env = envs.make("pour_water", **dict(config.env))
+  env = envs.make("pour_water", **{**dict(config.env), **({"rejection_rules": True} if rejection_rules else {})})
   eval_params = _inputs.check_eval_params(ds.eval_params, config.num_eval) if config.num_eval else None
   splits = {name: _inputs.device_split(model, getattr(ds, name)) for name in ("train", "test")}
   result = Evaluator(env, model, config, eval_params, splits, ds.meta.get("points_per_wall"))(state)
