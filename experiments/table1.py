@@ -152,9 +152,10 @@ def failure_kinds(pc: dict) -> str:
   stuck = fail & (np.asarray(pc["rejected"], np.float64) > 0.5)
   spilled = fail & ~stuck & (np.asarray(pc["spilled"], np.float64) > 0.25)
   under = fail & ~stuck & ~spilled
-  rules = [k[len("rejected_"):] for k in pc if k.startswith("rejected_")]  # the env's order
   by_rule = ""
-  if rules:  # recorded with Config.rejection_rules: which rule refused the stuck episodes' last move
+  if any(k.startswith("rejected_") for k in pc):  # recorded with Config.rejection_rules: which rule
+    from dense6d_jax.envs.pour_water import REJECTION_RULES  # refused the stuck episodes' last move
+    rules = [r for r in REJECTION_RULES if "rejected_" + r in pc]
     counts = [int((stuck & (np.asarray(pc["rejected_" + r], np.float64) > 0.5)).sum()) for r in rules]
     by_rule = " (" + ", ".join(f"{c} {r}" for c, r in zip(counts, rules)) + ")"
   return (f"; failures: {int(stuck.sum())} stuck{by_rule}, {int(spilled.sum())} spilled, {int(under.sum())} "

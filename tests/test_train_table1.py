@@ -55,7 +55,8 @@ def test_per_configuration_outcomes_are_tabulated():
           "0 under-poured of 6 episodes |") in md
   assert "| SFP-Dense | `" not in md  # no per-configuration record: no row
   # Recorded with pour_water's Config.rejection_rules: the stuck episodes by the rule that refused the move.
-  by_rule = {"rejected_ground": [[0, 0, 0], [0, 0, 0]], "rejected_domain": [[0, 0, 0], [0, 0, 0]],
+  # Keys in another order (a pytree's sorted one, as eval_<epoch>.json has them): counts in the env's.
+  by_rule = {"rejected_domain": [[0, 0, 0], [0, 0, 0]], "rejected_ground": [[0, 0, 0], [0, 0, 0]],
              "rejected_target": [[0, 0, 0], [0, 0, 1]]}
   assert table1.failure_kinds({**pc, **by_rule}) == (
       "; failures: 1 stuck (0 ground, 0 domain, 1 target), 1 spilled, 0 under-poured of 6 episodes")
