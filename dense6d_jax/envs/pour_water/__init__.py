@@ -5,4 +5,5 @@ from dense6d_jax.envs.pour_water.env import (REJECTION_RULES, Config, PourWater,
 from dense6d_jax.envs.pour_water import demonstrator
 from dense6d_jax.envs.pour_water._scene import mjcf
 
-__all__ = ["REJECTION_RULES", "Config", "PourWater", "State", "TaskParams", "default_config", "demonstrator", "mjcf"]
+__all__ = ["REJECTION_RULES", "Config", "PourWater", "State", "TaskParams", "default_config", "demonstrator",
+           "mjcf"]
