@@ -1,0 +1,126 @@
+r"""One held-out evaluation episode of a saved policy, step by step: where the box went and what refused it.
+
+  python -m experiments.trace_episode --workdir=runs/quick_rp_dense_s0 --configs=11,18 [--seed_index=0]
+
+For each configuration index (into the dataset's held-out configurations) this replays the episode the
+Evaluator runs (same TaskParams, same per-episode key: `Evaluator.key` split over seeds x configurations),
+single, not vmapped, in an env with `rejection_rules=True` (the same simulation), and prints per policy step
+the pivot (the pouring box's floor centre) x and z, the box's tilt about y, the water fractions in the box
+and the target, and which rule refused the step's move, then a summary: the first refused step, its rule,
+the box's top and the target's rim heights there. Heights are metres above the ground. A single rollout
+equals the vmapped one to float32 round-off (tests/test_evaluate.py), which a long episode can amplify: the
+summary prints the recorded final success beside the replay's when the work directory has one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def trace(workdir: str, config_index: int, seed_index: int = 0) -> dict:
+  """{"steps": [per-step dict], "target_rim": m, "recorded_success": float | None, ...} for one episode."""
+  import jax
+  import jax.numpy as jnp
+  import numpy as np
+  from dense6d_jax import envs
+  from dense6d_jax.envs.pour_water import REJECTION_RULES, _geometry
+  from dense6d_jax.train import _inputs, checkpoint as ckpt_lib, evaluate as eval_lib, loop
+
+  config, model, state, epoch = ckpt_lib.load_state(workdir, None)
+  ds = loop.get_dataset(config, lambda _: None)
+  eval_params = _inputs.check_eval_params(ds.eval_params, config.num_eval)
+  num_configs = jax.tree.leaves(eval_params)[0].shape[0]
+  if not 0 <= config_index < num_configs:
+    raise ValueError(f"--configs: {config_index} is not a held-out configuration index (0..{num_configs - 1})")
+  if not 0 <= seed_index < config.num_seeds:
+    raise ValueError(f"--seed_index: {seed_index} out of range: the run trained {config.num_seeds} seed(s)")
+  env = envs.make("pour_water", **{**dict(config.env), "rejection_rules": True})
+  policy_fn = eval_lib.make_policy_fn(env, model, config.num_points, ds.meta.get("points_per_wall"))
+  one = jax.tree.map(lambda x: jnp.asarray(x[seed_index]), state)
+  variables = {"params": one.params, **one.model_state}
+  key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 0xE7A1)  # Evaluator.key
+  ep_key = jax.random.split(key, (config.num_seeds, num_configs))[seed_index, config_index]
+  params = jax.tree.map(lambda x: x[config_index], eval_params)
+
+  @jax.jit
+  def run(variables, params, k):
+    st = env.reset_from_params(params)
+
+    def body(st, k):
+      st = env.step(st, policy_fn(variables, st, k))
+      pivot, rot = env.tool_pose(st)
+      tilt = jnp.arctan2(rot[0, 2], rot[2, 2])  # rotation about y (the pouring axis), rad
+      return st, dict(st.metrics, pivot=pivot, tilt=tilt)
+
+    return jax.lax.scan(body, st, jax.random.split(k, config.num_steps))[1]
+
+  per = jax.device_get(run(variables, params, ep_key))
+  p = jax.device_get(params)
+  _, he = _geometry.hull(p.box_size, p.box_wall)
+  steps = []
+  for t in range(config.num_steps):
+    rules = [r for r in REJECTION_RULES if per[f"rejected_{r}"][t] > 0.5]
+    steps.append({"step": t + 1, "x": float(per["pivot"][t, 0]), "z": float(per["pivot"][t, 2]),
+                  "tilt_deg": float(np.degrees(per["tilt"][t])), "in_tool": float(per["in_tool"][t]),
+                  "performance": float(per["performance"][t]), "refused_by": rules})
+  recorded = None
+  summary = Path(workdir) / "summary.json"
+  if summary.exists():
+    pc = json.loads(summary.read_text()).get("per_config") or {}
+    if "success" in pc:
+      recorded = float(np.asarray(pc["success"], np.float64).reshape(config.num_seeds, -1)[seed_index, config_index])
+  return {"config": config_index, "seed_index": seed_index, "epoch": epoch, "steps": steps,
+          "box_height": float(p.box_size[2] + p.box_wall), "box_half_length": float(he[0]),
+          "target_rim": float(p.target_size[2] + p.target_wall),
+          "target_near_wall_x": float(p.target_x - p.target_size[0] / 2 - p.target_wall),
+          "success": float(per["success"][-1]), "recorded_success": recorded}
+
+
+def format_trace(tr: dict) -> list[str]:
+  lines = [f"configuration {tr['config']} (seed index {tr['seed_index']}, epoch {tr['epoch']}): box "
+           f"{tr['box_height']:.3f} m tall, target rim {tr['target_rim']:.3f} m, target's near wall at x = "
+           f"{tr['target_near_wall_x']:.3f} m",
+           "| step | pivot x | pivot z | tilt (deg) | in box | in target | refused by |", "|---|---|---|---|---|---|---|"]
+  for s in tr["steps"]:
+    lines.append(f"| {s['step']} | {s['x']:.3f} | {s['z']:.3f} | {s['tilt_deg']:.1f} | {s['in_tool']:.2f} | "
+                 f"{s['performance']:.2f} | {', '.join(s['refused_by']) or '-'} |")
+  refused = [s for s in tr["steps"] if s["refused_by"]]
+  if refused:
+    f = refused[0]
+    lines.append(f"first refused: step {f['step']} by {', '.join(f['refused_by'])}, pivot z {f['z']:.3f} m "
+                 f"(box top ~{f['z'] + tr['box_height']:.3f} m untilted) against the target rim "
+                 f"{tr['target_rim']:.3f} m; {len(refused)} of {len(tr['steps'])} steps refused")
+  else:
+    lines.append("no step refused")
+  rec = "" if tr["recorded_success"] is None else f" (recorded in the run's summary: {tr['recorded_success']:.0f})"
+  lines.append(f"success {tr['success']:.0f}{rec}")
+  return lines
+
+
+def main(argv: list[str] | None = None) -> int:
+  p = argparse.ArgumentParser(prog="python -m experiments.trace_episode", description=__doc__.split("\n\n")[0])
+  p.add_argument("--workdir", required=True, help="work directory of a training run")
+  p.add_argument("--configs", required=True, help="comma-separated held-out configuration indices")
+  p.add_argument("--seed_index", type=int, default=0, help="which trained seed of the run (default 0)")
+  args = p.parse_args(argv)
+  from dense6d_jax.data.dataset import DatasetError
+  from dense6d_jax.train.checkpoint import WorkdirError
+  try:
+    configs = [int(c) for c in args.configs.split(",") if c.strip()]
+  except ValueError:
+    print(f"error: --configs must be comma-separated integers, got {args.configs!r}", file=sys.stderr)
+    return 1
+  try:
+    for c in configs:
+      print("\n".join(format_trace(trace(args.workdir, c, args.seed_index))) + "\n")
+  except (ValueError, DatasetError, WorkdirError, FileNotFoundError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 1
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
