@@ -278,7 +278,8 @@ def run(cfg: BenchConfig, log=print, on_row=None) -> dict:
     if on_row:
       on_row(out)
 
-  key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 0xE7A1)  # the Evaluator's key
+  from dense6d_jax.train import loop
+  key = loop.evaluation_key(config)  # the Evaluator's key
   for c in batches:
     params = eval_params(setup, c, cfg.compiler_options)
     water = np.asarray(params.num_water)
@@ -318,7 +319,6 @@ def run(cfg: BenchConfig, log=print, on_row=None) -> dict:
       if policy and r.get("batch") == c and "increment_ms_per_step" in r:
         r["share_of_policy"] = r["increment_ms_per_step"] / policy["ms_per_step"]
   if "split_loss" in cfg.stages and cfg.split_samples:
-    from dense6d_jax.train import loop
     m, chunk = cfg.split_samples, config.eval_batch_size
     row = {"stage": "split_loss", "samples": m, "chunk": chunk, "seeds": s}
     try:

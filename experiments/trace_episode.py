@@ -3,7 +3,7 @@ r"""One held-out evaluation episode of a saved policy, step by step: where the b
   python -m experiments.trace_episode --workdir=runs/quick_rp_dense_s0 --configs=11,18 [--seed_index=0]
 
 For each configuration index (into the dataset's held-out configurations) this replays the episode the
-Evaluator runs (same TaskParams, same per-episode key: `Evaluator.key` split over seeds x configurations),
+Evaluator runs (same TaskParams, same per-episode key: `loop.evaluation_key` split by `evaluate.episode_keys`),
 single, not vmapped, in an env with `rejection_rules=True` (the same simulation), and prints per policy step
 the pivot (the pouring box's floor centre) x and z, the box's tilt about y, the water fractions in the box
 and the target, and which rule refused the step's move, then a summary: the first refused step, its rule,
@@ -26,7 +26,7 @@ def trace(workdir: str, config_index: int, seed_index: int = 0) -> dict:
   import jax.numpy as jnp
   import numpy as np
   from dense6d_jax import envs
-  from dense6d_jax.envs.pour_water import REJECTION_RULES, _geometry
+  from dense6d_jax.envs.pour_water import REJECTION_RULES
   from dense6d_jax.train import _inputs, checkpoint as ckpt_lib, evaluate as eval_lib, loop
 
   config, model, state, epoch = ckpt_lib.load_state(workdir, None)
@@ -41,8 +41,8 @@ def trace(workdir: str, config_index: int, seed_index: int = 0) -> dict:
   policy_fn = eval_lib.make_policy_fn(env, model, config.num_points, ds.meta.get("points_per_wall"))
   one = jax.tree.map(lambda x: jnp.asarray(x[seed_index]), state)
   variables = {"params": one.params, **one.model_state}
-  key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 0xE7A1)  # Evaluator.key
-  ep_key = jax.random.split(key, (config.num_seeds, num_configs))[seed_index, config_index]
+  keys = eval_lib.episode_keys(loop.evaluation_key(config), config.num_seeds, num_configs)
+  ep_key = keys[seed_index, config_index]
   params = jax.tree.map(lambda x: x[config_index], eval_params)
 
   @jax.jit
@@ -59,7 +59,6 @@ def trace(workdir: str, config_index: int, seed_index: int = 0) -> dict:
 
   per = jax.device_get(run(variables, params, ep_key))
   p = jax.device_get(params)
-  _, he = _geometry.hull(p.box_size, p.box_wall)
   steps = []
   for t in range(config.num_steps):
     rules = [r for r in REJECTION_RULES if per[f"rejected_{r}"][t] > 0.5]
@@ -73,7 +72,7 @@ def trace(workdir: str, config_index: int, seed_index: int = 0) -> dict:
     if "success" in pc:
       recorded = float(np.asarray(pc["success"], np.float64).reshape(config.num_seeds, -1)[seed_index, config_index])
   return {"config": config_index, "seed_index": seed_index, "epoch": epoch, "steps": steps,
-          "box_height": float(p.box_size[2] + p.box_wall), "box_half_length": float(he[0]),
+          "box_height": float(p.box_size[2] + p.box_wall),
           "target_rim": float(p.target_size[2] + p.target_wall),
           "target_near_wall_x": float(p.target_x - p.target_size[0] / 2 - p.target_wall),
           "success": float(per["success"][-1]), "recorded_success": recorded}

@@ -7,8 +7,8 @@ from experiments import trace_episode
 def _trace(refused_at=None):
   steps = [{"step": t + 1, "x": 0.01 * t, "z": 0.05, "tilt_deg": 0.0, "in_tool": 1.0, "performance": 0.0,
             "refused_by": ["target"] if refused_at is not None and t + 1 >= refused_at else []} for t in range(4)]
-  return {"config": 11, "seed_index": 0, "epoch": 40, "steps": steps, "box_height": 0.137, "box_half_length": 0.1,
-          "target_rim": 0.218, "target_near_wall_x": 0.216, "success": 0.0, "recorded_success": 0.0}
+  return {"config": 11, "seed_index": 0, "epoch": 40, "steps": steps, "box_height": 0.137, "target_rim": 0.218,
+          "target_near_wall_x": 0.216, "success": 0.0, "recorded_success": 0.0}
 
 
 def test_table_rows_and_the_first_refused_step():

@@ -50,8 +50,13 @@ def evaluate_rollouts(env, policy_fn: PolicyFn, variables, eval_params, key: jax
   if not stacked_seeds:
     return over_configs(variables, eval_params, jax.random.split(key, num_configs))
   num_seeds = jax.tree.leaves(variables)[0].shape[0]
-  keys = jax.random.split(key, (num_seeds, num_configs))
+  keys = episode_keys(key, num_seeds, num_configs)
   return jax.vmap(over_configs, in_axes=(0, None, 0))(variables, eval_params, keys)
+
+
+def episode_keys(key: jax.Array, num_seeds: int, num_configs: int) -> jax.Array:
+  """(num_seeds, num_configs) keys: episode (seed s, configuration c) of a stacked-seed evaluation."""
+  return jax.random.split(key, (num_seeds, num_configs))
 
 
 def make_policy_fn(env, model: Model, num_points: int, points_per_wall: int | None = None) -> PolicyFn:

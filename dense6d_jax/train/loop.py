@@ -241,6 +241,12 @@ def collect_dataset(config: TrainConfig, path: Path, log: Callable[[str], None] 
 
 # ------------------------------------------------------------------------------------------------- evals
 
+def evaluation_key(config: TrainConfig) -> jax.Array:
+  """The evaluation's key: fixed per run, so every evaluation of a run (and experiments.evaluate,
+  trace_episode, bench_eval) sees the same noise; `evaluate.episode_keys` splits it per episode."""
+  return jax.random.fold_in(jax.random.PRNGKey(config.seed), 0xE7A1)
+
+
 class Evaluator:
   """Rollouts on the held-out configurations (one jitted call, vmapped over seeds and configurations)
   and the split losses (eval mode), for a stacked TrainState."""
@@ -260,8 +266,7 @@ class Evaluator:
     self._twin_rollouts = {n: rollouts(dataclasses.replace(model, head=h)) for n, h in twins.items()}
     self.rollout_sets = 1 + len(self._twin_rollouts) if eval_params is not None else 1
     self._split_loss = _jitted_split_loss(model, config.eval_batch_size)
-    # A fixed key: every evaluation of a run (and experiments.evaluate) sees the same noise.
-    self.key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 0xE7A1)
+    self.key = evaluation_key(config)
     self.compiled = False
 
   def __call__(self, state: step_lib.TrainState) -> dict:
@@ -469,7 +474,10 @@ def evaluate_workdir(workdir: str | os.PathLike, epoch: int | None = None,
   ds = get_dataset(config, log)
   _inputs.check_dataset(ds, config)
   from dense6d_jax import envs
-  env = envs.make("pour_water", **{**dict(config.env), **({"rejection_rules": True} if rejection_rules else {})})
+  env_overrides = dict(config.env)
+  if rejection_rules:
+    env_overrides["rejection_rules"] = True
+  env = envs.make("pour_water", **env_overrides)
   eval_params = _inputs.check_eval_params(ds.eval_params, config.num_eval) if config.num_eval else None
   splits = {name: _inputs.device_split(model, getattr(ds, name)) for name in ("train", "test")}
   result = Evaluator(env, model, config, eval_params, splits, ds.meta.get("points_per_wall"))(state)
