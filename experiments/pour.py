@@ -2,6 +2,7 @@ r"""Scripted demonstrator on N sampled PourWater configs, batched with ``vmap``.
 
   python -m experiments.pour --num_configs=100                      # SoftGym ranges (<= 4000 particles)
   python -m experiments.pour --num_configs=4 --set=water_dim_range=3,4 --set=num_particles=256   # CPU
+  python -m experiments.pour --demo_style=rise_first ...            # another demonstrator style
 
 Prints per-config performance, the success rate, compile time and run time (apart), and one JSON line.
 """
@@ -24,6 +25,7 @@ from experiments._cli import parse_overrides
 _NUM = flags.DEFINE_integer("num_configs", 25, "configs to pour")
 _SEED = flags.DEFINE_integer("seed", 0, "seed of the config sampling")
 _CHUNK = flags.DEFINE_integer("chunk", 0, "configs per vmap batch (0: all at once)")
+_STYLE = flags.DEFINE_enum("demo_style", "default", list(demonstrator.STYLES), "demonstrator style")
 _SET = flags.DEFINE_multi_string("set", [], "env config override FIELD=VALUE (python literal; a,b -> tuple)")
 
 
@@ -33,10 +35,11 @@ def main(argv):
   num = _NUM.value
   chunk = _CHUNK.value or num
   keys = jax.random.split(jax.random.PRNGKey(_SEED.value), num)
+  demo = demonstrator.get(_STYLE.value)
 
   def one(key):
     state = env.reset(key)
-    state, metrics = env.rollout(state, demonstrator.act, demonstrator.init(state), env.config.episode_length)
+    state, metrics = env.rollout(state, demo.act, demo.init(state), env.config.episode_length)
     return {"performance": metrics["performance"][-1], "spilled": metrics["spilled"][-1],
             "success": metrics["success"][-1], "overflow": jnp.sum(metrics["overflow"]),
             "rejected": jnp.sum(metrics["rejected"]), "nan": jnp.max(metrics["nan"]),
@@ -62,7 +65,7 @@ def main(argv):
   c = env.config
   sim_steps = num * (c.episode_length * c.action_repeat + c.settle_steps)
   summary = {
-      "num_configs": num, "seed": _SEED.value, "success_rate": float(np.mean(res["success"])),
+      "num_configs": num, "seed": _SEED.value, "demo_style": _STYLE.value, "success_rate": float(np.mean(res["success"])),
       "mean_performance": float(np.mean(res["performance"])), "compile_s": round(compile_s, 2),
       "run_s": round(run_s, 2), "env_sim_steps_per_s": round(sim_steps / run_s, 1),
       "device": str(jax.devices()[0].device_kind), "config": dataclasses.asdict(c),

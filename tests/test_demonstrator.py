@@ -1,34 +1,50 @@
-"""The scripted demonstrator pours: > 75% of the water into the target on several small configs."""
+"""The scripted demonstrator pours: > 75% of the water into the target on several small configs, in each style."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from dense6d_jax import envs
 from dense6d_jax.envs.pour_water import demonstrator
 
 
-def test_demonstrator_pours_small_configs():
+@pytest.mark.parametrize("style", demonstrator.STYLES)
+def test_demonstrator_pours_small_configs(style):
   env = envs.make("pour_water", water_dim_range=(3, 4), num_particles=256, settle_steps=50,
                   unroll_walls=False)
   keys = jax.random.split(jax.random.PRNGKey(0), 3)
+  demo = demonstrator.get(style)
 
-  def one(key):  # like env.rollout, but also keeps the actions
+  def one(key):  # like env.rollout, but also keeps the actions and the box's floor height before each
     st = env.reset(key)
     def body(carry, _):
       st, ds = carry
-      action, ds = demonstrator.act(st, ds)
+      action, ds_next = demo.act(st, ds)
+      floor = st.data.mocap_pos[0, 2] - st.params.box_wall / 2
+      clear = floor > st.params.target_size[2] + st.params.target_wall + demonstrator.CLEARANCE - 0.005
       st = env.step(st, action)
-      return (st, ds), (st.metrics, action)
-    _, (m, actions) = jax.lax.scan(body, (st, demonstrator.init(st)), None, length=env.config.episode_length)
-    return m, actions
+      return (st, ds_next), (st.metrics, action, (ds.phase == 0) & ~clear)
+    _, (m, actions, low) = jax.lax.scan(body, (st, demo.init(st)), None, length=env.config.episode_length)
+    return m, actions, low
 
-  m, actions = jax.jit(jax.vmap(one))(keys)  # pure, jittable and vmappable
+  m, actions, low = jax.jit(jax.vmap(one))(keys)  # pure, jittable and vmappable
   perf = np.asarray(m["performance"][:, -1])
   assert np.all(perf > 0.75), perf
   assert np.all(np.asarray(m["success"][:, -1]) == 1.0)
   assert float(jnp.max(m["nan"])) == 0.0 and float(jnp.sum(m["rejected"])) == 0.0
-  actions = np.asarray(actions)
+  actions, low = np.asarray(actions), np.asarray(low)
   assert actions.dtype == np.float32 and actions.shape == (3, env.config.episode_length, 6)
   assert np.all(np.abs(actions) <= np.asarray(env._bound) + 1e-6)  # never relies on the env's clipping
   np.testing.assert_array_equal(actions[..., [1, 3, 5]], 0.0)  # 3-DoF: only t_x, t_z, r_y
+  assert low[:, 0].all()  # every episode starts with the box's floor below the target rim
+  toward = actions[..., 0][low]  # x commands while transporting below the rim
+  if style == "rise_first":
+    assert np.all(toward <= 0.0), toward.max()
+  else:  # the default moves toward the target while it rises
+    assert toward.max() > 0.0
+
+
+def test_unknown_demonstrator_style_lists_the_valid_ones():
+  with pytest.raises(ValueError, match="unknown demonstrator style 'lift'.*default, rise_first"):
+    demonstrator.get("lift")

@@ -42,6 +42,7 @@ class CollectConfig:
   max_attempts: int = 0  # per split; 0 = 20 x the number wanted (+ one batch)
   keep_failed: bool = False  # keep unsuccessful episodes too (for tiny smoke-test configs only)
   eval_demonstrator: bool = True  # also run the demonstrator on the eval configs, record its score
+  demo_style: str = "default"  # `envs.pour_water.demonstrator.STYLES`: "default" (every recorded demo) or "rise_first"
   env_name: str = "pour_water"
   env: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
@@ -59,6 +60,9 @@ class CollectConfig:
                          f"{fb}={b}")
     if starts[0][0] < 0 or starts[-1][0] + self.seed_range > 2**31:
       raise ValueError("CollectConfig seed ranges must lie in [0, 2**31)")
+    from dense6d_jax.envs.pour_water import demonstrator  # pylint: disable=g-import-not-at-top
+    if self.demo_style not in demonstrator.STYLES:
+      raise ValueError(f"CollectConfig.demo_style={self.demo_style!r} is not one of {demonstrator.STYLES}")
     if self.num_eval > self.seed_range:
       raise ValueError(f"CollectConfig.num_eval={self.num_eval} exceeds seed_range={self.seed_range}")
 
@@ -176,7 +180,7 @@ def collect(cfg: CollectConfig, out: str | Path, *, overwrite: bool = False,
     overwrite: replace an existing dataset at ``out``.
     log: progress sink (one line per batch).
     env, demonstrator: default ``envs.make(cfg.env_name, **cfg.env)`` and
-      ``envs.pour_water.demonstrator``; injectable for tests of the collection machinery.
+      ``envs.pour_water.demonstrator.get(cfg.demo_style)``; injectable for tests of the collection machinery.
 
   Returns:
     The dataset path.
@@ -189,7 +193,8 @@ def collect(cfg: CollectConfig, out: str | Path, *, overwrite: bool = False,
     from dense6d_jax import envs  # pylint: disable=g-import-not-at-top
     env = envs.make(cfg.env_name, **dict(cfg.env))
   if demonstrator is None:
-    from dense6d_jax.envs.pour_water import demonstrator  # pylint: disable=g-import-not-at-top
+    from dense6d_jax.envs.pour_water import demonstrator as demo_lib  # pylint: disable=g-import-not-at-top
+    demonstrator = demo_lib.get(cfg.demo_style)
   rollout = jax.jit(jax.vmap(_episode_fn(env, demonstrator, cfg)))
   t0 = time.perf_counter()
   rollout = rollout.lower(jax.ShapeDtypeStruct((cfg.batch_size,), jnp.int32)).compile()

@@ -6,11 +6,19 @@ and the box clears the target rim; x held back until the box is above the rim), 
 fill, and comes down as the box tilts so that the box's lowest point stays ``CLEARANCE`` above the rim),
 2 hold, 3 tilt back to ~2 degrees (the same way) and rest. Translation commands are rate-limited
 (``ACCEL``) so the water does not slosh out. Pure and jittable; vmap over envs.
+
+Styles (``STYLES``, ``get(style)``): "default" (the one above, every recorded demo's) and "rise_first", the
+same except that, until the box's floor clears the target rim, it does not move toward the target at all (the
+default moves toward it while rising, up to 3 cm short of the target's wall). A learned policy that imitates the
+default but overshoots those 3 cm presses the box against the target below its rim, where every move is refused
+(BUILD_NOTES "Session 12"); "rise_first" leaves the whole horizontal gap between the boxes as its margin.
 """
 
 from __future__ import annotations
 
+import functools
 import math
+import types
 
 import jax
 import jax.numpy as jnp
@@ -63,8 +71,23 @@ def pour_pose(params):
   return x - qx, z - qz
 
 
-def act(env_state, demo_state: DemoState):
-  """(action (6,) float32, demo_state). Reads the pouring box pose from the env state's MJX data."""
+STYLES = ("default", "rise_first")
+
+
+def get(style: str = "default"):
+  """The demonstrator of the named style, as a namespace with ``init`` and ``act`` (this module's signatures).
+  Unknown style -> ValueError listing ``STYLES``."""
+  if style not in STYLES:
+    raise ValueError(f"unknown demonstrator style {style!r}; valid styles: {', '.join(STYLES)}")
+  return types.SimpleNamespace(init=init, act=functools.partial(act, rise_first=style == "rise_first"),
+                               style=style)
+
+
+def act(env_state, demo_state: DemoState, *, rise_first: bool = False):
+  """(action (6,) float32, demo_state). Reads the pouring box pose from the env state's MJX data.
+
+  ``rise_first`` (static): no move toward the target until the box's floor clears the target rim (module
+  docstring)."""
   params = env_state.params
   data = env_state.data
   pivot = data.mocap_pos[0]
@@ -81,7 +104,8 @@ def act(env_state, demo_state: DemoState):
   rim = params.target_size[2] + params.target_wall
   low = pivot[2] - b / 2
   # until the bottom clears the rim, keep the box's +x edge short of the target
-  x_room = jnp.where(low > rim + CLEARANCE - 0.005, jnp.inf, target_left - 0.03 - edge)
+  clear = low > rim + CLEARANCE - 0.005
+  x_room = jnp.where(clear, jnp.inf, 0.0 if rise_first else target_left - 0.03 - edge)
   want = want.at[0].set(jnp.minimum(want[0], jnp.maximum(x_room, 0.0)))
   # speed profile: slow down near the goal (v <= sqrt(2 a d)), rate-limited change
   dist = jnp.abs(want)
