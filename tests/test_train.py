@@ -83,6 +83,7 @@ def test_paper_preset_is_the_paper_protocol():
       (1e-4, 16, 500, 100, 2000, 25, 25, 100)
   assert c.backbone == "default" and dict(c.env) == {}
   assert dict(c.backbone_overrides) == {"fused": True}  # the same network, through the fused SA1 kernels
+  assert dict(c.collect_overrides) == {"demo_style": "rise_first"}  # demos that clear the target rim first
 
 
 def test_every_preset_is_valid_and_round_trips_through_json():

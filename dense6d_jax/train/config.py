@@ -205,7 +205,12 @@ def _paper() -> TrainConfig:
   # updates/s unfused on an H100, same call, BUILD_NOTES); on a CPU it runs the same maths in XLA.
   # eval_twins: SFP-Dense is RP-Dense's training read out at point 0; evaluating it on the RP-Dense networks
   # saves training it again (3 x 500 epochs) and pairs the two rows (BUILD_NOTES "Session 6").
-  return TrainConfig(preset="paper", backbone_overrides={"fused": True}, eval_twins=True)
+  # demo_style "rise_first" (session 13): the demonstrator rises clear of the target rim before it moves toward
+  # the target. With the default style RP-Dense seed 0 (success 0.72) failed mostly by pressing the box against
+  # tall targets below their rim, where every move is refused; at the quick scale rise_first demos took RP-Dense
+  # from 0.48 to 0.76 (BUILD_NOTES "Session 13"). That seed's record is kept in results/runs/default_demos/.
+  return TrainConfig(preset="paper", backbone_overrides={"fused": True}, eval_twins=True,
+                     collect_overrides={"demo_style": "rise_first"})
 
 
 def _quick() -> TrainConfig:
