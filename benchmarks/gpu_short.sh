@@ -1,16 +1,16 @@
 #!/usr/bin/env bash
 # One short device call (session 10): issue #3's three missing GPU figures first, then Table I training
 # (issue #6) with whatever of TOTAL_S is left.
-#   bash benchmarks/gpu_short.sh TOTAL_S [RUN ...]      e.g. bash benchmarks/gpu_short.sh 560 flow:1:0
+#   bash benchmarks/gpu_short.sh TOTAL_S [RUN ...]      e.g. bash benchmarks/gpu_short.sh 560 rp_dense:1:0
 # Parts, each with its own timeout:
 #   bb     bench_backbone --fused (SA1's first layer on chip, the default): updates/s of the training step
 #   torch  benchmarks.torch_pointnet2, same architecture, same call (the 5x-PyTorch ratio)
 #   fps    check_fps_gpu: the Pallas FPS kernel with its defaults against XLA's loop
 # Their logs come back as logs.tgz (+ fps_gpu.json); then experiments/gpu_queue.sh runs RUN... (default
-# flow:1:0) in the time left, if at least 200 s are (its queue.log and packs come back beside them).
+# rp_dense:1:0 flow:1:0) in the time left, if at least 200 s are (its queue.log and packs come back beside them).
 set -u
 TOTAL=${1:-560}; shift || true
-RUNS=("$@"); [ ${#RUNS[@]} -eq 0 ] && RUNS=(flow:1:0)
+RUNS=("$@"); [ ${#RUNS[@]} -eq 0 ] && RUNS=(rp_dense:1:0 flow:1:0)
 . "$(dirname "$0")/_gpu_common.sh"
 part bb ${T1:-80} python -m experiments.bench_backbone --modes precomputed --out_dims 3 --repeats 3 --fused
 part torch ${T2:-60} python -m benchmarks.torch_pointnet2 --tf32 --precompute --out_dims 3
