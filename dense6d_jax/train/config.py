@@ -208,7 +208,8 @@ def _paper() -> TrainConfig:
   # demo_style "rise_first" (session 13): the demonstrator rises clear of the target rim before it moves toward
   # the target. With the default style RP-Dense seed 0 (success 0.72) failed mostly by pressing the box against
   # tall targets below their rim, where every move is refused; at the quick scale rise_first demos took RP-Dense
-  # from 0.48 to 0.76 (BUILD_NOTES "Session 13"). That seed's record is kept in results/runs/default_demos/.
+  # from 0.48 to 0.64 (mean of 3 seeds) and flow from 0.86 to 0.90 (2 seeds) (BUILD_NOTES "Session 13"). Gate:
+  # RP-Dense seed 0 is trained first on them; the default-demo record is kept in results/runs/default_demos/.
   return TrainConfig(preset="paper", backbone_overrides={"fused": True}, eval_twins=True,
                      collect_overrides={"demo_style": "rise_first"})
 
