@@ -79,8 +79,7 @@ def get(style: str = "default"):
   Unknown style -> ValueError listing ``STYLES``."""
   if style not in STYLES:
     raise ValueError(f"unknown demonstrator style {style!r}; valid styles: {', '.join(STYLES)}")
-  return types.SimpleNamespace(init=init, act=functools.partial(act, rise_first=style == "rise_first"),
-                               style=style)
+  return types.SimpleNamespace(init=init, act=functools.partial(act, rise_first=style == "rise_first"))
 
 
 def act(env_state, demo_state: DemoState, *, rise_first: bool = False):
