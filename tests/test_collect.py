@@ -179,7 +179,7 @@ class _NeverEnv(_ToyEnv):
     (dict(test_seed_start=500), "seed ranges overlap"),
     (dict(num_demos=0), "num_demos"),
     (dict(eval_seed_start=2**31), r"2\*\*31"),
-    (dict(demo_style="lift"), r"demo_style='lift' is not one of \('default', 'rise_first'\)"),
+    (dict(demo_style="lift"), r"demo_style='lift' is not one of \('default', 'rise_first', 'rise_high'\)"),
 ])
 def test_bad_config(tmp_path, kw, match):
   with pytest.raises(ValueError, match=match):

@@ -21,14 +21,14 @@ def test_demonstrator_pours_small_configs(style):
     def body(carry, _):
       st, ds = carry
       action, ds_next = demo.act(st, ds)
-      floor = st.data.mocap_pos[0, 2] - st.params.box_wall / 2
-      clear = floor > st.params.target_size[2] + st.params.target_wall + demonstrator.CLEARANCE - 0.005
+      over = st.data.mocap_pos[0, 2] - st.params.box_wall / 2 - st.params.target_size[2] - st.params.target_wall
+      clear = over > demonstrator.CLEARANCE - 0.005
       st = env.step(st, action)
-      return (st, ds_next), (st.metrics, action, (ds.phase == 0) & ~clear)
-    _, (m, actions, low) = jax.lax.scan(body, (st, demo.init(st)), None, length=env.config.episode_length)
-    return m, actions, low
+      return (st, ds_next), (st.metrics, action, (ds.phase == 0) & ~clear, over, ds.phase)
+    _, out = jax.lax.scan(body, (st, demo.init(st)), None, length=env.config.episode_length)
+    return out
 
-  m, actions, low = jax.jit(jax.vmap(one))(keys)  # pure, jittable and vmappable
+  m, actions, low, over, phase = jax.jit(jax.vmap(one))(keys)  # pure, jittable and vmappable
   perf = np.asarray(m["performance"][:, -1])
   assert np.all(perf > 0.75), perf
   assert np.all(np.asarray(m["success"][:, -1]) == 1.0)
@@ -39,12 +39,19 @@ def test_demonstrator_pours_small_configs(style):
   np.testing.assert_array_equal(actions[..., [1, 3, 5]], 0.0)  # 3-DoF: only t_x, t_z, r_y
   assert low[:, 0].all()  # every episode starts with the box's floor below the target rim
   toward = actions[..., 0][low]  # x commands while transporting below the rim
-  if style == "rise_first":
+  if style != "default":  # rise_first, rise_high: no move toward the target below the rim
     assert np.all(toward <= 0.0), toward.max()
   else:  # the default moves toward the target while it rises
     assert toward.max() > 0.0
+  # the floor's height over the rim when the transport ends: CLEARANCE, or CLEARANCE + HIGH_EXTRA for rise_high
+  over, phase = np.asarray(over), np.asarray(phase)
+  last = np.argmax(phase > 0, axis=1) - 1
+  assert np.all(last >= 0)
+  carried = over[np.arange(3), last]
+  want = demonstrator.CLEARANCE + (demonstrator.HIGH_EXTRA if style == "rise_high" else 0.0)
+  np.testing.assert_allclose(carried, want, atol=3e-3)
 
 
 def test_unknown_demonstrator_style_lists_the_valid_ones():
-  with pytest.raises(ValueError, match="unknown demonstrator style 'lift'.*default, rise_first"):
+  with pytest.raises(ValueError, match="unknown demonstrator style 'lift'.*default, rise_first, rise_high"):
     demonstrator.get("lift")

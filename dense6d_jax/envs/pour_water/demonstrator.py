@@ -7,11 +7,17 @@ fill, and comes down as the box tilts so that the box's lowest point stays ``CLE
 2 hold, 3 tilt back to ~2 degrees (the same way) and rest. Translation commands are rate-limited
 (``ACCEL``) so the water does not slosh out. Pure and jittable; vmap over envs.
 
-Styles (``STYLES``, ``get(style)``): "default" (the one above, every recorded demo's) and "rise_first", the
-same except that, until the box's floor clears the target rim, it does not move toward the target at all (the
-default moves toward it while rising, up to 3 cm short of the target's wall). A learned policy that imitates the
-default but overshoots those 3 cm presses the box against the target below its rim, where every move is refused
-(BUILD_NOTES "Session 12"); "rise_first" leaves the whole horizontal gap between the boxes as its margin.
+Styles (``STYLES``, ``get(style)``):
+- "default" (the one above, every recorded demo's);
+- "rise_first": the same except that, until the box's floor clears the target rim (by ``CLEARANCE`` - 5 mm), it
+  does not move toward the target at all (the default moves toward it while rising, up to 3 cm short of the
+  target's wall). A learned policy that imitates the default but overshoots those 3 cm presses the box against
+  the target below its rim, where every move is refused (BUILD_NOTES "Session 12"); "rise_first" leaves the whole
+  horizontal gap between the boxes as its margin;
+- "rise_high": "rise_first" with ``HIGH_EXTRA`` more clearance over the rim: the box is carried over with its floor
+  ``CLEARANCE + HIGH_EXTRA`` above the rim (twice the default's 3 cm), and it starts moving toward the target at the
+  same height as "rise_first" while it is still rising (so the rise does not stop where the move starts); while it
+  tilts, the extra clearance shrinks with cos(tilt), so it pours from about the default's height.
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ BACK_RATE = math.radians(6.0)
 SPEED = 0.04                       # m per policy step (0.005 m per simulator step)
 ACCEL = 0.008                      # max change of the translation command per policy step
 CLEARANCE = 0.03                   # m above the target rim (> the env's 0.0192 m gap)
+HIGH_EXTRA = 0.03                  # m of extra clearance over the rim, "rise_high" style
 HOLD_STEPS = 8
 LIP_OFFSET = 0.6                   # lip x = target centre - LIP_OFFSET * target length
 
@@ -51,27 +58,30 @@ def _lip_local(params):
   return params.box_size[0] / 2 + params.box_wall, params.box_size[2] + params.box_wall / 2
 
 
-def lip_goal(params, theta=0.0):
+def lip_goal(params, theta=0.0, extra=0.0):
   """World (x, z) where the lip is held while the box is tilted by ``theta`` (rad): above the target
   (shifted back by ``LIP_OFFSET`` of its length, as the water leaves with +x speed), as low as lets the
   box clear the target rim by ``CLEARANCE``: the lowest point below the lip is the +x bottom corner,
   (height + wall) cos(theta) below it, so the lip comes down as the box tilts (a shorter fall splashes
-  and drifts less) and goes back up as it tilts back."""
+  and drifts less) and goes back up as it tilts back. ``extra`` (static float, m) raises that clearance by
+  ``extra * cos(theta)`` (the "rise_high" style)."""
   qx, qz = _lip_local(params)
   rim = params.target_size[2] + params.target_wall
   x = params.target_x - LIP_OFFSET * params.target_size[0]
   z = rim + CLEARANCE + (qz + params.box_wall / 2) * jnp.maximum(jnp.cos(theta), 0.0)
+  if extra:
+    z = z + extra * jnp.maximum(jnp.cos(theta), 0.0)
   return x, z
 
 
-def pour_pose(params):
+def pour_pose(params, extra=0.0):
   """Pivot (x, z) of the upright box at the start of the tilt (m)."""
   qx, qz = _lip_local(params)
-  x, z = lip_goal(params)
+  x, z = lip_goal(params, extra=extra)
   return x - qx, z - qz
 
 
-STYLES = ("default", "rise_first")
+STYLES = ("default", "rise_first", "rise_high")
 
 
 def get(style: str = "default"):
@@ -79,21 +89,22 @@ def get(style: str = "default"):
   Unknown style -> ValueError listing ``STYLES``."""
   if style not in STYLES:
     raise ValueError(f"unknown demonstrator style {style!r}; valid styles: {', '.join(STYLES)}")
-  return types.SimpleNamespace(init=init, act=functools.partial(act, rise_first=style == "rise_first"))
+  return types.SimpleNamespace(init=init, act=functools.partial(
+      act, rise_first=style != "default", extra=HIGH_EXTRA if style == "rise_high" else 0.0))
 
 
-def act(env_state, demo_state: DemoState, *, rise_first: bool = False):
+def act(env_state, demo_state: DemoState, *, rise_first: bool = False, extra: float = 0.0):
   """(action (6,) float32, demo_state). Reads the pouring box pose from the env state's MJX data.
 
-  ``rise_first`` (static): no move toward the target until the box's floor clears the target rim (module
-  docstring)."""
+  ``rise_first`` (static): no move toward the target until the box's floor clears the target rim; ``extra``
+  (static, m): more clearance over the rim, carried and while tilting (``lip_goal``); see the module docstring."""
   params = env_state.params
   data = env_state.data
   pivot = data.mocap_pos[0]
   w, x, y, z = data.mocap_quat[0]
   # rotation about y only (3-DoF): tilt angle from the quaternion
   theta = 2.0 * jnp.arctan2(y, w)
-  x_pour, z_pour = pour_pose(params)
+  x_pour, z_pour = pour_pose(params, extra)
 
   # phase 0: transport
   want = jnp.stack([x_pour - pivot[0], 0.0, z_pour - pivot[2]])
@@ -122,7 +133,7 @@ def act(env_state, demo_state: DemoState, *, rise_first: bool = False):
   qx, qz = _lip_local(params)
   c, s_ = jnp.cos(theta), jnp.sin(theta)
   lip_rel = jnp.stack([qx * c + qz * s_, 0.0, -qx * s_ + qz * c])  # R(theta) q
-  gx, gz = lip_goal(params, theta + ry)
+  gx, gz = lip_goal(params, theta + ry, extra)
   goal_rel = jnp.stack([gx, pivot[1], gz]) - pivot
   cr, sr = jnp.cos(ry), jnp.sin(ry)
   rot_lip = jnp.stack([cr * lip_rel[0] + sr * lip_rel[2], lip_rel[1], -sr * lip_rel[0] + cr * lip_rel[2]])
