@@ -42,7 +42,7 @@ class CollectConfig:
   max_attempts: int = 0  # per split; 0 = 20 x the number wanted (+ one batch)
   keep_failed: bool = False  # keep unsuccessful episodes too (for tiny smoke-test configs only)
   eval_demonstrator: bool = True  # also run the demonstrator on the eval configs, record its score
-  demo_style: str = "default"  # `envs.pour_water.demonstrator.STYLES`: "default" (every recorded demo), "rise_first", "rise_high"
+  demo_style: str = "default"  # `demonstrator.STYLES`: "default" (every recorded demo), "rise_first", "rise_high"
   env_name: str = "pour_water"
   env: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
