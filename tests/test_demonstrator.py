@@ -45,6 +45,9 @@ def test_demonstrator_pours_small_configs(style):
     assert toward.max() > 0.0
   # the floor's height over the rim when the transport ends: CLEARANCE, or CLEARANCE + HIGH_EXTRA for rise_high
   over, phase = np.asarray(over), np.asarray(phase)
+  if style == "rise_high":  # ... nor until the floor clears the rim by CLEARANCE + HIGH_EXTRA
+    below = (phase == 0) & (over < demonstrator.CLEARANCE + demonstrator.HIGH_EXTRA - 0.005)
+    assert np.all(actions[..., 0][below] <= 0.0), actions[..., 0][below].max()
   last = np.argmax(phase > 0, axis=1) - 1
   assert np.all(last >= 0)
   carried = over[np.arange(3), last]

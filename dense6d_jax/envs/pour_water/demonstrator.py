@@ -14,10 +14,10 @@ Styles (``STYLES``, ``get(style)``):
   target's wall). A learned policy that imitates the default but overshoots those 3 cm presses the box against
   the target below its rim, where every move is refused (BUILD_NOTES "Session 12"); "rise_first" leaves the whole
   horizontal gap between the boxes as its margin;
-- "rise_high": "rise_first" with ``HIGH_EXTRA`` more clearance over the rim: the box is carried over with its floor
-  ``CLEARANCE + HIGH_EXTRA`` above the rim (twice the default's 3 cm), and it starts moving toward the target at the
-  same height as "rise_first" while it is still rising (so the rise does not stop where the move starts); while it
-  tilts, the extra clearance shrinks with cos(tilt), so it pours from about the default's height.
+- "rise_high": "rise_first" with ``HIGH_EXTRA`` more clearance over the rim: the box rises until its floor is
+  ``CLEARANCE + HIGH_EXTRA`` above the rim (twice the default's 3 cm) before it moves toward the target, and is
+  carried over at that height; while it tilts, the extra clearance shrinks with cos(tilt), so it pours from about
+  the default's height.
 """
 
 from __future__ import annotations
@@ -115,6 +115,8 @@ def act(env_state, demo_state: DemoState, *, rise_first: bool = False, extra: fl
   low = pivot[2] - b / 2
   # until the bottom clears the rim, keep the box's +x edge short of the target
   clear = low > rim + CLEARANCE - 0.005
+  if extra:  # rise_high: clear only at its own height (a switch at rise_first's, while still rising, did worse)
+    clear = low > rim + CLEARANCE + extra - 0.005
   x_room = jnp.where(clear, jnp.inf, 0.0 if rise_first else target_left - 0.03 - edge)
   want = want.at[0].set(jnp.minimum(want[0], jnp.maximum(x_room, 0.0)))
   # speed profile: slow down near the goal (v <= sqrt(2 a d)), rate-limited change
