@@ -1,0 +1,173 @@
+r"""Two sets of runs paired on the same held-out configurations: which episodes each one wins.
+
+  python -m experiments.compare_runs --a=results/runs/default_demos/rp_dense@300 --b=runs/rp_dense_rise@300
+  python -m experiments.compare_runs --a=/tmp/q/rp_dense,/tmp/q/rp_dense_s1 --b=/tmp/q/rise,/tmp/q/rise_s1
+
+Each of ``--a`` and ``--b`` is a comma-separated list of work directories (or committed records: anything with
+``metrics.jsonl`` and ``dataset.json``), each optionally ``@EPOCH`` (default: its last evaluation with
+per-configuration outcomes). The i-th directory of ``--a`` is paired with the i-th of ``--b``, seed by seed
+(a vmapped job holds several), and episode by episode on the held-out configurations: the directories must
+have evaluated the same configurations (``dataset.json``'s hashes of the ``eval/`` arrays agree), else it
+stops with an error naming the array that differs.
+
+Prints per pair the success of each and the configurations only one of them succeeded on, then, over all
+pairs, the 2x2 counts, the exact two-sided McNemar (sign) test on the discordant episodes, and the mean
+performance difference B - A with its paired standard error. Runs are compared, nothing is trained or
+evaluated; it needs no accelerator and only NumPy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+class CompareError(ValueError):
+  """A run that cannot be compared (missing files, epoch, fields; other held-out configurations)."""
+
+
+def parse_runs(spec: str) -> list[tuple[Path, int | None]]:
+  """'dir[@epoch],dir2[@epoch]' -> [(Path, epoch or None)]; a malformed epoch names the item."""
+  out = []
+  for item in (s.strip() for s in spec.split(",")):
+    if not item:
+      continue
+    path, sep, epoch = item.rpartition("@") if "@" in item else (item, "", "")
+    if sep:
+      try:
+        e = int(epoch)
+      except ValueError:
+        raise CompareError(f"{item!r}: the epoch after '@' must be an integer, got {epoch!r}") from None
+    else:
+      e = None
+    out.append((Path(path), e))
+  if not out:
+    raise CompareError("no run directory given")
+  return out
+
+
+def load_outcomes(path: Path, epoch: int | None) -> dict:
+  """{"epoch", "success" (S, C), "performance" (S, C), "eval_hashes" {name: hash}} of one run's evaluation."""
+  metrics = path / "metrics.jsonl"
+  if not metrics.is_file():
+    raise CompareError(f"{path}: no metrics.jsonl (not a work directory or record)")
+  evals = {}
+  for line in metrics.read_text().splitlines():
+    if not line.strip():
+      continue
+    rec = json.loads(line)
+    if rec.get("kind") == "eval" and "per_config" in rec:
+      evals[int(rec["epoch"])] = rec  # a resumed run may repeat an epoch: the last record wins
+  if not evals:
+    raise CompareError(f"{path}: no evaluation with per-configuration outcomes in metrics.jsonl")
+  if epoch is None:
+    epoch = max(evals)
+  elif epoch not in evals:
+    raise CompareError(f"{path}: no per-configuration evaluation at epoch {epoch}; "
+                       f"epochs with one: {', '.join(map(str, sorted(evals)))}")
+  pc = evals[epoch]["per_config"]
+  for field in ("success", "performance"):
+    if field not in pc:
+      raise CompareError(f"{path}: the epoch-{epoch} evaluation has no per_config field '{field}'")
+  success = np.asarray(pc["success"], np.float64)
+  performance = np.asarray(pc["performance"], np.float64)
+  if success.ndim == 1:  # one seed
+    success, performance = success[None], performance[None]
+  if success.ndim != 2 or success.shape != performance.shape:
+    raise CompareError(f"{path}: per_config success {success.shape} and performance {performance.shape} "
+                       "are not both (seeds, configurations)")
+  hashes = {}
+  ds = path / "dataset.json"
+  if ds.is_file():
+    arrays = json.loads(ds.read_text()).get("arrays", {})
+    hashes = {k: v for k, v in arrays.items() if k.startswith("eval/")}
+  return {"epoch": epoch, "success": success, "performance": performance, "eval_hashes": hashes}
+
+
+def same_configurations(a: dict, b: dict, name_a: str, name_b: str) -> bool:
+  """True when both record the held-out configurations' hashes and they agree; raises where they differ;
+  False when either lacks them (the caller says so)."""
+  ha, hb = a["eval_hashes"], b["eval_hashes"]
+  if not ha or not hb:
+    return False
+  for k in sorted(set(ha) | set(hb)):
+    if ha.get(k) != hb.get(k):
+      raise CompareError(f"{name_a} and {name_b} evaluated other held-out configurations: dataset.json's "
+                         f"'{k}' is {ha.get(k)} against {hb.get(k)}")
+  return True
+
+
+def mcnemar_p(only_a: int, only_b: int) -> float:
+  """Exact two-sided McNemar p-value: the sign test on the discordant pairs (1.0 when there are none)."""
+  n = only_a + only_b
+  if n == 0:
+    return 1.0
+  k = min(only_a, only_b)
+  tail = sum(math.comb(n, i) for i in range(k + 1)) / 2.0 ** n
+  return min(1.0, 2.0 * tail)
+
+
+def compare(pairs: list[tuple[tuple[Path, int | None], tuple[Path, int | None]]]) -> tuple[dict, list[str]]:
+  """(summary dict, printed lines) of the paired comparison; see the module docstring."""
+  lines, sa, sb, pa, pb = [], [], [], [], []
+  for (path_a, ep_a), (path_b, ep_b) in pairs:
+    a, b = load_outcomes(path_a, ep_a), load_outcomes(path_b, ep_b)
+    if a["success"].shape != b["success"].shape:
+      raise CompareError(f"{path_a} holds {a['success'].shape} (seeds, configurations) outcomes, "
+                         f"{path_b} {b['success'].shape}: pair runs of as many seeds and configurations")
+    checked = same_configurations(a, b, str(path_a), str(path_b))
+    note = "" if checked else "  (held-out configurations not checked: a dataset.json lacks their hashes)"
+    for s in range(a["success"].shape[0]):
+      xa, xb = a["success"][s] > 0.5, b["success"][s] > 0.5
+      only_a = np.flatnonzero(xa & ~xb).tolist()
+      only_b = np.flatnonzero(xb & ~xa).tolist()
+      lines.append(f"A {path_a}@{a['epoch']} vs B {path_b}@{b['epoch']}, seed index {s}: success "
+                   f"{xa.mean():.2f} vs {xb.mean():.2f}; only A: {only_a or '-'}; only B: {only_b or '-'}{note}")
+      sa.append(xa), sb.append(xb), pa.append(a["performance"][s]), pb.append(b["performance"][s])
+  xa, xb = np.concatenate(sa), np.concatenate(sb)
+  diff = np.concatenate(pb) - np.concatenate(pa)
+  n = xa.size
+  both, only_a, only_b = int((xa & xb).sum()), int((xa & ~xb).sum()), int((xb & ~xa).sum())
+  neither = n - both - only_a - only_b
+  se = float(diff.std(ddof=1) / math.sqrt(n)) if n > 1 else float("nan")
+  summary = {"episodes": n, "success_a": float(xa.mean()), "success_b": float(xb.mean()), "both": both,
+             "only_a": only_a, "only_b": only_b, "neither": neither, "mcnemar_p": mcnemar_p(only_a, only_b),
+             "performance_diff": float(diff.mean()), "performance_diff_se": se}
+  lines += [
+      f"over {n} paired episodes: success A {summary['success_a']:.3f}, B {summary['success_b']:.3f}",
+      f"  both {both} | only A {only_a} | only B {only_b} | neither {neither}; exact McNemar p = "
+      f"{summary['mcnemar_p']:.3g}",
+      f"  performance B - A = {summary['performance_diff']:+.3f} (paired SE {se:.3f})"]
+  return summary, lines
+
+
+def main(argv: list[str] | None = None) -> int:
+  p = argparse.ArgumentParser(prog="python -m experiments.compare_runs", description=__doc__.split("\n\n")[0])
+  p.add_argument("--a", required=True, help="comma-separated work directories, each optionally @EPOCH")
+  p.add_argument("--b", required=True, help="as many directories as --a, paired in order")
+  p.add_argument("--json", default=None, help="also write the summary here (JSON)")
+  args = p.parse_args(argv)
+  try:
+    runs_a, runs_b = parse_runs(args.a), parse_runs(args.b)
+    if len(runs_a) != len(runs_b):
+      raise CompareError(f"--a names {len(runs_a)} runs and --b {len(runs_b)}: they are paired in order")
+    summary, lines = compare(list(zip(runs_a, runs_b)))
+  except CompareError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 1
+  print("\n".join(lines))
+  if args.json:
+    out = Path(args.json)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(summary, indent=1) + "\n")
+    tmp.replace(out)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

@@ -1,0 +1,86 @@
+"""experiments.compare_runs: paired per-configuration comparison of two sets of runs (synthetic records)."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from experiments import compare_runs
+
+
+def _run(path, evals, eval_hash="h0"):
+  """A work directory with metrics.jsonl (one eval record per {epoch: (success, performance)}) and dataset.json."""
+  path.mkdir(parents=True)
+  lines = [json.dumps({"kind": "train", "epoch": 1, "loss": [0.5]})]
+  for epoch, (succ, perf) in evals.items():
+    pc = {"success": np.asarray(succ, float).tolist(), "performance": np.asarray(perf, float).tolist()}
+    lines.append(json.dumps({"kind": "eval", "epoch": epoch, "success": [float(np.mean(succ))], "per_config": pc}))
+  lines.append(json.dumps({"kind": "eval", "epoch": 2, "success": [0.0]}))  # an old record without per_config
+  (path / "metrics.jsonl").write_text("\n".join(lines) + "\n")
+  (path / "dataset.json").write_text(json.dumps({"arrays": {"train/points": "x", "eval/.box_size": eval_hash,
+                                                            "eval/.target_x": "t"}}))
+  return path
+
+
+def _binomial_two_sided(b, c):  # reference: sum of the probabilities of outcomes as or less likely
+  n = b + c
+  probs = [math.comb(n, k) / 2 ** n for k in range(n + 1)]
+  return min(1.0, sum(p for p in probs if p <= probs[b] + 1e-15))
+
+
+@pytest.mark.parametrize("b,c", [(0, 0), (0, 8), (3, 9), (5, 5), (7, 2), (1, 20)])
+def test_mcnemar_matches_the_binomial_reference(b, c):
+  assert compare_runs.mcnemar_p(b, c) == pytest.approx(_binomial_two_sided(b, c), rel=1e-12)
+
+
+def test_pairs_seed_by_seed_and_episode_by_episode(tmp_path):
+  rng = np.random.default_rng(0)
+  sa = rng.random((2, 25)) < 0.5  # a vmapped job of 2 seeds
+  sb = rng.random((2, 25)) < 0.7
+  pa, pb = rng.random((2, 25)), rng.random((2, 25))
+  a = _run(tmp_path / "a", {100: (sa[::-1], pa[::-1]), 300: (sa, pa)})
+  b = _run(tmp_path / "b", {250: (sb, pb)})
+  c1 = _run(tmp_path / "c1", {40: (sa[0], pa[0])})  # single-seed records, 1-D per_config
+  d1 = _run(tmp_path / "d1", {40: (sb[0], pb[0])})
+  summary, lines = compare_runs.compare([((a, 300), (b, None)), ((c1, None), (d1, 40))])
+  xa, xb = np.concatenate([sa, sa[:1]]).ravel(), np.concatenate([sb, sb[:1]]).ravel()
+  diff = (np.concatenate([pb, pb[:1]]) - np.concatenate([pa, pa[:1]])).ravel()
+  assert summary["episodes"] == 75
+  assert summary["both"] == int((xa & xb).sum()) and summary["neither"] == int((~xa & ~xb).sum())
+  assert summary["only_a"] == int((xa & ~xb).sum()) and summary["only_b"] == int((xb & ~xa).sum())
+  assert summary["success_a"] == pytest.approx(xa.mean()) and summary["success_b"] == pytest.approx(xb.mean())
+  assert summary["performance_diff"] == pytest.approx(diff.mean())
+  assert summary["performance_diff_se"] == pytest.approx(diff.std(ddof=1) / np.sqrt(75))
+  assert summary["mcnemar_p"] == pytest.approx(_binomial_two_sided(summary["only_a"], summary["only_b"]))
+  assert len(lines) == 3 + 3 and "@300 vs B" in lines[0] and "@250" in lines[0]  # 3 seed lines, 3 summary lines
+  assert f"only A: {np.flatnonzero(sa[0] & ~sb[0]).tolist()}" in lines[0]
+
+
+def test_refuses_other_configurations_missing_epochs_and_shapes(tmp_path):
+  a = _run(tmp_path / "a", {300: ([1, 0, 1], [0.9, 0.1, 0.8])})
+  b = _run(tmp_path / "b", {300: ([1, 1, 1], [0.9, 0.9, 0.8])}, eval_hash="other")
+  with pytest.raises(compare_runs.CompareError, match=r"other held-out configurations.*'eval/.box_size'"):
+    compare_runs.compare([((a, None), (b, None))])
+  with pytest.raises(compare_runs.CompareError, match=r"no per-configuration evaluation at epoch 250; epochs "
+                     r"with one: 300"):
+    compare_runs.load_outcomes(a, 250)
+  c = _run(tmp_path / "c", {300: ([1, 1], [0.9, 0.9])})
+  with pytest.raises(compare_runs.CompareError, match=r"pair runs of as many seeds and configurations"):
+    compare_runs.compare([((a, None), (c, None))])
+  with pytest.raises(compare_runs.CompareError, match="no metrics.jsonl"):
+    compare_runs.load_outcomes(tmp_path / "nowhere", None)
+  with pytest.raises(compare_runs.CompareError, match="must be an integer, got 'last'"):
+    compare_runs.parse_runs(f"{a}@last")
+
+
+def test_cli_prints_and_writes_json_atomically(tmp_path, capsys):
+  a = _run(tmp_path / "a", {300: ([1, 0, 0, 1], [0.9, 0.1, 0.2, 0.8])})
+  b = _run(tmp_path / "b", {500: ([1, 1, 1, 1], [0.9, 0.9, 0.8, 0.8])})
+  out = tmp_path / "cmp.json"
+  assert compare_runs.main([f"--a={a}@300", f"--b={b}", f"--json={out}"]) == 0
+  text = capsys.readouterr().out
+  assert "both 2 | only A 0 | only B 2 | neither 0; exact McNemar p = 0.5" in text
+  assert json.loads(out.read_text())["only_b"] == 2 and not list(tmp_path.glob("*.tmp"))
+  assert compare_runs.main([f"--a={a},{a}", f"--b={b}"]) == 1
+  assert "--a names 2 runs and --b 1" in capsys.readouterr().err
