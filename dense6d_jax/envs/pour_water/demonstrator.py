@@ -17,7 +17,8 @@ Styles (``STYLES``, ``get(style)``):
 - "rise_high": "rise_first" with ``HIGH_EXTRA`` more clearance over the rim: the box rises until its floor is
   ``CLEARANCE + HIGH_EXTRA`` above the rim (twice the default's 3 cm) before it moves toward the target, and is
   carried over at that height; while it tilts, the extra clearance shrinks with cos(tilt), so it pours from about
-  the default's height.
+  the default's height. Policies learned from it did much worse than from "rise_first" at the quick scale (their
+  box kept rising; BUILD_NOTES "Session 14"): it is kept to reproduce that, not as a recommendation.
 """
 
 from __future__ import annotations
