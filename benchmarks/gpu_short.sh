@@ -7,7 +7,8 @@
 #   torch  benchmarks.torch_pointnet2, same architecture, same call (the 5x-PyTorch ratio)
 #   fps    check_fps_gpu: the Pallas FPS kernel with its defaults against XLA's loop
 # Their logs come back as logs.tgz (+ fps_gpu.json); then experiments/gpu_queue.sh runs RUN... (default
-# rp_dense:1:0 flow:1:0) in the time left, if at least 200 s are (its queue.log and packs come back beside them).
+# rp_dense:1:0 flow:1:0) in the time left, if at least 200 s are (its queue.log and packs come back beside them),
+# evaluating every EVAL_EVERY epochs (default 250; the RP-Dense gate run: EVAL_EVERY=100).
 set -u
 TOTAL=${1:-560}; shift || true
 RUNS=("$@"); [ ${#RUNS[@]} -eq 0 ] && RUNS=(rp_dense:1:0 flow:1:0)
@@ -19,7 +20,7 @@ grep -h "updates/s\|^|\|match\|speedup\|x XLA" "$OUT"/bb.log "$OUT"/torch.log "$
 pack_out "$OUT/no_profile"  # no profile directory: only the logs are packed
 left=$(( TOTAL - SECONDS ))
 if [ "$left" -ge 200 ]; then
-  bash "$(dirname "$0")/../experiments/gpu_queue.sh" "$left" "${RUNS[@]}" -- --set eval_every=250
+  bash "$(dirname "$0")/../experiments/gpu_queue.sh" "$left" "${RUNS[@]}" -- --set eval_every=${EVAL_EVERY:-250}
 else
   echo "only ${left}s left: no training this call"
 fi
