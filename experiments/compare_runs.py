@@ -13,7 +13,7 @@ stops with an error naming the array that differs.
 Prints per pair the success of each and the configurations only one of them succeeded on, then, over all
 pairs, the 2x2 counts, the exact two-sided McNemar (sign) test on the discordant episodes, and the mean
 performance difference B - A with its paired standard error. Runs are compared, nothing is trained or
-evaluated; it needs no accelerator and only NumPy.
+evaluated; it needs no accelerator (the records are read with the trainer's own `loop.MetricsLog`).
 """
 
 from __future__ import annotations
@@ -53,14 +53,12 @@ def parse_runs(spec: str) -> list[tuple[Path, int | None]]:
 
 def load_outcomes(path: Path, epoch: int | None) -> dict:
   """{"epoch", "success" (S, C), "performance" (S, C), "eval_hashes" {name: hash}} of one run's evaluation."""
-  metrics = path / "metrics.jsonl"
-  if not metrics.is_file():
-    raise CompareError(f"{path}: no metrics.jsonl (not a work directory or record)")
+  from dense6d_jax.train import loop
+  log = loop.MetricsLog(path)
+  if not log.path.is_file():
+    raise CompareError(f"{path}: no {loop.METRICS_FILE} (not a work directory or record)")
   evals = {}
-  for line in metrics.read_text().splitlines():
-    if not line.strip():
-      continue
-    rec = json.loads(line)
+  for rec in log.read():
     if rec.get("kind") == "eval" and "per_config" in rec:
       evals[int(rec["epoch"])] = rec  # a resumed run may repeat an epoch: the last record wins
   if not evals:
