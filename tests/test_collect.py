@@ -175,7 +175,108 @@ class _NeverEnv(_ToyEnv):
     return {**super()._metrics(p, rejected), "success": jnp.asarray(False)}
 
 
+class _SteerDemo:
+  """Closed-loop toy demonstrator: half the way to a goal pivot each step, so a perturbed state gets a
+  different (corrective) label."""
+  GOAL = jnp.array([0.3, 0.0, 0.2])
+
+  @staticmethod
+  def init(state):
+    return jnp.zeros((), jnp.int32)
+
+  @staticmethod
+  def act(state, demo_state):
+    return jnp.concatenate([0.5 * (_SteerDemo.GOAL - state.pivot), jnp.array([0.0, 0.02, 0.0])]), demo_state + 1
+
+
+class _PivotScoredEnv(_ToyEnv):
+  """Performance = the pivot's x, so a noisy execution scores differently from the clean one."""
+
+  def _metrics(self, p, rejected=False):
+    return {**super()._metrics(p, rejected), "performance": jnp.float32(0.0)}
+
+  def step(self, s, a):
+    s = super().step(s, a)
+    return s.replace(metrics={**s.metrics, "performance": s.pivot[0]})
+
+
+def test_action_noise_executes_noise_and_records_the_clean_label(tmp_path):
+  """DART demos: the env executes label + noise from the documented key stream; every recorded label is the
+  demonstrator's action at the (perturbed) state it saw; params and observation keys are untouched."""
+  env = _PivotScoredEnv()
+  cfg = _cfg(num_steps=6, action_noise=0.01, rotation_noise=0.05)
+  path = collect.collect(cfg, tmp_path / "noisy", env=env, demonstrator=_SteerDemo, log=lambda _: None)
+  clean_path = collect.collect(dataclasses.replace(cfg, action_noise=0.0, rotation_noise=0.0),
+                               tmp_path / "clean", env=env, demonstrator=_SteerDemo, log=lambda _: None)
+  ds, dc = dataset.load(path), dataset.load(clean_path)
+  assert ds.meta["seeds"] == dc.meta["seeds"]  # success depends on params only: the same seeds kept
+  assert ds.meta["collect_config"]["action_noise"] == 0.01
+  np.testing.assert_array_equal(ds.train["points"][ds.train["step"] == 0], dc.train["points"][dc.train["step"] == 0])
+  assert not np.allclose(ds.train["action"], dc.train["action"])  # later states, hence labels, differ
+  # the eval-config demonstrator score is the clean demonstrator's
+  assert ds.meta["stats"]["eval"] == dc.meta["stats"]["eval"]
+
+  # Python-loop reference with the documented keys
+  observe = jax.jit(lambda s, k: observation.observe(env, s, k, 16, 4))
+  std = np.array([0.01] * 3 + [0.05] * 3, np.float32)
+  noise_seen = []
+  for e, seed in enumerate(ds.meta["seeds"]["train"]):
+    k_params, k_obs = jax.random.split(jax.random.key(seed))
+    k_noise = jax.random.fold_in(jax.random.key(seed), collect.NOISE_STREAM)
+    state = env.reset_from_params(env.sample_params(k_params))
+    for t in range(cfg.num_steps):
+      i = e * cfg.num_steps + t
+      obs = observe(state, jax.random.fold_in(k_obs, t))
+      np.testing.assert_allclose(ds.train["points"][i], obs.points, atol=1e-5)
+      action, _ = _SteerDemo.act(state, jnp.int32(t))
+      np.testing.assert_allclose(ds.train["action"][i], action, atol=1e-6)
+      noise = std * np.asarray(jax.random.normal(jax.random.fold_in(k_noise, t), (6,)))
+      noise_seen.append(noise / std)
+      state = env.step(state, action + noise)
+  z = np.concatenate(noise_seen)
+  assert z.size == 3 * 6 * 6 and 0.5 < z.std() < 1.5 and abs(z.mean()) < 0.5  # standard normal draws
+
+
+def test_noise_phases_gate_the_noise():
+  """Noise only at steps whose demonstrator phase (before acting) is listed; a state without `phase` -> error."""
+  class PhaseDemo(_SteerDemo):
+    @staticmethod
+    def init(state):
+      return _PhaseState(phase=jnp.int32(0))
+
+    @staticmethod
+    def act(state, demo_state):
+      a, _ = _SteerDemo.act(state, jnp.int32(0))
+      return a, _PhaseState(phase=demo_state.phase + 1)
+
+  cfg = _cfg(num_steps=5, action_noise=0.02, noise_phases=(1, 3))
+  rec = jax.jit(jax.vmap(collect._episode_fn(_ToyEnv(), PhaseDemo, cfg)))(jnp.arange(2))
+  noisy = np.any(np.asarray(rec["executed"] != rec["action"]), -1)
+  np.testing.assert_array_equal(noisy, [[False, True, False, True, False]] * 2)
+  with pytest.raises(ValueError, match="needs a demonstrator state with a `phase` field"):
+    collect._episode_fn(_ToyEnv(), _SteerDemo, cfg)(jnp.int32(0))
+
+
+@struct.dataclass
+class _PhaseState:
+  phase: jax.Array
+
+
+def test_no_noise_executes_the_label():
+  env = _ToyEnv()
+  for cfg, noisy in ((_cfg(num_steps=5), True), (_cfg(num_steps=5, action_noise=0.02), False)):
+    rec = jax.jit(jax.vmap(collect._episode_fn(env, _SteerDemo, cfg, noisy=noisy)))(jnp.arange(3))
+    np.testing.assert_array_equal(rec["executed"], rec["action"])
+  rec = jax.jit(jax.vmap(collect._episode_fn(env, _SteerDemo, _cfg(num_steps=5, action_noise=0.02))))(
+      jnp.arange(3))
+  d = np.asarray(rec["executed"] - rec["action"])
+  assert np.all(d[..., :3] != 0) and np.all(d[..., 3:] == 0)  # rotation_noise = 0: rotation untouched
+
+
 @pytest.mark.parametrize("kw,match", [
+    (dict(action_noise=-0.01), r"action_noise must be a finite float >= 0, got -0.01"),
+    (dict(rotation_noise=float("nan")), r"rotation_noise must be a finite float >= 0, got nan"),
+    (dict(noise_phases=(0.5,)), r"noise_phases must be a tuple of ints, got \(0.5,\)"),
     (dict(test_seed_start=500), "seed ranges overlap"),
     (dict(num_demos=0), "num_demos"),
     (dict(eval_seed_start=2**31), r"2\*\*31"),

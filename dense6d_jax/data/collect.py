@@ -8,6 +8,17 @@ the count is reached, so the result does not depend on the batch size.
 Seeds: episode ``s`` uses ``key = jax.random.key(s)``; ``k_params, k_obs = jax.random.split(key)``,
 ``params = env.sample_params(k_params)``, and step ``t`` observes with ``jax.random.fold_in(k_obs, t)``.
 Training, test and evaluation seeds come from disjoint ranges ``[start, start + seed_range)``.
+
+Noise-injected demos (DART, Laskey et al. 2017): with ``action_noise`` / ``rotation_noise`` > 0 the env executes
+the demonstrator's action plus Gaussian noise (std in m / rad, iid per component and step; the env keeps only its
+own degrees of freedom and clips to its bounds), while the recorded label stays the demonstrator's clean action
+at the state it saw. The demos then visit states off the demonstrator's own path, labelled with the action that
+leads back. The noise of step ``t`` comes from ``jax.random.fold_in(jax.random.fold_in(jax.random.key(s),
+NOISE_STREAM), t)``, a stream apart from the params and observation keys, so the configurations and observation
+keys of seed ``s`` are the same with and without it. With ``noise_phases`` the noise is added only at steps whose
+demonstrator state (before it acts) is in one of those phases (pour_water's demonstrator: 0 transport, 1 tilt,
+2 hold, 3 tilt back). At 0 (the default) no noise is drawn and the program is the one without it. The
+demonstrator score on the eval configs is always the clean demonstrator's.
 """
 
 from __future__ import annotations
@@ -22,6 +33,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from dense6d_jax.data import dataset, observation
+
+NOISE_STREAM = 0x4E01  # fold_in data of the action-noise key (not 0 or 1: `split`'s streams)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,6 +56,9 @@ class CollectConfig:
   keep_failed: bool = False  # keep unsuccessful episodes too (for tiny smoke-test configs only)
   eval_demonstrator: bool = True  # also run the demonstrator on the eval configs, record its score
   demo_style: str = "default"  # `demonstrator.STYLES`: "default" (every recorded demo), "rise_first", "rise_high"
+  action_noise: float = 0.0  # std (m) of the noise on the executed translation (DART; the label stays clean)
+  rotation_noise: float = 0.0  # std (rad) of the noise on the executed axis-angle rotation
+  noise_phases: tuple[int, ...] = ()  # noise only while the demonstrator state's `phase` is one of these; () = always
   env_name: str = "pour_water"
   env: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
@@ -53,6 +69,12 @@ class CollectConfig:
         raise ValueError(f"CollectConfig.{f} must be >= 1, got {getattr(self, f)}")
     if self.max_attempts < 0:
       raise ValueError(f"CollectConfig.max_attempts must be >= 0, got {self.max_attempts}")
+    for f in ("action_noise", "rotation_noise"):
+      v = getattr(self, f)
+      if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
+        raise ValueError(f"CollectConfig.{f} must be a finite float >= 0, got {v!r}")
+    if not all(isinstance(ph, int) and not isinstance(ph, bool) for ph in self.noise_phases):
+      raise ValueError(f"CollectConfig.noise_phases must be a tuple of ints, got {self.noise_phases!r}")
     starts = sorted((getattr(self, f), f) for f in ("train_seed_start", "test_seed_start", "eval_seed_start"))
     for (a, fa), (b, fb) in zip(starts, starts[1:]):
       if a + self.seed_range > b:
@@ -78,22 +100,46 @@ PRESETS: dict[str, CollectConfig] = {
 }
 
 
-def _episode_fn(env, demonstrator, cfg: CollectConfig) -> Callable[[jax.Array], dict[str, jax.Array]]:
-  """Single-episode rollout ``seed () int32 -> record`` (per-step arrays with leading dim T)."""
+def _noise_std(cfg: CollectConfig) -> np.ndarray | None:
+  """(6,) std of the executed-action noise (t_x, t_y, t_z, r_x, r_y, r_z), or None without noise."""
+  if not (cfg.action_noise or cfg.rotation_noise):
+    return None
+  return np.array([cfg.action_noise] * 3 + [cfg.rotation_noise] * 3, np.float32)
+
+
+def _episode_fn(env, demonstrator, cfg: CollectConfig, noisy: bool = True
+                ) -> Callable[[jax.Array], dict[str, jax.Array]]:
+  """Single-episode rollout ``seed () int32 -> record`` (per-step arrays with leading dim T). ``record
+  ["executed"]`` is the action the env was given (the label plus the noise; not saved); ``noisy=False``
+  ignores the config's noise (the clean demonstrator)."""
   n, t_steps = cfg.num_points, cfg.num_steps
+  std = _noise_std(cfg) if noisy else None
 
   def episode(seed):
     k_params, k_obs = jax.random.split(jax.random.key(seed))
+    k_noise = jax.random.fold_in(jax.random.key(seed), NOISE_STREAM)
     state = env.reset_from_params(env.sample_params(k_params))
     demo_state = demonstrator.init(state)
 
     def body(carry, t):
       state, demo_state = carry
+      if std is not None and cfg.noise_phases:
+        if not hasattr(demo_state, "phase"):
+          raise ValueError(f"CollectConfig.noise_phases={cfg.noise_phases} needs a demonstrator state with a "
+                           f"`phase` field; {type(demo_state).__name__} has none")
+        phase_before = demo_state.phase
       obs = observation.observe(env, state, jax.random.fold_in(k_obs, t), n, cfg.points_per_wall)
       action, demo_state = demonstrator.act(state, demo_state)
-      nxt = env.step(state, action)
+      action = jnp.asarray(action, jnp.float32)
+      executed = action
+      if std is not None:
+        noise = std * jax.random.normal(jax.random.fold_in(k_noise, t), (6,), jnp.float32)
+        if cfg.noise_phases:
+          noise = jnp.where(jnp.isin(phase_before, jnp.asarray(cfg.noise_phases)), noise, 0.0)
+        executed = action + noise
+      nxt = env.step(state, executed)
       ids = jnp.where(obs.mask, jnp.argmax(obs.classes, -1), dataset.PAD_CLASS).astype(jnp.uint8)
-      rec = {"points": obs.points, "class_id": ids, "action": jnp.asarray(action, jnp.float32),
+      rec = {"points": obs.points, "class_id": ids, "action": action, "executed": executed,
              "pivot": obs.points[0], "rejected": jnp.asarray(nxt.metrics["rejected"], bool)}
       return (nxt, demo_state), rec
 
@@ -197,9 +243,12 @@ def collect(cfg: CollectConfig, out: str | Path, *, overwrite: bool = False,
     demonstrator = demo_lib.get(cfg.demo_style)
   rollout = jax.jit(jax.vmap(_episode_fn(env, demonstrator, cfg)))
   t0 = time.perf_counter()
-  rollout = rollout.lower(jax.ShapeDtypeStruct((cfg.batch_size,), jnp.int32)).compile()
+  seeds_shape = jax.ShapeDtypeStruct((cfg.batch_size,), jnp.int32)
+  rollout = rollout.lower(seeds_shape).compile()
   compile_s = time.perf_counter() - t0
-  log(f"compiled the batch-{cfg.batch_size} rollout ({cfg.num_steps} steps, N={cfg.num_points}) in "
+  noise = "" if _noise_std(cfg) is None else (f", executed-action noise std {cfg.action_noise} m / "
+                                               f"{cfg.rotation_noise} rad")
+  log(f"compiled the batch-{cfg.batch_size} rollout ({cfg.num_steps} steps, N={cfg.num_points}{noise}) in "
       f"{compile_s:.1f}s on {jax.devices()[0].device_kind}")
 
   train, train_stats = _run_split("train", rollout, cfg, cfg.train_seed_start, cfg.num_demos, log)
@@ -210,11 +259,14 @@ def collect(cfg: CollectConfig, out: str | Path, *, overwrite: bool = False,
   eval_params = dataset.flatten_params(jax.device_get(jax.vmap(env.sample_params)(keys)))
   eval_stats: dict[str, Any] = {}
   if cfg.eval_demonstrator:
+    clean = rollout
+    if _noise_std(cfg) is not None:  # the score of the demonstrator itself, not of its noisy executions
+      clean = jax.jit(jax.vmap(_episode_fn(env, demonstrator, cfg, noisy=False))).lower(seeds_shape).compile()
     success, perf = [], []
     for i in range(0, cfg.num_eval, cfg.batch_size):
       chunk = eval_seeds[i:i + cfg.batch_size]
       padded = np.resize(chunk, cfg.batch_size)  # static batch: pad by repeating
-      rec = jax.device_get(rollout(jnp.asarray(padded)))
+      rec = jax.device_get(clean(jnp.asarray(padded)))
       success.append(rec["success"][:len(chunk)])
       perf.append(rec["performance"][:len(chunk)])
     eval_stats = {"demonstrator_success": float(np.mean(np.concatenate(success))),
