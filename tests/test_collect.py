@@ -262,10 +262,58 @@ class _PhaseState:
   phase: jax.Array
 
 
+@struct.dataclass
+class _LiftParams:
+  dim: jax.Array
+  size: jax.Array
+  init_pos: jax.Array
+
+
+class _LiftEnv(_ToyEnv):
+  """Params with a start pivot (`init_pos`); performance = the pivot's height."""
+
+  def sample_params(self, key):
+    p = super().sample_params(key)
+    return _LiftParams(dim=p.dim, size=p.size, init_pos=jnp.array([0.0, 0.0, 0.1]))
+
+  def reset_from_params(self, p):
+    return super().reset_from_params(p).replace(pivot=p.init_pos)
+
+  def step(self, s, a):
+    s = super().step(s, a)
+    return s.replace(metrics={**s.metrics, "performance": s.pivot[2]})
+
+
+@pytest.mark.parametrize("fraction", [0.0, 0.5, 1.0])
+def test_init_lift_raises_the_demo_starts_only(tmp_path, fraction):
+  """A fraction of the demo episodes start higher by U(0, max) from the documented key; the eval
+  configurations and the demonstrator's score on them are the unlifted ones."""
+  env = _LiftEnv()
+  cfg = _cfg(num_demos=6, num_steps=3, init_lift_max=0.2, init_lift_fraction=fraction)
+  ds = dataset.load(collect.collect(cfg, tmp_path / "lift", env=env, demonstrator=_SteerDemo, log=lambda _: None))
+  dc = dataset.load(collect.collect(dataclasses.replace(cfg, init_lift_max=0.0), tmp_path / "flat", env=env,
+                                    demonstrator=_SteerDemo, log=lambda _: None))
+  start = ds.train["pivot"][ds.train["step"] == 0, 2]
+  want = []
+  for seed in ds.meta["seeds"]["train"]:
+    ku, kh = jax.random.split(jax.random.fold_in(jax.random.key(seed), collect.LIFT_STREAM))
+    lifted = float(jax.random.uniform(ku)) < fraction
+    want.append(0.1 + (float(jax.random.uniform(kh, (), jnp.float32, 0.0, 0.2)) if lifted else 0.0))
+  np.testing.assert_allclose(start, want, atol=1e-6)
+  assert np.all((start >= 0.1) & (start <= 0.3))
+  assert (np.sum(start > 0.1) == 0) if fraction == 0.0 else (np.sum(start > 0.1) > 0)
+  if fraction == 1.0:
+    assert np.all(start > 0.1)
+  np.testing.assert_array_equal(ds.eval_params_arrays[".init_pos"], dc.eval_params_arrays[".init_pos"])
+  assert ds.meta["stats"]["eval"] == dc.meta["stats"]["eval"]
+  with pytest.raises(ValueError, match="needs env params with an `init_pos` field"):
+    collect._episode_fn(_ToyEnv(), _SteerDemo, cfg)(jnp.int32(0))
+
+
 def test_no_noise_executes_the_label():
   env = _ToyEnv()
   for cfg, noisy in ((_cfg(num_steps=5), True), (_cfg(num_steps=5, action_noise=0.02), False)):
-    rec = jax.jit(jax.vmap(collect._episode_fn(env, _SteerDemo, cfg, noisy=noisy)))(jnp.arange(3))
+    rec = jax.jit(jax.vmap(collect._episode_fn(env, _SteerDemo, cfg, perturbed=noisy)))(jnp.arange(3))
     np.testing.assert_array_equal(rec["executed"], rec["action"])
   rec = jax.jit(jax.vmap(collect._episode_fn(env, _SteerDemo, _cfg(num_steps=5, action_noise=0.02))))(
       jnp.arange(3))
@@ -276,6 +324,8 @@ def test_no_noise_executes_the_label():
 @pytest.mark.parametrize("kw,match", [
     (dict(action_noise=-0.01), r"action_noise must be a finite float >= 0, got -0.01"),
     (dict(rotation_noise=float("nan")), r"rotation_noise must be a finite float >= 0, got nan"),
+    (dict(init_lift_max=-1.0), r"init_lift_max must be a finite float >= 0, got -1.0"),
+    (dict(init_lift_fraction=1.5), r"init_lift_fraction must be <= 1, got 1.5"),
     (dict(noise_phases=(0.5,)), r"noise_phases must be a tuple of ints, got \(0.5,\)"),
     (dict(test_seed_start=500), "seed ranges overlap"),
     (dict(num_demos=0), "num_demos"),

@@ -19,6 +19,11 @@ keys of seed ``s`` are the same with and without it. With ``noise_phases`` the n
 demonstrator state (before it acts) is in one of those phases (pour_water's demonstrator: 0 transport, 1 tilt,
 2 hold, 3 tilt back). At 0 (the default) no noise is drawn and the program is the one without it. The
 demonstrator score on the eval configs is always the clean demonstrator's.
+
+Lifted starts: with ``init_lift_max`` > 0 a fraction ``init_lift_fraction`` of the demo episodes (training and
+test; never the eval configurations) start with the pivot raised by U(0, init_lift_max) m (key
+``jax.random.fold_in(jax.random.key(s), LIFT_STREAM)``), so the demos also show what to do from above the
+carry height: move over the target and come down.
 """
 
 from __future__ import annotations
@@ -35,6 +40,7 @@ import numpy as np
 from dense6d_jax.data import dataset, observation
 
 NOISE_STREAM = 0x4E01  # fold_in data of the action-noise key (not 0 or 1: `split`'s streams)
+LIFT_STREAM = 0x11F7  # fold_in data of the start-lift key
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,6 +65,8 @@ class CollectConfig:
   action_noise: float = 0.0  # std (m) of the noise on the executed translation (DART; the label stays clean)
   rotation_noise: float = 0.0  # std (rad) of the noise on the executed axis-angle rotation
   noise_phases: tuple[int, ...] = ()  # noise only while the demonstrator state's `phase` is one of these; () = always
+  init_lift_max: float = 0.0  # demos (train/test, not eval) may start this much higher (m, uniform); 0 = off
+  init_lift_fraction: float = 0.5  # the fraction of demo episodes lifted (the rest start as sampled)
   env_name: str = "pour_water"
   env: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
@@ -73,6 +81,12 @@ class CollectConfig:
       v = getattr(self, f)
       if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
         raise ValueError(f"CollectConfig.{f} must be a finite float >= 0, got {v!r}")
+    for f in ("init_lift_max", "init_lift_fraction"):
+      v = getattr(self, f)
+      if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
+        raise ValueError(f"CollectConfig.{f} must be a finite float >= 0, got {v!r}")
+    if self.init_lift_fraction > 1:
+      raise ValueError(f"CollectConfig.init_lift_fraction must be <= 1, got {self.init_lift_fraction}")
     if not all(isinstance(ph, int) and not isinstance(ph, bool) for ph in self.noise_phases):
       raise ValueError(f"CollectConfig.noise_phases must be a tuple of ints, got {self.noise_phases!r}")
     starts = sorted((getattr(self, f), f) for f in ("train_seed_start", "test_seed_start", "eval_seed_start"))
@@ -107,18 +121,38 @@ def _noise_std(cfg: CollectConfig) -> np.ndarray | None:
   return np.array([cfg.action_noise] * 3 + [cfg.rotation_noise] * 3, np.float32)
 
 
-def _episode_fn(env, demonstrator, cfg: CollectConfig, noisy: bool = True
+def _lift(params, cfg: CollectConfig, key):
+  """``params`` with the start pivot raised by U(0, init_lift_max) m in a fraction ``init_lift_fraction`` of
+  episodes (``u, h = jax.random.uniform`` of ``jax.random.split(key)``: lifted iff ``u < fraction``)."""
+  if not hasattr(params, "init_pos"):
+    raise ValueError(f"CollectConfig.init_lift_max={cfg.init_lift_max} needs env params with an `init_pos` "
+                     f"field (the start pivot); {type(params).__name__} has none")
+  ku, kh = jax.random.split(key)
+  lift = jnp.where(jax.random.uniform(ku) < cfg.init_lift_fraction,
+                   jax.random.uniform(kh, (), jnp.float32, 0.0, cfg.init_lift_max), 0.0)
+  return params.replace(init_pos=params.init_pos.at[2].add(lift))
+
+
+def _perturbed(cfg: CollectConfig) -> bool:
+  return _noise_std(cfg) is not None or bool(cfg.init_lift_max)
+
+
+def _episode_fn(env, demonstrator, cfg: CollectConfig, perturbed: bool = True
                 ) -> Callable[[jax.Array], dict[str, jax.Array]]:
   """Single-episode rollout ``seed () int32 -> record`` (per-step arrays with leading dim T). ``record
-  ["executed"]`` is the action the env was given (the label plus the noise; not saved); ``noisy=False``
-  ignores the config's noise (the clean demonstrator)."""
+  ["executed"]`` is the action the env was given (the label plus the noise; not saved); ``perturbed=False``
+  ignores the config's noise and lifted starts (the clean demonstrator on the sampled configurations)."""
   n, t_steps = cfg.num_points, cfg.num_steps
-  std = _noise_std(cfg) if noisy else None
+  std = _noise_std(cfg) if perturbed else None
+  lift = perturbed and bool(cfg.init_lift_max)
 
   def episode(seed):
     k_params, k_obs = jax.random.split(jax.random.key(seed))
     k_noise = jax.random.fold_in(jax.random.key(seed), NOISE_STREAM)
-    state = env.reset_from_params(env.sample_params(k_params))
+    params = env.sample_params(k_params)
+    if lift:
+      params = _lift(params, cfg, jax.random.fold_in(jax.random.key(seed), LIFT_STREAM))
+    state = env.reset_from_params(params)
     demo_state = demonstrator.init(state)
 
     def body(carry, t):
@@ -248,6 +282,8 @@ def collect(cfg: CollectConfig, out: str | Path, *, overwrite: bool = False,
   compile_s = time.perf_counter() - t0
   noise = "" if _noise_std(cfg) is None else (f", executed-action noise std {cfg.action_noise} m / "
                                                f"{cfg.rotation_noise} rad")
+  if cfg.init_lift_max:
+    noise += f", {cfg.init_lift_fraction:.0%} of starts lifted by U(0, {cfg.init_lift_max}) m"
   log(f"compiled the batch-{cfg.batch_size} rollout ({cfg.num_steps} steps, N={cfg.num_points}{noise}) in "
       f"{compile_s:.1f}s on {jax.devices()[0].device_kind}")
 
@@ -260,8 +296,8 @@ def collect(cfg: CollectConfig, out: str | Path, *, overwrite: bool = False,
   eval_stats: dict[str, Any] = {}
   if cfg.eval_demonstrator:
     clean = rollout
-    if _noise_std(cfg) is not None:  # the score of the demonstrator itself, not of its noisy executions
-      clean = jax.jit(jax.vmap(_episode_fn(env, demonstrator, cfg, noisy=False))).lower(seeds_shape).compile()
+    if _perturbed(cfg):  # the demonstrator itself on the eval configs, not its noisy or lifted executions
+      clean = jax.jit(jax.vmap(_episode_fn(env, demonstrator, cfg, perturbed=False))).lower(seeds_shape).compile()
     success, perf = [], []
     for i in range(0, cfg.num_eval, cfg.batch_size):
       chunk = eval_seeds[i:i + cfg.batch_size]
