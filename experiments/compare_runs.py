@@ -5,8 +5,9 @@ r"""Two sets of runs paired on the same held-out configurations: which episodes 
 
 Each of ``--a`` and ``--b`` is a comma-separated list of work directories (or committed records: anything with
 ``metrics.jsonl`` and ``dataset.json``), each optionally ``@EPOCH`` (default: its last evaluation with
-per-configuration outcomes). The i-th directory of ``--a`` is paired with the i-th of ``--b``, seed by seed
-(a vmapped job holds several), and episode by episode on the held-out configurations: the directories must
+per-configuration outcomes). The seeds of ``--a``'s directories, in the order listed (a vmapped job holds
+several, in its order), are paired with those of ``--b``'s, so both sides must hold as many seeds (a 3-seed
+job pairs with three 1-seed runs), and episode by episode on the held-out configurations: paired runs must
 have evaluated the same configurations (``dataset.json``'s hashes of the ``eval/`` arrays agree), else it
 stops with an error naming the array that differs.
 
@@ -111,22 +112,53 @@ def mcnemar_p(only_a: int, only_b: int) -> float:
 
 
 def compare(pairs: list[tuple[tuple[Path, int | None], tuple[Path, int | None]]]) -> tuple[dict, list[str]]:
-  """(summary dict, printed lines) of the paired comparison; see the module docstring."""
-  lines, sa, sb, pa, pb = [], [], [], [], []
+  """(summary dict, printed lines) of runs paired one to one (each pair of as many seeds); see the module
+  docstring."""
+  seed_pairs = []
   for (path_a, ep_a), (path_b, ep_b) in pairs:
     a, b = load_outcomes(path_a, ep_a), load_outcomes(path_b, ep_b)
     if a["success"].shape != b["success"].shape:
       raise CompareError(f"{path_a} holds {a['success'].shape} (seeds, configurations) outcomes, "
                          f"{path_b} {b['success'].shape}: pair runs of as many seeds and configurations")
-    checked = same_configurations(a, b, str(path_a), str(path_b))
-    note = "" if checked else "  (held-out configurations not checked: a dataset.json lacks their hashes)"
-    for s in range(a["success"].shape[0]):
-      xa, xb = a["success"][s] > 0.5, b["success"][s] > 0.5
-      only_a = np.flatnonzero(xa & ~xb).tolist()
-      only_b = np.flatnonzero(xb & ~xa).tolist()
-      lines.append(f"A {path_a}@{a['epoch']} vs B {path_b}@{b['epoch']}, seed index {s}: success "
-                   f"{xa.mean():.2f} vs {xb.mean():.2f}; only A: {only_a or '-'}; only B: {only_b or '-'}{note}")
-      sa.append(xa), sb.append(xb), pa.append(a["performance"][s]), pb.append(b["performance"][s])
+    seed_pairs += [((path_a, a, s), (path_b, b, s)) for s in range(a["success"].shape[0])]
+  return _compare_seeds(seed_pairs)
+
+
+def compare_seeds(runs_a: list[tuple[Path, int | None]], runs_b: list[tuple[Path, int | None]]
+                  ) -> tuple[dict, list[str]]:
+  """Like `compare`, pairing the seeds of all of ``runs_a`` (in the order listed; a vmapped job's seeds in
+  its order) with those of ``runs_b``, so a 3-seed job can be paired with three 1-seed runs."""
+  def seeds(runs):
+    out = []
+    for path, ep in runs:
+      o = load_outcomes(path, ep)
+      out += [(path, o, s) for s in range(o["success"].shape[0])]
+    return out
+  sa, sb = seeds(runs_a), seeds(runs_b)
+  if len(sa) != len(sb):
+    raise CompareError(f"--a holds {len(sa)} seeds and --b {len(sb)}: they are paired in order, seed by seed")
+  return _compare_seeds(list(zip(sa, sb)))
+
+
+def _compare_seeds(seed_pairs) -> tuple[dict, list[str]]:
+  """Summary and lines over ((path, outcomes, seed index) of A, (...) of B) pairs."""
+  lines, sa, sb, pa, pb = [], [], [], [], []
+  checked_pairs: dict[tuple[str, str], bool] = {}
+  for (path_a, a, s_a), (path_b, b, s_b) in seed_pairs:
+    if a["success"].shape[1] != b["success"].shape[1]:
+      raise CompareError(f"{path_a} holds {a['success'].shape[1]} configurations, {path_b} "
+                         f"{b['success'].shape[1]}: pair runs of as many configurations")
+    key = (str(path_a), str(path_b))
+    if key not in checked_pairs:
+      checked_pairs[key] = same_configurations(a, b, *key)
+    note = "" if checked_pairs[key] else "  (held-out configurations not checked: a dataset.json lacks their hashes)"
+    xa, xb = a["success"][s_a] > 0.5, b["success"][s_b] > 0.5
+    only_a = np.flatnonzero(xa & ~xb).tolist()
+    only_b = np.flatnonzero(xb & ~xa).tolist()
+    idx = f"seed index {s_a}" if s_a == s_b else f"seed indices {s_a} / {s_b}"
+    lines.append(f"A {path_a}@{a['epoch']} vs B {path_b}@{b['epoch']}, {idx}: success "
+                 f"{xa.mean():.2f} vs {xb.mean():.2f}; only A: {only_a or '-'}; only B: {only_b or '-'}{note}")
+    sa.append(xa), sb.append(xb), pa.append(a["performance"][s_a]), pb.append(b["performance"][s_b])
   xa, xb = np.concatenate(sa), np.concatenate(sb)
   diff = np.concatenate(pb) - np.concatenate(pa)
   n = xa.size
@@ -147,14 +179,11 @@ def compare(pairs: list[tuple[tuple[Path, int | None], tuple[Path, int | None]]]
 def main(argv: list[str] | None = None) -> int:
   p = argparse.ArgumentParser(prog="python -m experiments.compare_runs", description=__doc__.split("\n\n")[0])
   p.add_argument("--a", required=True, help="comma-separated work directories, each optionally @EPOCH")
-  p.add_argument("--b", required=True, help="as many directories as --a, paired in order")
+  p.add_argument("--b", required=True, help="runs holding as many seeds as --a's, paired in order")
   p.add_argument("--json", default=None, help="also write the summary here (JSON)")
   args = p.parse_args(argv)
   try:
-    runs_a, runs_b = parse_runs(args.a), parse_runs(args.b)
-    if len(runs_a) != len(runs_b):
-      raise CompareError(f"--a names {len(runs_a)} runs and --b {len(runs_b)}: they are paired in order")
-    summary, lines = compare(list(zip(runs_a, runs_b)))
+    summary, lines = compare_seeds(parse_runs(args.a), parse_runs(args.b))
   except CompareError as e:
     print(f"error: {e}", file=sys.stderr)
     return 1

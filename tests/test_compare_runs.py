@@ -83,4 +83,24 @@ def test_cli_prints_and_writes_json_atomically(tmp_path, capsys):
   assert "both 2 | only A 0 | only B 2 | neither 0; exact McNemar p = 0.5" in text
   assert json.loads(out.read_text())["only_b"] == 2 and not list(tmp_path.glob("*.tmp"))
   assert compare_runs.main([f"--a={a},{a}", f"--b={b}"]) == 1
-  assert "--a names 2 runs and --b 1" in capsys.readouterr().err
+  assert "--a holds 2 seeds and --b 1: they are paired in order, seed by seed" in capsys.readouterr().err
+
+
+def test_a_vmapped_job_pairs_with_single_seed_runs(tmp_path):
+  """compare_seeds flattens each side's seeds in order: one 3-seed job against three 1-seed runs gives the
+  same numbers as the three pairs one to one."""
+  rng = np.random.default_rng(1)
+  s3, p3 = rng.random((3, 25)) < 0.6, rng.random((3, 25))
+  s1, p1 = rng.random((3, 25)) < 0.4, rng.random((3, 25))
+  job = _run(tmp_path / "job", {40: (s3, p3)})
+  singles = [_run(tmp_path / f"one{i}", {40: (s1[i], p1[i])}) for i in range(3)]
+  parts = [_run(tmp_path / f"part{i}", {40: (s3[i], p3[i])}) for i in range(3)]
+  got, lines = compare_runs.compare_seeds([(d, None) for d in singles], [(job, None)])
+  want, _ = compare_runs.compare([((d, None), (q, None)) for d, q in zip(singles, parts)])
+  assert got == want and got["episodes"] == 75
+  assert "seed indices 0 / 2" in lines[2] and "seed index 0" in lines[0]
+  with pytest.raises(compare_runs.CompareError, match="--a holds 2 seeds and --b 3"):
+    compare_runs.compare_seeds([(d, None) for d in singles[:2]], [(job, None)])
+  other = _run(tmp_path / "other", {40: (s1[0][:5], p1[0][:5])})
+  with pytest.raises(compare_runs.CompareError, match="pair runs of as many configurations"):
+    compare_runs.compare_seeds([(other, None)], [(singles[0], None)])
