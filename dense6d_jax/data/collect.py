@@ -17,8 +17,9 @@ leads back. The noise of step ``t`` comes from ``jax.random.fold_in(jax.random.f
 NOISE_STREAM), t)``, a stream apart from the params and observation keys, so the configurations and observation
 keys of seed ``s`` are the same with and without it. With ``noise_phases`` the noise is added only at steps whose
 demonstrator state (before it acts) is in one of those phases (pour_water's demonstrator: 0 transport, 1 tilt,
-2 hold, 3 tilt back). At 0 (the default) no noise is drawn and the program is the one without it. The
-demonstrator score on the eval configs is always the clean demonstrator's.
+2 hold, 3 tilt back). At 0 (the default) no noise is drawn and the data are those recorded without these
+options (the toy-env replay test checks the documented keys). The demonstrator score on the eval configs is
+always the clean demonstrator's.
 
 Lifted starts: with ``init_lift_max`` > 0 a fraction ``init_lift_fraction`` of the demo episodes (training and
 test; never the eval configurations) start with the pivot raised by U(0, init_lift_max) m (key
@@ -77,11 +78,7 @@ class CollectConfig:
         raise ValueError(f"CollectConfig.{f} must be >= 1, got {getattr(self, f)}")
     if self.max_attempts < 0:
       raise ValueError(f"CollectConfig.max_attempts must be >= 0, got {self.max_attempts}")
-    for f in ("action_noise", "rotation_noise"):
-      v = getattr(self, f)
-      if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
-        raise ValueError(f"CollectConfig.{f} must be a finite float >= 0, got {v!r}")
-    for f in ("init_lift_max", "init_lift_fraction"):
+    for f in ("action_noise", "rotation_noise", "init_lift_max", "init_lift_fraction"):
       v = getattr(self, f)
       if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
         raise ValueError(f"CollectConfig.{f} must be a finite float >= 0, got {v!r}")
