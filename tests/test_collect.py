@@ -312,8 +312,8 @@ def test_init_lift_raises_the_demo_starts_only(tmp_path, fraction):
 
 def test_no_noise_executes_the_label():
   env = _ToyEnv()
-  for cfg, noisy in ((_cfg(num_steps=5), True), (_cfg(num_steps=5, action_noise=0.02), False)):
-    rec = jax.jit(jax.vmap(collect._episode_fn(env, _SteerDemo, cfg, perturbed=noisy)))(jnp.arange(3))
+  for cfg, perturbed in ((_cfg(num_steps=5), True), (_cfg(num_steps=5, action_noise=0.02), False)):
+    rec = jax.jit(jax.vmap(collect._episode_fn(env, _SteerDemo, cfg, perturbed=perturbed)))(jnp.arange(3))
     np.testing.assert_array_equal(rec["executed"], rec["action"])
   rec = jax.jit(jax.vmap(collect._episode_fn(env, _SteerDemo, _cfg(num_steps=5, action_noise=0.02))))(
       jnp.arange(3))
