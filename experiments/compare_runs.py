@@ -2,10 +2,13 @@ r"""Two sets of runs paired on the same held-out configurations: which episodes 
 
   python -m experiments.compare_runs --a=results/runs/default_demos/rp_dense@300 --b=runs/rp_dense_rise@300
   python -m experiments.compare_runs --a=/tmp/q/rp_dense,/tmp/q/rp_dense_s1 --b=/tmp/q/rise,/tmp/q/rise_s1
+  python -m experiments.compare_runs --a=/tmp/q/rp_dense_ema#raw --b=/tmp/q/rp_dense_ema
 
 Each of ``--a`` and ``--b`` is a comma-separated list of work directories (or committed records: anything with
 ``metrics.jsonl`` and ``dataset.json``), each optionally ``@EPOCH`` (default: its last evaluation with
-per-configuration outcomes). The seeds of ``--a``'s directories, in the order listed (a vmapped job holds
+per-configuration outcomes) and then ``#PART``: the outcomes of a part of that evaluation record, a dotted path
+into it (``raw``: a run with ``ema_decay``'s trained parameters, against its moving average without ``#``;
+``twins.sfp_dense``: an ``eval_twins`` readout). The seeds of ``--a``'s directories, in the order listed (a vmapped job holds
 several, in its order), are paired with those of ``--b``'s, so both sides must hold as many seeds (a 3-seed
 job pairs with three 1-seed runs), and episode by episode on the held-out configurations: paired runs must
 have evaluated the same configurations (``dataset.json``'s hashes of the ``eval/`` arrays agree), else it
@@ -32,12 +35,15 @@ class CompareError(ValueError):
   """A run that cannot be compared (missing files, epoch, fields; other held-out configurations)."""
 
 
-def parse_runs(spec: str) -> list[tuple[Path, int | None]]:
-  """'dir[@epoch],dir2[@epoch]' -> [(Path, epoch or None)]; a malformed epoch names the item."""
+def parse_runs(spec: str) -> list[tuple[Path, int | None, str | None]]:
+  """'dir[@epoch][#part],...' -> [(Path, epoch or None, part or None)]; a malformed epoch names the item."""
   out = []
   for item in (s.strip() for s in spec.split(",")):
     if not item:
       continue
+    item, hashed, part = item.partition("#")
+    if hashed and not part:
+      raise CompareError(f"{item + '#'!r}: name the part of the evaluation after '#' (e.g. raw)")
     path, sep, epoch = item.rpartition("@") if "@" in item else (item, "", "")
     if sep:
       try:
@@ -46,14 +52,25 @@ def parse_runs(spec: str) -> list[tuple[Path, int | None]]:
         raise CompareError(f"{item!r}: the epoch after '@' must be an integer, got {epoch!r}") from None
     else:
       e = None
-    out.append((Path(path), e))
+    out.append((Path(path), e, part or None))
   if not out:
     raise CompareError("no run directory given")
   return out
 
 
-def load_outcomes(path: Path, epoch: int | None) -> dict:
-  """{"epoch", "success" (S, C), "performance" (S, C), "eval_hashes" {name: hash}} of one run's evaluation."""
+def _unpack(run) -> tuple[Path, int | None, str | None]:
+  """A run spec (path, epoch) or (path, epoch, part) as a triple."""
+  path, epoch, *part = run
+  return Path(path), epoch, (part[0] if part else None)
+
+
+def _label(path: Path, epoch: int, part: str | None) -> str:
+  return f"{path}@{epoch}" + (f"#{part}" if part else "")
+
+
+def load_outcomes(path: Path, epoch: int | None, part: str | None = None) -> dict:
+  """{"epoch", "success" (S, C), "performance" (S, C), "eval_hashes" {name: hash}} of one run's evaluation,
+  or of its `part` (a dotted path into the evaluation record: "raw", "twins.sfp_dense")."""
   from dense6d_jax.train import loop
   log = loop.MetricsLog(path)
   if not log.path.is_file():
@@ -69,7 +86,16 @@ def load_outcomes(path: Path, epoch: int | None) -> dict:
   elif epoch not in evals:
     raise CompareError(f"{path}: no per-configuration evaluation at epoch {epoch}; "
                        f"epochs with one: {', '.join(map(str, sorted(evals)))}")
-  pc = evals[epoch]["per_config"]
+  rec = evals[epoch]
+  for key in (part.split(".") if part else ()):
+    if not isinstance(rec, dict) or key not in rec:
+      have = sorted(k for k, v in rec.items() if isinstance(v, dict)) if isinstance(rec, dict) else []
+      raise CompareError(f"{path}: the epoch-{epoch} evaluation has no part {part!r} (no {key!r}; parts there: "
+                         f"{', '.join(have) or 'none'})")
+    rec = rec[key]
+  if not isinstance(rec, dict) or "per_config" not in rec:
+    raise CompareError(f"{path}: part {part!r} of the epoch-{epoch} evaluation holds no per-configuration outcomes")
+  pc = rec["per_config"]
   for field in ("success", "performance"):
     if field not in pc:
       raise CompareError(f"{path}: the epoch-{epoch} evaluation has no per_config field '{field}'")
@@ -85,7 +111,7 @@ def load_outcomes(path: Path, epoch: int | None) -> dict:
   if ds.is_file():
     arrays = json.loads(ds.read_text()).get("arrays", {})
     hashes = {k: v for k, v in arrays.items() if k.startswith("eval/")}
-  return {"epoch": epoch, "success": success, "performance": performance, "eval_hashes": hashes}
+  return {"epoch": epoch, "part": part, "success": success, "performance": performance, "eval_hashes": hashes}
 
 
 def same_configurations(a: dict, b: dict, name_a: str, name_b: str) -> bool:
@@ -111,12 +137,13 @@ def mcnemar_p(only_a: int, only_b: int) -> float:
   return min(1.0, 2.0 * tail)
 
 
-def compare(pairs: list[tuple[tuple[Path, int | None], tuple[Path, int | None]]]) -> tuple[dict, list[str]]:
-  """(summary dict, printed lines) of runs paired one to one (each pair of as many seeds); see the module
-  docstring."""
+def compare(pairs) -> tuple[dict, list[str]]:
+  """(summary dict, printed lines) of runs paired one to one (each pair of as many seeds); a run is (path,
+  epoch or None) or (path, epoch, part); see the module docstring."""
   seed_pairs = []
-  for (path_a, ep_a), (path_b, ep_b) in pairs:
-    a, b = load_outcomes(path_a, ep_a), load_outcomes(path_b, ep_b)
+  for run_a, run_b in pairs:
+    (path_a, ep_a, part_a), (path_b, ep_b, part_b) = _unpack(run_a), _unpack(run_b)
+    a, b = load_outcomes(path_a, ep_a, part_a), load_outcomes(path_b, ep_b, part_b)
     if a["success"].shape != b["success"].shape:
       raise CompareError(f"{path_a} holds {a['success'].shape} (seeds, configurations) outcomes, "
                          f"{path_b} {b['success'].shape}: pair runs of as many seeds and configurations")
@@ -124,14 +151,14 @@ def compare(pairs: list[tuple[tuple[Path, int | None], tuple[Path, int | None]]]
   return _compare_seeds(seed_pairs)
 
 
-def compare_seeds(runs_a: list[tuple[Path, int | None]], runs_b: list[tuple[Path, int | None]]
-                  ) -> tuple[dict, list[str]]:
+def compare_seeds(runs_a, runs_b) -> tuple[dict, list[str]]:
   """Like `compare`, pairing the seeds of all of ``runs_a`` (in the order listed; a vmapped job's seeds in
   its order) with those of ``runs_b``, so a 3-seed job can be paired with three 1-seed runs."""
   def seeds(runs):
     out = []
-    for path, ep in runs:
-      o = load_outcomes(path, ep)
+    for run in runs:
+      path, ep, part = _unpack(run)
+      o = load_outcomes(path, ep, part)
       out += [(path, o, s) for s in range(o["success"].shape[0])]
     return out
   sa, sb = seeds(runs_a), seeds(runs_b)
@@ -156,7 +183,7 @@ def _compare_seeds(seed_pairs) -> tuple[dict, list[str]]:
     only_a = np.flatnonzero(xa & ~xb).tolist()
     only_b = np.flatnonzero(xb & ~xa).tolist()
     idx = f"seed index {s_a}" if s_a == s_b else f"seed indices {s_a} / {s_b}"
-    lines.append(f"A {path_a}@{a['epoch']} vs B {path_b}@{b['epoch']}, {idx}: success "
+    lines.append(f"A {_label(path_a, a['epoch'], a['part'])} vs B {_label(path_b, b['epoch'], b['part'])}, {idx}: success "
                  f"{xa.mean():.2f} vs {xb.mean():.2f}; only A: {only_a or '-'}; only B: {only_b or '-'}{note}")
     sa.append(xa), sb.append(xb), pa.append(a["performance"][s_a]), pb.append(b["performance"][s_b])
   xa, xb = np.concatenate(sa), np.concatenate(sb)
@@ -178,7 +205,7 @@ def _compare_seeds(seed_pairs) -> tuple[dict, list[str]]:
 
 def main(argv: list[str] | None = None) -> int:
   p = argparse.ArgumentParser(prog="python -m experiments.compare_runs", description=__doc__.split("\n\n")[0])
-  p.add_argument("--a", required=True, help="comma-separated work directories, each optionally @EPOCH")
+  p.add_argument("--a", required=True, help="comma-separated work directories, each optionally @EPOCH and #PART")
   p.add_argument("--b", required=True, help="runs holding as many seeds as --a's, paired in order")
   p.add_argument("--json", default=None, help="also write the summary here (JSON)")
   args = p.parse_args(argv)

@@ -95,24 +95,33 @@ class Checkpointer:
     return list(self._manager.all_steps())
 
   def save(self, epoch: int, state, config: TrainConfig) -> None:
-    """Saves `state` (any pytree) and `config` as checkpoint `epoch` (atomic; replaces nothing older)."""
+    """Saves `state` (any pytree) and `config` as checkpoint `epoch` (atomic; replaces nothing older).
+    Top-level fields that are None (a TrainState without `ema_params`) are not stored, so such a
+    checkpoint is the same as one written before the field existed."""
     self._manager.save(epoch, args=ocp.args.Composite(
-        state=ocp.args.StandardSave(serialization.to_state_dict(jax.device_get(state))),
+        state=ocp.args.StandardSave(_drop_none(serialization.to_state_dict(jax.device_get(state)))),
         config=ocp.args.JsonSave(config.to_dict())))
     self._manager.wait_until_finished()
 
   def restore(self, epoch: int, target):
     """(state shaped like `target`, stored config) of checkpoint `epoch`."""
+    target_dict = serialization.to_state_dict(target)
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(jnp.shape(x), jnp.asarray(x).dtype)
-                            if not isinstance(x, jax.ShapeDtypeStruct) else x,
-                            serialization.to_state_dict(target))
+                            if not isinstance(x, jax.ShapeDtypeStruct) else x, _drop_none(target_dict))
     out = self._manager.restore(epoch, args=ocp.args.Composite(
         state=ocp.args.StandardRestore(abstract), config=ocp.args.JsonRestore()))
-    state = serialization.from_state_dict(target, out["state"])
+    restored = dict(out["state"])
+    if isinstance(target_dict, dict):  # the None fields, not stored, come back as None
+      restored.update({k: None for k, v in target_dict.items() if v is None})
+    state = serialization.from_state_dict(target, restored)
     return state, TrainConfig.from_dict(out["config"])
 
   def close(self):
     self._manager.close()
+
+
+def _drop_none(state_dict):
+  return {k: v for k, v in state_dict.items() if v is not None} if isinstance(state_dict, dict) else state_dict
 
 
 @dataclasses.dataclass(frozen=True)
@@ -148,7 +157,8 @@ def abstract_state(model: Model, config: TrainConfig):
   """The stacked TrainState's shapes and dtypes for `config` (no computation)."""
   from dense6d_jax.train import step as step_lib
   tx = step_lib.make_optimizer(config.lr, config.lr_schedule)  # structure only: decay_steps does not matter
-  return jax.eval_shape(lambda: step_lib.init_state(model, tx, config.seeds, config.num_points))
+  return jax.eval_shape(lambda: step_lib.init_state(model, tx, config.seeds, config.num_points,
+                                                    ema=config.ema_decay > 0))
 
 
 def load_state(workdir: str | os.PathLike, epoch: int | None = None):
@@ -172,12 +182,15 @@ def load_state(workdir: str | os.PathLike, epoch: int | None = None):
   return config, model, state, epoch
 
 
-def load_policy(workdir: str | os.PathLike, seed_index: int = 0, epoch: int | None = None) -> Policy:
-  """The policy of seed `seed_index` (0 .. num_seeds-1) at checkpoint `epoch` (default: latest)."""
+def load_policy(workdir: str | os.PathLike, seed_index: int = 0, epoch: int | None = None,
+                raw: bool = False) -> Policy:
+  """The policy of seed `seed_index` (0 .. num_seeds-1) at checkpoint `epoch` (default: latest): the one the
+  run evaluates (its parameters' moving average if it keeps one, `TrainConfig.ema_decay`), or with `raw`
+  the trained parameters themselves."""
   config, model, state, epoch = load_state(workdir, epoch)
   if not 0 <= seed_index < config.num_seeds:
     raise ValueError(f"seed_index {seed_index} out of range: the run trained {config.num_seeds} seed(s)")
   one = jax.tree.map(lambda x: jnp.asarray(x[seed_index]), state)
-  variables = {"params": one.params, **one.model_state}
+  variables = {"params": one.params if raw else one.eval_params(), **one.model_state}
   return Policy(config=config, model=model, variables=variables, epoch=epoch,
                 seed=config.seeds[seed_index])

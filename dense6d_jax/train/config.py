@@ -49,6 +49,11 @@ class TrainConfig:
     lr: Adam learning rate (the peak one under a schedule).
     lr_schedule: "constant" (ToolFlowNet's) or "cosine" (cosine decay from `lr` to 1% of it over the
       whole run, `epochs` x updates per epoch; such a run can only be resumed with the same `epochs`).
+    ema_decay: keep an exponential moving average of the parameters, `ema <- d ema + (1 - d) params` after
+      every update, and evaluate it (rollouts, split losses, `load_policy`); every evaluation then also rolls
+      out the trained parameters themselves under "raw" in metrics.jsonl and summary.json, on the same
+      configurations with the same noise, so a run measures its own EMA paired (`experiments.compare_runs
+      --a=DIR#raw --b=DIR`). 0 (the default, and the paper's protocol) = none.
     batch_size: minibatch size (per seed; sharded over the local devices, so it must divide by them).
     epochs: passes over the training split; an epoch is floor(M / batch_size) minibatches of a fresh
       permutation (the remainder is dropped so every step has the same shape).
@@ -95,6 +100,7 @@ class TrainConfig:
   # Optimisation.
   lr: float = 1e-4
   lr_schedule: str = "constant"
+  ema_decay: float = 0.0
   batch_size: int = 16
   epochs: int = 500
   # Data.
@@ -175,6 +181,10 @@ def validate(c: TrainConfig) -> None:
     v = getattr(c, name)
     if not isinstance(v, int) or isinstance(v, bool) or v < 0:
       raise ValueError(f"config field {name!r} must be a non-negative integer, got {v!r}")
+  if not (isinstance(c.ema_decay, (int, float)) and not isinstance(c.ema_decay, bool)
+          and 0.0 <= c.ema_decay < 1.0):
+    raise ValueError(f"config field 'ema_decay' must be a number in [0, 1) (0 = no moving average), "
+                     f"got {c.ema_decay!r}")
   if not (isinstance(c.lr, (int, float)) and c.lr > 0):
     raise ValueError(f"config field 'lr' must be a positive number, got {c.lr!r}")
   for name, zero in (("max_train_seconds", "no limit"), ("eval_estimate_s", "none")):

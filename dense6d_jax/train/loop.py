@@ -264,28 +264,39 @@ class Evaluator:
     # config.eval_twins: the same networks read out by each head that trains like this one (same loss).
     twins = heads_lib.readout_twins(config.head, **dict(config.head_options)) if config.eval_twins else {}
     self._twin_rollouts = {n: rollouts(dataclasses.replace(model, head=h)) for n, h in twins.items()}
-    self.rollout_sets = 1 + len(self._twin_rollouts) if eval_params is not None else 1
+    # batches of rollouts per evaluation (the head's + its twins', + the raw parameters' with ema_decay)
+    raw = int(config.ema_decay > 0)
+    self.rollout_sets = 1 + len(self._twin_rollouts) + raw if eval_params is not None else 1
     self._split_loss = _jitted_split_loss(model, config.eval_batch_size)
     self.key = evaluation_key(config)
     self.compiled = False
 
   def __call__(self, state: step_lib.TrainState) -> dict:
-    variables = {"params": state.params, **state.model_state}
+    """The evaluation of `state.eval_params()` (the moving average when the run keeps one); a state with
+    `ema_params` also gets its trained parameters' rollouts and split losses under "raw" (same key)."""
     t0 = time.perf_counter()
-    out: dict[str, Any] = {}
-    for name, data in self.splits.items():
-      losses = jax.device_get(self._split_loss(variables, data))
-      out[f"{name}_loss"] = np.asarray(losses["loss"]).tolist()
-    if self.eval_params is not None:
-      def rollout_results(fn) -> dict:  # success, performance per seed; per_config (seeds, configurations)
-        final = jax.device_get(fn(variables, self.eval_params, self.key)[0])
-        summ = eval_lib.summarize_rollouts(final)
-        return {"success": summ["success"].tolist(), "performance": summ["performance"].tolist(),
-                "per_config": eval_lib.per_config_metrics(final)}
 
-      out.update(rollout_results(self._rollouts))
-      if self._twin_rollouts:  # same key: the same noise as the head's own rollouts
-        out["twins"] = {name: rollout_results(fn) for name, fn in self._twin_rollouts.items()}
+    def evaluate(params, twins: bool) -> dict:
+      variables = {"params": params, **state.model_state}
+      res: dict[str, Any] = {}
+      for name, data in self.splits.items():
+        losses = jax.device_get(self._split_loss(variables, data))
+        res[f"{name}_loss"] = np.asarray(losses["loss"]).tolist()
+      if self.eval_params is not None:
+        def rollout_results(fn) -> dict:  # success, performance per seed; per_config (seeds, configurations)
+          final = jax.device_get(fn(variables, self.eval_params, self.key)[0])
+          summ = eval_lib.summarize_rollouts(final)
+          return {"success": summ["success"].tolist(), "performance": summ["performance"].tolist(),
+                  "per_config": eval_lib.per_config_metrics(final)}
+
+        res.update(rollout_results(self._rollouts))
+        if twins and self._twin_rollouts:  # same key: the same noise as the head's own rollouts
+          res["twins"] = {name: rollout_results(fn) for name, fn in self._twin_rollouts.items()}
+      return res
+
+    out = evaluate(state.eval_params(), twins=True)
+    if state.ema_params is not None:
+      out["raw"] = evaluate(state.params, twins=False)
     out["eval_s"] = time.perf_counter() - t0
     out["rollout_sets"] = self.rollout_sets  # batches of rollouts timed in eval_s (the head's + its twins')
     out["first_eval_includes_compile"] = not self.compiled
@@ -339,7 +350,7 @@ def train_and_evaluate(config: TrainConfig, workdir: str | os.PathLike,
   steps_per_epoch = num_samples // config.batch_size
   decay_steps = max(config.epochs * steps_per_epoch, 1)  # the schedule's length (unused when constant)
   tx = step_lib.make_optimizer(config.lr, config.lr_schedule, decay_steps)
-  state = step_lib.init_state(model, tx, config.seeds, config.num_points)
+  state = step_lib.init_state(model, tx, config.seeds, config.num_points, ema=config.ema_decay > 0)
   ckpt = ckpt_lib.Checkpointer(workdir, config.max_to_keep)
   metrics = MetricsLog(workdir)
   start = ckpt.latest_epoch() or 0
@@ -353,7 +364,7 @@ def train_and_evaluate(config: TrainConfig, workdir: str | os.PathLike,
 
   # ---- compile (timed apart)
   epoch_fn = step_lib.jitted_train_epoch(model, config.lr, num_samples, config.batch_size, mesh,
-                                         config.lr_schedule, decay_steps)
+                                         config.lr_schedule, decay_steps, config.ema_decay)
   compile_s = 0.0
   if start < config.epochs:
     t0 = time.perf_counter()
@@ -459,6 +470,10 @@ def _eval_line(epoch: int, ev: dict) -> str:
           else "no rollouts (num_eval=0) | ")
   twins = "".join(f" | {n} (same networks): success {f(t['success'])}, performance {f(t['performance'])}"
                   for n, t in ev.get("twins", {}).items())
+  if "raw" in ev:  # ema_decay: the line's figures are the moving average's; the trained parameters' too
+    r = ev["raw"]
+    twins += (f" | raw (no EMA): " + (f"success {f(r['success'])}, " if "success" in r else "")
+              + f"test loss {f(r['test_loss'])}")
   return (f"eval epoch {epoch}: {roll}train loss {f(ev['train_loss'])} | test loss {f(ev['test_loss'])} | "
           f"{ev['eval_s']:.1f}s{twins}")
 

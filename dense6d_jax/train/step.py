@@ -33,6 +33,8 @@ class TrainState:
     rng: raw uint32 PRNG key `(2,)`: shuffling and dropout draw from it.
     step: number of updates applied, int32.
     bad_step: first update whose loss or gradient was non-finite (that update was skipped), else -1.
+    ema_params: exponential moving average of `params` (`TrainConfig.ema_decay` > 0), else None (no leaves:
+      the state, its checkpoints and its compiled programs are then those of a run without one).
   """
 
   params: Any
@@ -41,6 +43,11 @@ class TrainState:
   rng: jax.Array
   step: jax.Array
   bad_step: jax.Array
+  ema_params: Any = None
+
+  def eval_params(self):
+    """The parameters a run evaluates: the moving average when it keeps one, else the trained ones."""
+    return self.params if self.ema_params is None else self.ema_params
 
 
 def make_optimizer(lr: float, schedule: str = "constant", decay_steps: int = 1) -> optax.GradientTransformation:
@@ -64,13 +71,15 @@ def _optimizer(lr: float, schedule: str, decay_steps: int) -> optax.GradientTran
   return optax.adam(optax.cosine_decay_schedule(lr, decay_steps, alpha=0.01))
 
 
-def init_state(model: Model, tx: optax.GradientTransformation, seeds, num_points: int) -> TrainState:
-  """Stacked initial states, one per seed in `seeds` (leading axis len(seeds))."""
-  return _jitted_init(model, tx, num_points)(jnp.asarray(seeds, jnp.uint32))
+def init_state(model: Model, tx: optax.GradientTransformation, seeds, num_points: int,
+               ema: bool = False) -> TrainState:
+  """Stacked initial states, one per seed in `seeds` (leading axis len(seeds)). `ema`: keep a moving
+  average of the parameters (`ema_params`, starting at the initial parameters)."""
+  return _jitted_init(model, tx, num_points, bool(ema))(jnp.asarray(seeds, jnp.uint32))
 
 
 @functools.lru_cache(maxsize=16)
-def _jitted_init(model: Model, tx: optax.GradientTransformation, num_points: int):
+def _jitted_init(model: Model, tx: optax.GradientTransformation, num_points: int, ema: bool = False):
 
   def init_one(seed):
     key = jax.random.PRNGKey(seed)
@@ -78,7 +87,8 @@ def _jitted_init(model: Model, tx: optax.GradientTransformation, num_points: int
     variables = model.init(k_init, num_points)
     params = variables.pop("params")
     return TrainState(params=params, model_state=variables, opt_state=tx.init(params), rng=k_rng,
-                      step=jnp.zeros((), jnp.int32), bad_step=jnp.full((), -1, jnp.int32))
+                      step=jnp.zeros((), jnp.int32), bad_step=jnp.full((), -1, jnp.int32),
+                      ema_params=jax.tree.map(jnp.copy, params) if ema else None)
 
   return jax.jit(jax.vmap(init_one))
 
@@ -88,13 +98,18 @@ def _all_finite(tree) -> jax.Array:
   return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
 
 
-def make_update(model: Model, tx: optax.GradientTransformation) -> Callable:
+def make_update(model: Model, tx: optax.GradientTransformation, ema_decay: float = 0.0) -> Callable:
   """`update(state, batch) -> (state, loss, metrics)` for one seed and one minibatch `(B, ...)`.
 
   A step whose loss or gradients are non-finite is not applied; its step number goes to `bad_step`.
+  With `ema_decay` d > 0 (the state must hold `ema_params`), each applied update also sets
+  `ema <- d ema + (1 - d) params_new` (no bias correction: the average starts at the initial parameters,
+  whose weight after k updates is d^k).
   """
 
   def update(state: TrainState, batch: dict):
+    if ema_decay and state.ema_params is None:
+      raise ValueError("ema_decay > 0 needs a state with ema_params (init_state(..., ema=True))")
     rng, k_drop = jax.random.split(state.rng)
 
     def loss_fn(params):
@@ -108,10 +123,13 @@ def make_update(model: Model, tx: optax.GradientTransformation) -> Callable:
     params = optax.apply_updates(state.params, updates)
     ok = jnp.isfinite(loss) & _all_finite(grads)
     keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(ok, n, o), new, old)
+    ema = state.ema_params
+    if ema_decay:
+      ema = keep(optax.incremental_update(params, ema, 1.0 - ema_decay), ema)
     new_state = TrainState(
         params=keep(params, state.params), model_state=keep(new_model_state, state.model_state),
         opt_state=keep(opt_state, state.opt_state), rng=rng, step=state.step + ok.astype(jnp.int32),
-        bad_step=jnp.where((~ok) & (state.bad_step < 0), state.step, state.bad_step))
+        bad_step=jnp.where((~ok) & (state.bad_step < 0), state.step, state.bad_step), ema_params=ema)
     return new_state, loss, metrics
 
   return update
@@ -134,19 +152,20 @@ def make_mesh(devices=None) -> Mesh:
 
 
 def make_train_epoch(model: Model, tx: optax.GradientTransformation, *, num_samples: int,
-                     batch_size: int, mesh: Mesh | None = None) -> Callable:
+                     batch_size: int, mesh: Mesh | None = None, ema_decay: float = 0.0) -> Callable:
   """`epoch(states, data) -> (states, metrics)`: one pass over a fresh permutation per seed.
 
   floor(num_samples / batch_size) minibatches are scanned; the remainder of the permutation is dropped
   (fixed shapes). Each seed shuffles with its own key. `metrics` are means over the epoch's steps,
-  leaves of shape (S,). Not jitted here: the caller jits (and AOT-compiles to time compilation apart).
+  leaves of shape (S,). `ema_decay`: as `make_update`. Not jitted here: the caller jits (and AOT-compiles
+  to time compilation apart).
   """
   num_batches = num_samples // batch_size
   if num_batches < 1:
     raise ValueError(f"the training split has {num_samples} samples, fewer than batch_size={batch_size}")
   if mesh is not None and batch_size % mesh.size:
     raise ValueError(f"batch_size={batch_size} is not divisible by the {mesh.size} devices of the mesh")
-  update = jax.vmap(make_update(model, tx))
+  update = jax.vmap(make_update(model, tx, ema_decay))
   sharding = batch_sharding(mesh)
 
   def epoch(states: TrainState, data: dict):
@@ -173,18 +192,19 @@ def make_train_epoch(model: Model, tx: optax.GradientTransformation, *, num_samp
 
 
 def jitted_train_epoch(model: Model, lr: float, num_samples: int, batch_size: int,
-                       mesh: Mesh | None = None, schedule: str = "constant", decay_steps: int = 1) -> Callable:
+                       mesh: Mesh | None = None, schedule: str = "constant", decay_steps: int = 1,
+                       ema_decay: float = 0.0) -> Callable:
   """`jax.jit(make_train_epoch(...))` with the state donated, memoised on its (hashable) arguments.
 
   Runs of the same model and shapes in one process (a table of seeds, tests, a resumed run) reuse the
   jitted function, so XLA compiles it once.
   """
   return _jitted_train_epoch(model, float(lr), num_samples, batch_size, mesh, schedule,
-                             int(decay_steps) if schedule != "constant" else 1)
+                             int(decay_steps) if schedule != "constant" else 1, float(ema_decay))
 
 
 @functools.lru_cache(maxsize=16)
-def _jitted_train_epoch(model, lr, num_samples, batch_size, mesh, schedule, decay_steps):
+def _jitted_train_epoch(model, lr, num_samples, batch_size, mesh, schedule, decay_steps, ema_decay):
   fn = make_train_epoch(model, make_optimizer(lr, schedule, decay_steps), num_samples=num_samples,
-                        batch_size=batch_size, mesh=mesh)
+                        batch_size=batch_size, mesh=mesh, ema_decay=ema_decay)
   return jax.jit(fn, donate_argnums=0)
