@@ -298,7 +298,7 @@ class Evaluator:
     if state.ema_params is not None:
       out["raw"] = evaluate(state.params, twins=False)
     out["eval_s"] = time.perf_counter() - t0
-    out["rollout_sets"] = self.rollout_sets  # batches of rollouts timed in eval_s (the head's + its twins')
+    out["rollout_sets"] = self.rollout_sets  # batches of rollouts timed in eval_s (head's, twins', raw)
     out["first_eval_includes_compile"] = not self.compiled
     self.compiled = True
     return out
