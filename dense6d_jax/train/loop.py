@@ -272,8 +272,9 @@ class Evaluator:
     self.compiled = False
 
   def __call__(self, state: step_lib.TrainState) -> dict:
-    """The evaluation of `state.eval_params()` (the moving average when the run keeps one); a state with
-    `ema_params` also gets its trained parameters' rollouts and split losses under "raw" (same key)."""
+    """The evaluation of `state`'s moving average of the parameters when it keeps one (`ema_params`), else of
+    its `params`; with an average, the trained parameters' rollouts and split losses too, under "raw" (same
+    key)."""
     t0 = time.perf_counter()
 
     def evaluate(params, twins: bool) -> dict:
@@ -294,8 +295,9 @@ class Evaluator:
           res["twins"] = {name: rollout_results(fn) for name, fn in self._twin_rollouts.items()}
       return res
 
-    out = evaluate(state.eval_params(), twins=True)
-    if state.ema_params is not None:
+    ema = getattr(state, "ema_params", None)  # any object with params and model_state will do
+    out = evaluate(state.params if ema is None else ema, twins=True)
+    if ema is not None:
       out["raw"] = evaluate(state.params, twins=False)
     out["eval_s"] = time.perf_counter() - t0
     out["rollout_sets"] = self.rollout_sets  # batches of rollouts timed in eval_s (head's, twins', raw)
