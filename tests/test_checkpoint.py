@@ -56,10 +56,10 @@ def test_round_trip_rebuilds_the_policy_and_gives_identical_actions(tmp_path):
     np.testing.assert_array_equal(np.asarray(policy.act(*obs, key)), np.asarray(a_mem))  # jitted: same program
 
 
-def test_resume_equals_uninterrupted(tmp_path):
-  ds_path = synthetic_dataset(tmp_path / "ds")
-  cfg = synthetic_config(ds_path, epochs=3)
-  loop.train_and_evaluate(cfg, tmp_path / "straight", log=quiet)
+def check_resume_equals_uninterrupted(cfg, tmp_path):
+  """Trains `cfg` (3 epochs) straight into tmp_path/straight and as 1 epoch + the same command again into
+  tmp_path/resumed; asserts the resume and equal final states; returns the straight run's summary and state."""
+  summary = loop.train_and_evaluate(cfg, tmp_path / "straight", log=quiet)
   # "Killed" after the checkpoint of epoch 1: the same command again continues from it.
   loop.train_and_evaluate(dataclasses.replace(cfg, epochs=1), tmp_path / "resumed", log=quiet)
   logs = []
@@ -70,6 +70,12 @@ def test_resume_equals_uninterrupted(tmp_path):
   assert ea == eb == 3
   for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
     np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-6, atol=1e-7)
+  return summary, a
+
+
+def test_resume_equals_uninterrupted(tmp_path):
+  ds_path = synthetic_dataset(tmp_path / "ds")
+  check_resume_equals_uninterrupted(synthetic_config(ds_path, epochs=3), tmp_path)
   epochs = [r["epoch"] for r in loop.MetricsLog(tmp_path / "resumed").read() if r["kind"] == "train"]
   assert epochs == [1, 2, 3]
 

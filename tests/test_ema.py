@@ -1,8 +1,6 @@
 """The parameters' moving average (`TrainConfig.ema_decay`): the update against a float64 reference, skipped
 steps, checkpoints (with and without one), resume, and the evaluation's "raw" part."""
 
-import dataclasses
-
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -14,6 +12,7 @@ from dense6d_jax.data import dataset
 from dense6d_jax.train import _inputs, checkpoint as ckpt_lib, config as config_lib, loop, step as step_lib
 from dense6d_jax.train._model import Model
 from experiments import compare_runs
+from test_checkpoint import check_resume_equals_uninterrupted
 from test_train import N, quiet, synthetic_config, synthetic_dataset
 
 DECAY = 0.75  # far from 1, so a few updates move the average measurably
@@ -97,16 +96,8 @@ def test_without_ema_the_state_and_checkpoint_hold_no_average(tmp_path):
 def test_training_with_ema_resumes_exactly_and_evaluates_both(tmp_path):
   ds_path = synthetic_dataset(tmp_path / "ds")
   cfg = synthetic_config(ds_path, epochs=3, ema_decay=DECAY, eval_every=1)
-  summary = loop.train_and_evaluate(cfg, tmp_path / "straight", log=quiet)
-  loop.train_and_evaluate(dataclasses.replace(cfg, epochs=1), tmp_path / "resumed", log=quiet)
-  logs = []
-  loop.train_and_evaluate(cfg, tmp_path / "resumed", log=logs.append)
-  assert any("resumed from the checkpoint of epoch 1" in line for line in logs)
-  _, _, a, _ = ckpt_lib.load_state(tmp_path / "straight")
-  _, _, b, _ = ckpt_lib.load_state(tmp_path / "resumed")
+  summary, a = check_resume_equals_uninterrupted(cfg, tmp_path)  # the average included in the equal states
   assert a.ema_params is not None
-  for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
-    np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-6, atol=1e-7)
   # The run evaluates the average and reports the trained parameters under "raw"; load_policy follows it.
   assert set(summary["raw"]) == {"train_loss", "test_loss"} and summary["raw"]["test_loss"] != summary["test_loss"]
   evals = [r for r in loop.MetricsLog(tmp_path / "straight").read() if r["kind"] == "eval"]
