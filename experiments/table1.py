@@ -8,7 +8,9 @@ Each head trains all its seeds in one job (`jax.vmap` over seeds, config field `
 `<workdir>/<head>` (resumable: run the same command again), on one shared demo dataset. Writes
 `results/table1.md` (train loss, test loss, success, percentage as mean +- standard error over seeds,
 beside the paper's numbers, with the command, hardware, jax version and date) and `results/fig4.png`.
-Both are written atomically.
+Both are written atomically. With `eval_twins` (on in the paper preset, `--set eval_twins=true` elsewhere) a
+head whose readout twin comes earlier in --heads is not trained: SFP-Dense's row is the RP-Dense networks
+read out at point 0 (below).
 
   python -m experiments.table1 --preset=paper --seeds=3 --assemble   # train nothing: tabulate finished runs
 
@@ -160,6 +162,20 @@ def failure_kinds(pc: dict) -> str:
     by_rule = " (" + ", ".join(f"{c} {r}" for c, r in zip(counts, rules)) + ")"
   return (f"; failures: {int(stuck.sum())} stuck{by_rule}, {int(spilled.sum())} spilled, {int(under.sum())} "
           f"under-poured of {fail.size} episodes")
+
+
+def readout_summary(summary: dict, head: str, twin: str) -> dict | None:
+  """`twin`'s finished run (its summary.json) as `head`'s row: the same networks read out with `head`
+  (config `eval_twins`; `heads.readout_twins`). Success, percentage and per-configuration outcomes come from
+  the twin's final evaluation of that readout; the losses are the same function of the same networks. None
+  when the run has rollout results but none with `head`'s readout (evaluated with eval_twins off)."""
+  readout = summary.get("twins", {}).get(head)
+  if readout is None and "success" in summary:
+    return None
+  out = {k: v for k, v in summary.items() if k != "twins"}
+  out.update(readout or {})
+  out.update(head=head, readout_of=twin)
+  return out
 
 
 def find_seed_runs(root: Path, head: str, seeds: Sequence[int]) -> dict[int, tuple[Path, int]]:
@@ -372,7 +388,25 @@ def main(argv: list[str] | None = None) -> int:
     print(f"wrote {results / 'table1.md'} and {results / 'fig4.png'} ({len(summaries)}/{len(heads)} methods)",
           flush=True)
     return 0
+  # With eval_twins, a head whose readout twin comes earlier in --heads is not trained again: its row is
+  # the twin's networks read out with it (as --assemble does), e.g. SFP-Dense from the RP-Dense runs.
+  readout_of: dict[str, str] = {}
+  if base.eval_twins:
+    from dense6d_jax import heads as heads_lib
+    for head in heads:
+      twins = heads_lib.readout_twins(head, **dict(base.head_options))
+      src = next((h for h in heads[:heads.index(head)] if h in twins and h not in readout_of), None)
+      if src is not None:
+        readout_of[head] = src
+
+  def write_table(pending):
+    ordered = {h: summaries[h] for h in heads if h in summaries}
+    write_text_atomic(results / "table1.md", render_table(ordered, command.strip(), hw, config_line, pending))
+    return ordered
+
   for head in heads:
+    if head in readout_of:
+      continue
     cfg = config_lib.apply_overrides(base, [f"head={head}"])
     print(f"===== {head}: {args.seeds} seed(s) in {root / head}", flush=True)
     try:
@@ -384,16 +418,23 @@ def main(argv: list[str] | None = None) -> int:
       pending = [f"{head} (stopped on its time budget at epoch {summary['epoch']}/{summary['epochs']})"]
       pending += [h for h in heads if h not in summaries and h != head]
       if summaries:
-        write_text_atomic(results / "table1.md",
-                          render_table(summaries, command.strip(), hw, config_line, pending))
+        write_table(pending)
       print(f"{head} stopped on its time budget at epoch {summary['epoch']}/{summary['epochs']}; run the same "
             "command again to resume it (finished heads are re-evaluated, not retrained)", flush=True)
       return 0
     summaries[head] = summary
+    for reader in [h for h, src in readout_of.items() if src == head]:
+      row = readout_summary(summary, reader, head)
+      if row is None:
+        print(f"error ({reader}): the final evaluation in {root / head} has no {reader} readout", file=sys.stderr)
+        return 1
+      summaries[reader] = row
+      print(f"===== {reader}: not trained apart, the {head} networks read out with {reader} (eval_twins)",
+            flush=True)
     # Rewritten after every head, so an interrupted table keeps the methods that finished.
     pending = [h for h in heads if h not in summaries]
-    write_text_atomic(results / "table1.md", render_table(summaries, command.strip(), hw, config_line, pending))
-    plot_fig4(summaries, results / "fig4.png", fig_caption(command.strip(), hw, base))
+    ordered = write_table(pending)
+    plot_fig4(ordered, results / "fig4.png", fig_caption(command.strip(), hw, base))
     print(f"wrote {results / 'table1.md'} and {results / 'fig4.png'} ({len(summaries)}/{len(heads)} methods)",
           flush=True)
   return 0

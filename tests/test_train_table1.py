@@ -13,14 +13,23 @@ def test_mean_and_standard_error_match_numpy():
   assert np.isnan(table1.mean_se([0.4])[1])
 
 
-def test_table_and_figure_are_written(tmp_path):
+def test_table_and_figure_are_written(tmp_path, capsys):
+  """One head end to end; with eval_twins on, SFP-Dense (after RP-Dense in --heads) gets no run of its own:
+  its row is the RP-Dense networks (same losses), and the table says so."""
   ds = synthetic_dataset(tmp_path / "ds")
-  argv = ["--preset=test", "--heads=rp_dense", "--seeds=1", f"--workdir={tmp_path}/runs",
+  argv = ["--preset=test", "--heads=rp_dense,sfp_dense", "--seeds=1", f"--workdir={tmp_path}/runs",
           f"--results={tmp_path}/results", f"--set=dataset={ds}", "--set=collect=False", "--set=num_eval=0",
-          f"--set=num_points={N}", "--set=batch_size=4", "--set=epochs=1"]
+          f"--set=num_points={N}", "--set=batch_size=4", "--set=epochs=1", "--set=eval_twins=true"]
   assert table1.main(argv) == 0
+  assert ("===== sfp_dense: not trained apart, the rp_dense networks read out with sfp_dense"
+          in capsys.readouterr().out)
+  assert not (tmp_path / "runs" / "sfp_dense").exists() and (tmp_path / "runs" / "rp_dense").is_dir()
   md = (tmp_path / "results" / "table1.md").read_text()
   assert "| RP-Dense |" in md and "| 0.68 | 0.77 |" in md  # the paper's success / percentage beside ours
+  rows = {l.split(" | ")[0]: l.split(" | ")[1:3] for l in md.splitlines() if l.startswith(("| RP-Dense |",
+                                                                                            "| SFP-Dense |"))}
+  assert len(rows) == 2 and rows["| RP-Dense"] == rows["| SFP-Dense"]  # same networks: same losses
+  assert "SFP-Dense was not trained apart" in md
   assert "command: `python -m experiments.table1 --preset=test" in md and "jax " in md
   assert "NOT the paper's protocol" in md and "Not finished" not in md
   png = (tmp_path / "results" / "fig4.png").read_bytes()
@@ -129,3 +138,20 @@ def test_assemble_tabulates_per_seed_and_vmapped_runs_and_lists_the_rest(tmp_pat
   assert table1.main(argv) == 1
   err = capsys.readouterr().err
   assert "rp_dense_s1 holds a run of another config" in err and "lr: stored 0.5 != requested 0.001" in err
+
+
+
+def test_a_twin_run_is_read_out_with_the_other_head():
+  """`readout_summary`: the twin's final evaluation of this head's readout replaces the rollout results;
+  the losses stay (the same networks); no readout on record while rollouts exist -> None."""
+  summ = {"head": "rp_dense", "seeds": [0, 1], "train_loss": [0.1, 0.2], "success": [0.4, 0.6],
+          "performance": [0.5, 0.7], "per_config": {"success": [[1, 0], [1, 1]]},
+          "twins": {"sfp_dense": {"success": [0.2, 0.8], "performance": [0.3, 0.9],
+                                  "per_config": {"success": [[0, 0], [1, 1]]}}}}
+  assert table1.readout_summary(summ, "sfp_dense", "rp_dense") == {
+      "head": "sfp_dense", "readout_of": "rp_dense", "seeds": [0, 1], "train_loss": [0.1, 0.2],
+      "success": [0.2, 0.8], "performance": [0.3, 0.9], "per_config": {"success": [[0, 0], [1, 1]]}}
+  no_readout = {k: v for k, v in summ.items() if k != "twins"}
+  assert table1.readout_summary(no_readout, "sfp_dense", "rp_dense") is None
+  losses_only = {"head": "rp_dense", "seeds": [0], "train_loss": [0.1]}  # num_eval=0: no rollouts at all
+  assert table1.readout_summary(losses_only, "sfp_dense", "rp_dense")["train_loss"] == [0.1]
