@@ -238,9 +238,7 @@ def assemble(root: Path, heads: Sequence[str], seeds: Sequence[int], base) -> tu
                          f"its training command again with --set eval_twins=true re-evaluates the finished run "
                          f"with it)")
           continue
-        # The twin's networks read out by this head: its success, percentage and per-configuration
-        # outcomes; the losses are the same function of the same networks (heads.readout_twins).
-        summ = {**summ, **summ["twins"][head]}
+        summ = readout_summary(summ, head, src)  # the twin's networks read out by this head
       per_seed[seed] = (summ, i)
     if missing or waiting:
       what = waiting + ([f"seed(s) {missing} not started"] if missing else [])

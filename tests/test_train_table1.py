@@ -140,7 +140,6 @@ def test_assemble_tabulates_per_seed_and_vmapped_runs_and_lists_the_rest(tmp_pat
   assert "rp_dense_s1 holds a run of another config" in err and "lr: stored 0.5 != requested 0.001" in err
 
 
-
 def test_a_twin_run_is_read_out_with_the_other_head():
   """`readout_summary`: the twin's final evaluation of this head's readout replaces the rollout results;
   the losses stay (the same networks); no readout on record while rollouts exist -> None."""
