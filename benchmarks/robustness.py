@@ -101,7 +101,8 @@ def run(env, episodes: int, batch: int, steps: int, hold: int, seed: int, log=pr
       per_ep[k].append(np.asarray(out[k])[:take])
     done += take
     el = time.perf_counter() - t0
-    log(f"{done}/{episodes} episodes | {done / el:.1f} episodes/s | elapsed {el:.1f}s")
+    faulty = ", ".join(f"{k} {int(sum((np.asarray(v) > 0).sum() for v in per_ep[k]))}" for k in FAULTS)
+    log(f"{done}/{episodes} episodes | {done / el:.1f} episodes/s | elapsed {el:.1f}s | episodes with {faulty}")
   run_s = time.perf_counter() - t0
   per_ep = {k: np.concatenate(v) for k, v in per_ep.items()}
   res = {

@@ -1,0 +1,93 @@
+#!/usr/bin/env bash
+# The GPU figures of issues #29 (item 2), #27 and #28 on the current code, as two device calls on one warm
+# machine (the second started as soon as the first returns). Each part has its own timeout and prints
+# rc=<status>; the logs come back as logs.tgz, the JSONs beside it.
+#   device run:  PARTS="build robust sim camera" bash tools/gpu_figures.sh     (carry: carry/site.tar.xz, .srcpkg)
+#                PARTS="train torch grad" bash tools/gpu_figures.sh           (same carry)
+# Parts:
+#   build   starts building torch_cluster (ToolFlowNet's fps / radius / knn CUDA ops) from the carried sdist
+#           .srcpkg/torch_cluster-*.tar.gz in the background (setsid: it outlives this call on a warm machine),
+#           sm_90 only, MAX_JOBS=${TC_JOBS:-8}, nice 19; its log goes to /tmp/tc/build.log
+#   robust  benchmarks.robustness: 10,000 episodes of random bounded actions, default env (4000 slots)
+#   sim     benchmarks.bench_sim at 25 and 1024 envs x 864 particles, twice with one persistent compilation cache
+#           (/tmp/jc_sim): the first compiles cold and fills it, the second reads it (compile times both)
+#   camera  benchmarks.camera at 25 and 1024 envs, 128^2 pixels (render table + share of a policy step)
+#   train   experiments.train --preset=paper (rp_dense): 1, 2 and 3 vmapped seeds, each stopped on a time budget
+#           after a few epochs (updates/s per epoch and the epoch's compile from the log), then 1 seed again
+#           with the persistent compilation cache the first filled (/tmp/jc_train)
+#   torch   benchmarks.torch_pointnet2 with torch_cluster if the build finished (waits up to TC_WAIT s for it),
+#           graphs recomputed every step (ToolFlowNet's way) and precomputed; plain-PyTorch ops alongside
+#   grad    benchmarks.grad_horizon's memory table at the paper preset's env (full size), float32, one env
+set -u
+. "$(dirname "$0")/gpu_common.sh"
+PARTS=${PARTS:-build robust sim camera}
+has() { [[ " $PARTS " == *" $1 "* ]]; }
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv >> "$OUT/gpu.txt" 2>&1
+if has build; then
+  mkdir -p /tmp/tc
+  if [ ! -f /tmp/tc/started ]; then
+    touch /tmp/tc/started
+    setsid nohup nice -n 19 env MAX_JOBS=${TC_JOBS:-8} TORCH_CUDA_ARCH_LIST=9.0 FORCE_CUDA=1 \
+      bash -c 't0=$SECONDS; python3 -m pip wheel --no-build-isolation --no-deps --no-cache-dir .srcpkg/torch_cluster-*.tar.gz -w /tmp/tc/wheel; echo "build rc=$? after $((SECONDS - t0))s"' \
+      > /tmp/tc/build.log 2>&1 < /dev/null &
+    echo "[build] started in the background"
+  else
+    echo "[build] already started on this machine"
+  fi
+fi
+if has robust; then
+  part robust ${T_ROBUST:-300} python -m benchmarks.robustness --out="$OUT/robustness.json"
+  tail -12 "$OUT/robust.log"
+fi
+if has sim; then
+  for pass in cold cached; do
+    JAX_COMPILATION_CACHE_DIR=/tmp/jc_sim part sim_$pass ${T_SIM:-90} python -m benchmarks.bench_sim --preset=gpu \
+      --dims=6 --batches=25,1024 --searches=grid --settle_steps=40 --loop_envs=0 --repeats=3 --nobreakdown \
+      --out="$OUT/sim_$pass.json"
+    grep -h "compile\|env-steps/s\|^|" "$OUT/sim_$pass.log" | cut -c1-170 | tail -8
+  done
+fi
+if has camera; then
+  part camera ${T_CAMERA:-100} python -m benchmarks.camera --envs=25,1024 --resolutions=128 --repeats=10 \
+    --out="$OUT/camera.json"
+  grep -h "^|" "$OUT/camera.log" | cut -c1-200
+fi
+if has train; then
+  W=/tmp/train_figs
+  tr() {  # tr NAME SEEDS BUDGET_S [extra env]
+    local name=$1 seeds=$2 budget=$3
+    JAX_COMPILATION_CACHE_DIR=/tmp/jc_train part $name $(( budget + 60 )) python -m experiments.train --preset=paper \
+      --head=rp_dense --workdir=$W/$name --set num_seeds=$seeds --set max_train_seconds=$budget
+    grep -h "data:\|collected\|compiled\|updates/s\|stopped" "$OUT/$name.log" | cut -c1-170 | tail -8
+  }
+  tr train_s1 1 ${B_TRAIN1:-200}
+  tr train_s2 2 ${B_TRAIN:-90}
+  tr train_s3 3 ${B_TRAIN:-90}
+  tr train_s1_cached 1 ${B_TRAIN_CACHED:-45}
+fi
+if has torch; then
+  waited=0
+  while [ -f /tmp/tc/started ] && ! grep -q "build rc=" /tmp/tc/build.log 2>/dev/null && [ $waited -lt ${TC_WAIT:-120} ]; do
+    sleep 5; waited=$((waited + 5))
+  done
+  echo "[torch] build: $(tail -1 /tmp/tc/build.log 2>/dev/null) (waited ${waited}s)"
+  cp /tmp/tc/build.log "$OUT/tc_build.log" 2>/dev/null
+  TCW=$(ls /tmp/tc/wheel/torch_cluster-*.whl 2>/dev/null | head -1)
+  if [ -n "$TCW" ]; then
+    python3 -m pip install -q --no-deps --no-index --target /tmp/tc/site "$TCW" && TCP=/tmp/tc/site
+    PYTHONPATH="/tmp/tc/site:$PYTHONPATH" part torch_tc_inside 80 python -m benchmarks.torch_pointnet2 --tf32 \
+      --ops=torch_cluster --out_dims 3 --out="$OUT/torch_tc_inside.json"
+    PYTHONPATH="/tmp/tc/site:$PYTHONPATH" part torch_tc_pre 60 python -m benchmarks.torch_pointnet2 --tf32 \
+      --ops=torch_cluster --precompute --out_dims 3 --out="$OUT/torch_tc_pre.json"
+  fi
+  part torch_plain_pre 60 python -m benchmarks.torch_pointnet2 --tf32 --ops=plain-torch --precompute --out_dims 3 \
+    --out="$OUT/torch_plain_pre.json"
+  grep -h "updates/s\|backend\|^|" "$OUT"/torch_*.log 2>/dev/null | cut -c1-170
+fi
+if has grad; then
+  part grad ${T_GRAD:-120} python -m benchmarks.grad_horizon --preset=paper --horizons=1 --modes=walls \
+    --directions=1 --float64=false --out="$OUT/grad_memory.json"
+  grep -h "^|\|MiB" "$OUT/grad.log" | cut -c1-170 | tail -12
+fi
+tar czf "$OUT/logs.tgz" -C "$OUT" $(cd "$OUT" && ls *.log gpu.txt 2>/dev/null) && (cd "$OUT" && rm -f *.log gpu.txt)
+ls -la "$OUT"
