@@ -80,14 +80,24 @@ def make_episode(env, steps: int, hold: int, domain=None):
   return episode
 
 
-def run(env, episodes: int, batch: int, steps: int, hold: int, seed: int, log=print) -> dict:
-  """Rolls out `episodes` random-action episodes, `batch` at a time; returns totals and timings."""
-  if episodes < 1 or batch < 1 or steps < 1 or hold < 1:
-    raise ValueError(f"episodes, batch, steps and hold must be positive, got {episodes}, {batch}, {steps}, {hold}")
+def run(env, episodes: int, batch: int, steps: int, hold: int, seed: int, log=print,
+        episode_ids=None) -> dict:
+  """Rolls out `episodes` random-action episodes, `batch` at a time; returns totals and timings.
+
+  Episode i is the one keyed fold_in(PRNGKey(seed), i), so any episode can be replayed alone: `episode_ids`
+  (a sequence of ints) runs those episodes instead of 0 .. episodes - 1, and the result names the faulty
+  episodes by this index (`faulty_episodes`, the first 50 of each fault).
+  """
+  ids = np.arange(episodes) if episode_ids is None else np.asarray(list(episode_ids), np.int64)
+  episodes = len(ids)
+  if episodes < 1 or batch < 1 or steps < 1 or hold < 1 or np.any(ids < 0):
+    raise ValueError(f"episodes, batch, steps and hold must be positive and episode ids non-negative, got "
+                     f"{episodes}, {batch}, {steps}, {hold}, ids {ids[:5].tolist()}...")
   batch = min(batch, episodes)
   fn = jax.jit(jax.vmap(make_episode(env, steps, hold)))
   base = jax.random.PRNGKey(seed)
-  keys_of = lambda start: jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(start, start + batch))
+  padded = np.concatenate([ids, np.full(batch, ids[-1])])  # the last call computes a full batch
+  keys_of = lambda start: jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(padded[start:start + batch]))
   t0 = time.perf_counter()
   compiled = fn.lower(keys_of(0)).compile()
   compile_s = time.perf_counter() - t0
@@ -118,6 +128,7 @@ def run(env, episodes: int, batch: int, steps: int, hold: int, seed: int, log=pr
   }
   for k in FAULTS:
     res[f"episodes_with_{k}"] = int((per_ep[k] > 0).sum())
+    res.setdefault("faulty_episodes", {})[k] = [int(i) for i in ids[per_ep[k] > 0][:50]]
     res[f"total_{k}"] = int(per_ep[k].sum()) if k in ("nan", "overflow") else int(per_ep[k].max(initial=0))
   res["ok"] = all(res[f"episodes_with_{k}"] == 0 for k in FAULTS)
   return res
@@ -131,7 +142,8 @@ def render(res: dict) -> str:
           f"{res['run_s']} s ({res['episodes_per_s']} episodes/s); "
           f"{res['episodes_with_rejection']} episodes had a refused move")
   return "\n".join([head, "", "| fault | episodes with it | total (nan, overflow: sum; outside, below: max) |",
-                    "|---|---|---|", *rows, "", "PASS: no faults" if res["ok"] else "FAIL: faults above"])
+                    "|---|---|---|", *rows, "",
+                    *[f"episodes with {k}: {v}" for k, v in res.get("faulty_episodes", {}).items() if v], "PASS: no faults" if res["ok"] else "FAIL: faults above"])
 
 
 def define_flags() -> dict:
@@ -145,6 +157,8 @@ def define_flags() -> dict:
       "seed": flags.DEFINE_integer("seed", 0, "episode i uses fold_in(PRNGKey(seed), i)"),
       "env": flags.DEFINE_multi_string("env", [], "env config override key=value (repeatable; Python literal "
                                        "values; `pbf.<name>` or a PBF field's own name for the fluid's)"),
+      "episode_ids": flags.DEFINE_list("episode_ids", None, "run only these episodes (indices as the result's "
+                                       "faulty_episodes names them), e.g. to replay them on a CPU"),
       "out": flags.DEFINE_string("out", None, "optional JSON path for the results"),
   }
 
@@ -152,7 +166,9 @@ def define_flags() -> dict:
 def main(fl: dict):
   env = envs.make("pour_water", **overrides.parse(fl["env"].value))
   steps = fl["steps"].value or env.config.episode_length
-  res = run(env, fl["episodes"].value, fl["batch"].value, steps, fl["hold"].value, fl["seed"].value)
+  ids = None if fl["episode_ids"].value is None else [int(i) for i in fl["episode_ids"].value]
+  res = run(env, fl["episodes"].value, fl["batch"].value, steps, fl["hold"].value, fl["seed"].value,
+            episode_ids=ids)
   print(render(res), flush=True)
   if fl["out"].value:
     with open(fl["out"].value, "w") as f:

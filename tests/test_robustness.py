@@ -67,3 +67,14 @@ def test_run_totals_and_bad_input():
   assert "| nan | 0 | 0 |" in robustness.render(res)
   with pytest.raises(ValueError, match="positive"):
     robustness.run(env, episodes=0, batch=2, steps=2, hold=1, seed=0)
+
+
+def test_episode_ids_replay_the_same_episodes():
+  env = envs.make("pour_water", **TINY)
+  full = robustness.run(env, episodes=2, batch=2, steps=2, hold=1, seed=0, log=lambda s: None)
+  again = robustness.run(env, episodes=0, batch=2, steps=2, hold=1, seed=0, log=lambda s: None, episode_ids=[1, 0])
+  assert again["episodes"] == 2
+  np.testing.assert_allclose(again["mean_final_performance"], full["mean_final_performance"], atol=1e-6)
+  assert again["faulty_episodes"] == {k: [] for k in robustness.FAULTS}
+  with pytest.raises(ValueError, match="non-negative"):
+    robustness.run(env, episodes=0, batch=2, steps=2, hold=1, seed=0, episode_ids=[-1])

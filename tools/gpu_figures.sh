@@ -7,7 +7,7 @@
 # Parts:
 #   build   starts building torch_cluster (ToolFlowNet's fps / radius / knn CUDA ops) from the carried sdist
 #           .srcpkg/torch_cluster-*.tar.gz in the background (setsid: it outlives this call on a warm machine),
-#           sm_90 only, MAX_JOBS=${TC_JOBS:-8}, nice 19; its log goes to /tmp/tc/build.log
+#           sm_90 only, MAX_JOBS=${TC_JOBS:-16}; its log (it took > 24 min at 8 jobs, nice 19: start it first) goes to /tmp/tc/build.log
 #   robust  benchmarks.robustness: 10,000 episodes of random bounded actions, default env (4000 slots)
 #   sim     benchmarks.bench_sim at 25 and 1024 envs x 864 particles, twice with one persistent compilation cache
 #           (/tmp/jc_sim): the first compiles cold and fills it, the second reads it (compile times both)
@@ -17,7 +17,8 @@
 #           with the persistent compilation cache the first filled (/tmp/jc_train)
 #   torch   benchmarks.torch_pointnet2 with torch_cluster if the build finished (waits up to TC_WAIT s for it),
 #           graphs recomputed every step (ToolFlowNet's way) and precomputed; plain-PyTorch ops alongside
-#   grad    benchmarks.grad_horizon's memory table at the paper preset's env (full size), float32, one env
+#   grad    benchmarks.grad_horizon's memory table at the paper preset's env (full size), float32, one env, over
+#           100 policy steps (its compile took > 120 s at T = 1: give it T_GRAD >= 300)
 set -u
 . "$(dirname "$0")/gpu_common.sh"
 PARTS=${PARTS:-build robust sim camera}
@@ -25,9 +26,11 @@ has() { [[ " $PARTS " == *" $1 "* ]]; }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv >> "$OUT/gpu.txt" 2>&1
 if has build; then
   mkdir -p /tmp/tc
-  if [ ! -f /tmp/tc/started ]; then
+  if ls .srcpkg/torch_cluster-*.whl >/dev/null 2>&1; then
+    echo "[build] a built wheel is carried: no build"
+  elif [ ! -f /tmp/tc/started ]; then
     touch /tmp/tc/started
-    setsid nohup nice -n 19 env MAX_JOBS=${TC_JOBS:-8} TORCH_CUDA_ARCH_LIST=9.0 FORCE_CUDA=1 \
+    setsid nohup nice -n ${TC_NICE:-0} env MAX_JOBS=${TC_JOBS:-16} TORCH_CUDA_ARCH_LIST=9.0 FORCE_CUDA=1 \
       bash -c 't0=$SECONDS; python3 -m pip wheel --no-build-isolation --no-deps --no-cache-dir .srcpkg/torch_cluster-*.tar.gz -w /tmp/tc/wheel; echo "build rc=$? after $((SECONDS - t0))s"' \
       > /tmp/tc/build.log 2>&1 < /dev/null &
     echo "[build] started in the background"
@@ -72,7 +75,8 @@ if has torch; then
   done
   echo "[torch] build: $(tail -1 /tmp/tc/build.log 2>/dev/null) (waited ${waited}s)"
   cp /tmp/tc/build.log "$OUT/tc_build.log" 2>/dev/null
-  TCW=$(ls /tmp/tc/wheel/torch_cluster-*.whl 2>/dev/null | head -1)
+  TCW=$(ls /tmp/tc/wheel/torch_cluster-*.whl .srcpkg/torch_cluster-*.whl 2>/dev/null | head -1)
+  [ -n "$TCW" ] && cp "$TCW" "$OUT/"  # carry it next time (.srcpkg/): no second build
   if [ -n "$TCW" ]; then
     python3 -m pip install -q --no-deps --no-index --target /tmp/tc/site "$TCW" && TCP=/tmp/tc/site
     PYTHONPATH="/tmp/tc/site:$PYTHONPATH" part torch_tc_inside 80 python -m benchmarks.torch_pointnet2 --tf32 \
@@ -85,7 +89,7 @@ if has torch; then
   grep -h "updates/s\|backend\|^|" "$OUT"/torch_*.log 2>/dev/null | cut -c1-170
 fi
 if has grad; then
-  part grad ${T_GRAD:-120} python -m benchmarks.grad_horizon --preset=paper --horizons=1 --modes=walls \
+  part grad ${T_GRAD:-300} python -m benchmarks.grad_horizon --preset=paper --horizons=100 --modes=walls \
     --directions=1 --float64=false --out="$OUT/grad_memory.json"
   grep -h "^|\|MiB" "$OUT/grad.log" | cut -c1-170 | tail -12
 fi
