@@ -11,7 +11,9 @@ redrawn, so the box sweeps, tilts and pours rather than jittering in place. Epis
 (one jitted, vmapped `env.rollout`); per episode and over every policy step it counts
 
   nan          policy steps whose state held a non-finite particle position or velocity
-  outside      the largest number of valid particles outside the fluid domain (`PBFParams.domain_lo/hi`)
+  outside      the largest number of valid particles on or outside a face of the fluid domain
+               (`PBFParams.domain_lo/hi`, within EDGE = 0.1 mm): the solver clamps particles into the domain,
+               so one that reached its edge sits on the face, held there (lost to the scene)
   below        the largest number of valid particles below the ground's top (z < 0), i.e. lost through it
   overflow     neighbour candidates dropped by the fixed-capacity neighbour search, summed over the episode
   rejected     policy steps with a refused move (informational: random actions often hit the rules)
@@ -35,6 +37,17 @@ from dense6d_jax import envs
 from dense6d_jax import overrides
 
 FAULTS = ("nan", "outside", "below", "overflow")
+EDGE = 1e-4  # m: a particle this close to a face of the fluid domain is held there by the solver's clamp
+
+
+def state_faults(state, lo, hi):
+  """(any non-finite position or velocity, particles on or outside a face of [lo, hi], particles below z = 0),
+  as () int32 arrays, counting valid particles only."""
+  pos, vel, valid = state.fluid.pos, state.fluid.vel, state.fluid.valid
+  finite = jnp.all(jnp.isfinite(pos) & jnp.isfinite(vel), axis=-1) | ~valid
+  out = valid & ~jnp.all((pos > lo + EDGE) & (pos < hi - EDGE), axis=-1)
+  below = valid & (pos[:, 2] < 0.0)
+  return (~jnp.all(finite)).astype(jnp.int32), jnp.sum(out, dtype=jnp.int32), jnp.sum(below, dtype=jnp.int32)
 
 
 def make_episode(env, steps: int, hold: int, domain=None):
@@ -49,12 +62,7 @@ def make_episode(env, steps: int, hold: int, domain=None):
   lo, hi = jnp.asarray(domain[0], jnp.float32), jnp.asarray(domain[1], jnp.float32)
   bound = jnp.asarray([cfg.translation_bound] * 3 + [cfg.rotation_bound] * 3, jnp.float32) * cfg.action_repeat
 
-  def faults(state):
-    pos, vel, valid = state.fluid.pos, state.fluid.vel, state.fluid.valid
-    finite = jnp.all(jnp.isfinite(pos) & jnp.isfinite(vel), axis=-1) | ~valid
-    out = valid & ~jnp.all((pos >= lo) & (pos <= hi), axis=-1)
-    below = valid & (pos[:, 2] < 0.0)
-    return (~jnp.all(finite)).astype(jnp.int32), jnp.sum(out, dtype=jnp.int32), jnp.sum(below, dtype=jnp.int32)
+  faults = lambda state: state_faults(state, lo, hi)
 
   def episode(key):
     k_params, k_act = jax.random.split(key)

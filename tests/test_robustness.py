@@ -26,7 +26,8 @@ def _recount(env, key, steps, hold, lo, hi):
     valid = valid.astype(bool)
     finite = np.all(np.isfinite(pos) & np.isfinite(vel), axis=-1) | ~valid
     counts["nan"] += int(not finite.all())
-    outside = valid & ~np.all((pos >= lo) & (pos <= hi), axis=-1)
+    e = robustness.EDGE
+    outside = valid & ~np.all((pos > lo + e) & (pos < hi - e), axis=-1)
     counts["outside"] = max(counts["outside"], int(outside.sum()))
     counts["below"] = max(counts["below"], int((valid & (pos[:, 2] < 0)).sum()))
 
@@ -78,3 +79,18 @@ def test_episode_ids_replay_the_same_episodes():
   assert again["faulty_episodes"] == {k: [] for k in robustness.FAULTS}
   with pytest.raises(ValueError, match="non-negative"):
     robustness.run(env, episodes=0, batch=2, steps=2, hold=1, seed=0, episode_ids=[-1])
+
+
+def test_a_particle_held_on_a_face_of_the_domain_counts_as_outside():
+  env = envs.make("pour_water", **TINY)
+  state = env.reset(jax.random.PRNGKey(0))
+  pbf = env.config.pbf_params()
+  lo, hi = jnp.asarray(pbf.domain_lo, jnp.float32), jnp.asarray(pbf.domain_hi, jnp.float32)
+  assert [int(v) for v in robustness.state_faults(state, lo, hi)] == [0, 0, 0]
+  i = int(np.argmax(np.asarray(state.fluid.valid)))
+  on_face = state.replace(fluid=state.fluid.replace(pos=state.fluid.pos.at[i, 0].set(hi[0])))  # where the clamp holds it
+  assert [int(v) for v in robustness.state_faults(on_face, lo, hi)] == [0, 1, 0]
+  near = state.replace(fluid=state.fluid.replace(pos=state.fluid.pos.at[i, 0].set(hi[0] - 2 * robustness.EDGE)))
+  assert [int(v) for v in robustness.state_faults(near, lo, hi)] == [0, 0, 0]
+  bad = state.replace(fluid=state.fluid.replace(vel=state.fluid.vel.at[i, 2].set(jnp.nan)))
+  assert int(robustness.state_faults(bad, lo, hi)[0]) == 1
