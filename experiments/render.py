@@ -4,12 +4,18 @@ r"""Render a scripted-demonstrator pour headless on the CPU (matplotlib Agg; no 
   python -m experiments.render --out=docs/pour.gif --still=docs/pour.png --particles=medium --stride=2
   python -m experiments.render --out=/tmp/p.gif --particles=small --steps=3 --frames_dir=/tmp/frames
   python -m experiments.render --out=/tmp/c.gif --still=/tmp/c.png --particles=small --camera  # + camera
+  python -m experiments.render --optimized=results/optimize_pour/demonstrator --config=0 --iterate=-1 \
+      --out=/tmp/opt.gif --still=/tmp/opt.png     # an iterate of experiments.optimize_pour, replayed
 
 Each frame: side view (x-z, the pouring plane) and a 3/4 3D view; walls are the env's colliders
 (``env.walls``, oriented boxes), particles coloured in the pouring box / in the target / spilled (the
 env's own tests, ``env.water_in_boxes``); the title has the policy step and the metrics. ``--out`` ending in
 .mp4 needs imageio-ffmpeg. ``--still`` also writes one frame as PNG (``--still_step``; default mid-pour:
 the first frame with < 70% of the water left in the pouring box).
+
+``--optimized=DIR`` replays, open loop, the action sequence of one iterate (``--iterate``; 0 = the start, -1 =
+the last) of one configuration (``--config``, its row in the record) that ``experiments.optimize_pour`` wrote
+into DIR, on that record's env and validation configuration, instead of running the demonstrator.
 """
 
 from __future__ import annotations
@@ -17,7 +23,11 @@ from __future__ import annotations
 import os
 import time
 
+import json
+from pathlib import Path
+
 import jax
+import jax.numpy as jnp
 import numpy as np
 from absl import app, flags
 
@@ -38,11 +48,48 @@ def choose_still(rec: dict) -> int:
   return int(started[0]) if started.size else rec["pos"].shape[0] - 1
 
 
+def optimized_episode(directory: str, config: int, iterate: int):
+  """(env, params, (act, init), title, num_steps) replaying one iterate of an ``experiments.optimize_pour`` record.
+
+  The record's env (its overrides of the env defaults) and the configuration's validation seed rebuild the
+  configuration as the optimiser sampled it; the policy plays the iterate's actions in order, open loop.
+  """
+  from dense6d_jax.data import collect, dataset  # only this path needs the data package
+  d = Path(directory)
+  if not (d / "record.json").is_file() or not (d / "actions.npz").is_file():
+    raise ValueError(f"--optimized: {d} holds no record.json + actions.npz of experiments.optimize_pour")
+  rec = json.loads((d / "record.json").read_text())
+  actions = np.load(d / "actions.npz")["actions"]  # (K + 1, B, T, 6)
+  seeds = rec["validation_seeds"]
+  if not 0 <= config < len(seeds):
+    raise ValueError(f"--config must be in [0, {len(seeds)}) for {d}, got {config}")
+  if not -actions.shape[0] <= iterate < actions.shape[0]:
+    raise ValueError(f"--iterate must be in [{-actions.shape[0]}, {actions.shape[0]}) for {d}, got {iterate}")
+  if actions.shape[1] != len(seeds):
+    raise ValueError(f"--optimized: {d} holds {actions.shape[1]} sequences for {len(seeds)} configurations "
+                     "(several starts or learning rates): render one start's record")
+  env_kw = {k: tuple(v) if isinstance(v, list) else v for k, v in rec["env"].items()}
+  env = envs.make("pour_water", **env_kw)
+  flat = collect.sample_configurations(env, np.asarray(seeds[config:config + 1], np.int32))
+  params = jax.tree.map(lambda x: x[0], dataset.unflatten_params(env, flat, "the record's configuration"))
+  seq = jnp.asarray(actions[iterate, config])
+  k = iterate % actions.shape[0]
+
+  def act(state, t):
+    return seq[jnp.minimum(t, seq.shape[0] - 1)], t + 1
+
+  kind = "start" if k == 0 else "optimised"
+  title = f"{kind} (record {d.name}, iterate {k}/{actions.shape[0] - 1}), validation seed {seeds[config]}"
+  return env, params, (act, lambda state: jnp.zeros((), jnp.int32)), title, seq.shape[0]
+
+
 def render(out: str, *, particles: str = "full", seed: int = 0, steps: int | None = None, stride: int = 1,
            fps: float = 10.0, still: str | None = None, still_step: int | None = None,
            frames_dir: str | None = None, npz: str | None = None, env_overrides: dict | None = None,
-           camera: bool = False, log=print) -> dict:
-  """Run the demonstrator on the config sampled from ``seed`` and write the animation (and still).
+           camera: bool = False, optimized: str | None = None, config: int = 0, iterate: int = -1,
+           log=print) -> dict:
+  """Run the demonstrator on the config sampled from ``seed`` (or, with ``optimized``, replay an optimiser's
+  iterate: ``optimized_episode``) and write the animation (and still).
 
   Returns a summary dict: frames drawn, final metrics, record / draw seconds, the still frame's step,
   and ``recording`` (the ``viz.record_pour`` arrays).
@@ -55,10 +102,15 @@ def render(out: str, *, particles: str = "full", seed: int = 0, steps: int | Non
     raise ValueError(f"--out must end in .gif or .mp4, got {out!r}")
   if still is not None and not still.lower().endswith(".png"):
     raise ValueError(f"--still must end in .png, got {still!r}")
-  env = envs.make("pour_water", **{**PARTICLES[particles], **(env_overrides or {})})
-  params = env.sample_params(jax.random.key(seed))
+  policy = None
+  if optimized:
+    env, params, policy, title, length = optimized_episode(optimized, config, iterate)
+    steps = length if steps is None else min(int(steps), length)
+  else:
+    env = envs.make("pour_water", **{**PARTICLES[particles], **(env_overrides or {})})
+    params = env.sample_params(jax.random.key(seed))
   t0 = time.perf_counter()
-  rec = viz.record_pour(env, params, steps)
+  rec = viz.record_pour(env, params, steps, policy=policy)
   t_rec = time.perf_counter() - t0
   n_valid = int(rec["valid"].sum())
   log(f"recorded {rec['pos'].shape[0] - 1} policy steps, {n_valid} particles, in {t_rec:.1f} s "
@@ -69,7 +121,7 @@ def render(out: str, *, particles: str = "full", seed: int = 0, steps: int | Non
     log(f"wrote {npz}")
   limits = viz.frame_limits(rec)
   cams = viz.camera_images(rec) if camera else None  # depth + segmentation beside the 3D view
-  title = f"pour_water seed {seed}, {n_valid} particles"
+  title = (title if optimized else f"pour_water seed {seed}") + f", {n_valid} particles"
   idx = list(range(0, rec["pos"].shape[0], stride))
   if idx[-1] != rec["pos"].shape[0] - 1:
     idx.append(rec["pos"].shape[0] - 1)
@@ -113,6 +165,11 @@ def define_flags(flag_values=None):
       "env": flags.DEFINE_string("env", "", "Env config overrides key=value,...", **fv),
       "camera": flags.DEFINE_boolean("camera", False, "Also draw the depth camera's depth and segmentation "
                                      "images (what observation='camera' sees).", **fv),
+      "optimized": flags.DEFINE_string("optimized", None, "Replay an iterate of experiments.optimize_pour's "
+                                       "record in this directory instead of the demonstrator.", **fv),
+      "config": flags.DEFINE_integer("config", 0, "With --optimized: the configuration (record row).", **fv),
+      "iterate": flags.DEFINE_integer("iterate", -1, "With --optimized: the iterate (0 = start, -1 = last).",
+                                      **fv),
   }
 
 
@@ -125,7 +182,8 @@ def main(argv, fl) -> None:
   render(fl["out"].value, particles=fl["particles"].value, seed=fl["seed"].value, steps=fl["steps"].value,
          stride=fl["stride"].value, fps=fl["fps"].value, still=fl["still"].value,
          still_step=fl["still_step"].value, frames_dir=fl["frames_dir"].value, npz=fl["npz"].value,
-         env_overrides=overrides, camera=fl["camera"].value)
+         env_overrides=overrides, camera=fl["camera"].value, optimized=fl["optimized"].value,
+         config=fl["config"].value, iterate=fl["iterate"].value)
 
 
 if __name__ == "__main__":

@@ -112,3 +112,45 @@ def test_bad_paths_and_presets_are_named(tmp_path):
     viz.write_gif(str(tmp_path / "x.gif"), [])
   with pytest.raises(ValueError, match="not of the form key=value"):
     render.overrides_lib.parse("settle_steps")
+
+
+def _fake_optimizer_record(d, actions):
+  """A directory as experiments.optimize_pour writes it: record.json (env overrides, validation seeds) and
+  actions.npz (every iterate's actions, (K + 1, B, T, 6))."""
+  import json
+  d.mkdir(parents=True, exist_ok=True)
+  env = {**_TINY, "water_dim_range": list(_TINY["water_dim_range"])}
+  (d / "record.json").write_text(json.dumps({"env": env, "validation_seeds": [3000000 + i
+                                                                              for i in range(actions.shape[1])]}))
+  np.savez_compressed(d / "actions.npz", actions=actions)
+  return d
+
+
+def test_optimized_iterate_is_replayed_open_loop(tmp_path):
+  import jax
+  from dense6d_jax import envs
+  from dense6d_jax.data import collect, dataset
+  rng = np.random.default_rng(0)
+  acts = np.zeros((2, 1, 2, 6), np.float32)
+  acts[1, 0, :, 0] = [0.01, -0.004]   # iterate 1: +x then -x (m per policy step), small enough to be accepted
+  acts[1, 0, :, 2] = [0.006, 0.006]
+  d = _fake_optimizer_record(tmp_path / "opt", acts)
+  env, params, policy, title, steps = render.optimized_episode(str(d), config=0, iterate=-1)
+  assert steps == 2 and "iterate 1/1" in title and "3000000" in title
+  rec = viz.record_pour(env, params, steps, policy=policy)
+  # The same actions stepped one by one on the configuration sampled from the record's validation seed.
+  flat = collect.sample_configurations(env, np.asarray([3000000], np.int32))
+  p = jax.tree.map(lambda x: x[0], dataset.unflatten_params(env, flat, "test"))
+  state = env.reset_from_params(p)
+  pivots = [np.asarray(env.tool_pose(state)[0])]
+  for t in range(2):
+    state = env.step(state, acts[1, 0, t])
+    pivots.append(np.asarray(env.tool_pose(state)[0]))
+  np.testing.assert_allclose(rec["pivot"], np.stack(pivots), atol=1e-6)
+  assert abs(rec["pivot"][1, 0] - rec["pivot"][0, 0] - 0.01) < 1e-5  # the move was taken, not refused
+  with pytest.raises(ValueError, match="--config"):
+    render.optimized_episode(str(d), config=1, iterate=0)
+  with pytest.raises(ValueError, match="--iterate"):
+    render.optimized_episode(str(d), config=0, iterate=2)
+  with pytest.raises(ValueError, match="no record.json"):
+    render.optimized_episode(str(tmp_path / "absent"), config=0, iterate=0)
