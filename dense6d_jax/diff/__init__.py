@@ -9,10 +9,13 @@ surrogate of `performance` (BUILD_NOTES "Differentiable pouring").
 
 from dense6d_jax.diff.rollout import (action_bound, check_differentiable, clip_cotangent, pour_objective, replay,
                                       with_gradient)
+from dense6d_jax.diff.finetune import FinetuneConfig, finetune, policy_objective
+from dense6d_jax.diff.finetune import make_update as make_finetune_update
 from dense6d_jax.diff.starts import demonstrator_actions, tilt_in_place
 from dense6d_jax.diff.trajectory import (DIRECTIONS, TrajectoryConfig, best_iterate, from_unit, make_update, optimize,
                                          to_unit)
 
 __all__ = ["action_bound", "check_differentiable", "clip_cotangent", "pour_objective", "replay", "with_gradient",
            "DIRECTIONS", "TrajectoryConfig",
-           "best_iterate", "from_unit", "make_update", "optimize", "to_unit", "demonstrator_actions", "tilt_in_place"]
+           "best_iterate", "from_unit", "make_update", "optimize", "to_unit", "demonstrator_actions", "tilt_in_place",
+           "FinetuneConfig", "finetune", "make_finetune_update", "policy_objective"]
