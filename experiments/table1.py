@@ -70,8 +70,10 @@ def run(fl: dict, command: str) -> int:
     return 1
   seeds = fl["seeds"].value
   try:
+    # The first head first, so that --set head_options.* is checked against the heads it is meant for (each
+    # head's config below must accept them too), not against the preset's own head.
     base = config_lib.apply_overrides(config_lib.get_preset(fl["preset"].value),
-                                      [*fl["set"].value, f"num_seeds={seeds}"])
+                                      [f"head={heads[0]}", *fl["set"].value, f"num_seeds={seeds}"])
   except ValueError as e:
     print(f"error: {e}", file=sys.stderr)
     return 1

@@ -160,3 +160,14 @@ def test_a_twin_run_is_read_out_with_the_other_head():
   assert report.readout_summary(no_readout, "sfp_dense", "rp_dense") is None
   losses_only = {"head": "rp_dense", "seeds": [0], "train_loss": [0.1]}  # num_eval=0: no rollouts at all
   assert report.readout_summary(losses_only, "sfp_dense", "rp_dense")["train_loss"] == [0.1]
+
+
+def test_head_options_are_checked_against_the_heads_asked_for(tmp_path, capsys):
+  """`--heads=lwp_dense --set head_options.weighting=softmax` is a valid table (the preset's own head, RP-Dense,
+  has no such option); the same option for a head without it is refused, naming it."""
+  argv = ["--preset=test", "--seeds=1", f"--workdir={tmp_path}/none", f"--results={tmp_path}/res", "--assemble"]
+  assert table1.main(argv + ["--heads=lwp_dense", "--set=head_options.weighting=softmax"]) == 1
+  err = capsys.readouterr().err
+  assert "no head has finished" in err and "unknown option" not in err
+  assert table1.main(argv + ["--heads=rp_dense", "--set=head_options.weighting=softmax"]) == 1
+  assert "unknown option(s) ['weighting']" in capsys.readouterr().err
