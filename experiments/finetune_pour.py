@@ -107,6 +107,7 @@ def run(fl) -> int:
   out = Path(fl["out"].value or Path(wd) / "finetune")
   out.mkdir(parents=True, exist_ok=True)
   per_seed = []
+  compiled = None  # one compile for every seed: the same program, other parameters
   t_all = time.perf_counter()
   for s in seeds:
     pol = first if s == 0 else train.load_policy(wd, s)
@@ -116,7 +117,8 @@ def run(fl) -> int:
     print(f"[seed {pol.seed}] validation before: success {np.mean(before['success']):.2f}, performance "
           f"{np.mean(before['performance']):.3f} ({num_val} configurations, {t_eval:.0f} s incl. compile)", flush=True)
     res = diff.finetune(env, policy_fn, pol.variables, train_states, steps, ft, jax.random.fold_in(key, 1 + s),
-                        log=lambda m: print(m, flush=True))
+                        log=lambda m: print(m, flush=True), compiled=compiled)
+    compiled = res["compiled"]
     after = jax.device_get(eval_fn(res["variables"], key))
     b, a = np.asarray(before["success"], bool), np.asarray(after["success"], bool)
     row = {"seed_index": s, "seed": pol.seed, "epoch": pol.epoch,

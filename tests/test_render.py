@@ -126,6 +126,7 @@ def _fake_optimizer_record(d, actions):
   return d
 
 
+@pytest.mark.slow
 def test_optimized_iterate_is_replayed_open_loop(tmp_path):
   import jax
   from dense6d_jax import envs
@@ -148,9 +149,17 @@ def test_optimized_iterate_is_replayed_open_loop(tmp_path):
     pivots.append(np.asarray(env.tool_pose(state)[0]))
   np.testing.assert_allclose(rec["pivot"], np.stack(pivots), atol=1e-6)
   assert abs(rec["pivot"][1, 0] - rec["pivot"][0, 0] - 0.01) < 1e-5  # the move was taken, not refused
+
+
+def test_a_bad_optimized_record_or_index_is_named(tmp_path):
+  d = _fake_optimizer_record(tmp_path / "opt", np.zeros((2, 1, 2, 6), np.float32))
   with pytest.raises(ValueError, match="--config"):
     render.optimized_episode(str(d), config=1, iterate=0)
   with pytest.raises(ValueError, match="--iterate"):
     render.optimized_episode(str(d), config=0, iterate=2)
   with pytest.raises(ValueError, match="no record.json"):
     render.optimized_episode(str(tmp_path / "absent"), config=0, iterate=0)
+  two = _fake_optimizer_record(tmp_path / "two", np.zeros((2, 3, 2, 6), np.float32))
+  (two / "record.json").write_text('{"env": {}, "validation_seeds": [1, 2]}')
+  with pytest.raises(ValueError, match="several starts"):
+    render.optimized_episode(str(two), config=0, iterate=0)

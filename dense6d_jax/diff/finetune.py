@@ -35,7 +35,7 @@ class FinetuneConfig:
   clipped to this global norm before Adam (0 = none). checkpoint: rematerialise each policy step."""
   iterations: int = 4
   batch: int = 4
-  learning_rate: float = 1e-5
+  learning_rate: float = 1e-4  # the paper's behaviour-cloning learning rate; not tuned
   temperature: float = surrogate.DEFAULT_TEMPERATURE
   spill_weight: float = 0.0
   max_cotangent: float = 1.0
@@ -105,10 +105,12 @@ def make_update(env, policy_fn, num_steps: int, config: FinetuneConfig):
 
 
 def finetune(env, policy_fn, variables, train_states0, num_steps: int, config: FinetuneConfig, key: jax.Array,
-             log: Callable[[str], None] | None = print) -> dict:
+             log: Callable[[str], None] | None = print, compiled=None) -> dict:
   """Fine-tunes ``variables`` on the batched reset states ``train_states0`` (leading dim M >= config.batch):
   iteration i takes the configurations i*B .. i*B+B-1 (mod M). Returns {"variables": the fine-tuned ones,
-  "history": {name: (iterations, B) or (iterations,)}, "compile_s", "run_s"}."""
+  "history": {name: (iterations, B) or (iterations,)}, "compile_s", "run_s", "compiled"}. ``compiled``: the
+  "compiled" of an earlier call with the same env, policy_fn, num_steps, config and shapes (e.g. another seed's
+  parameters), to skip the compile (0 s then)."""
   config.validate()
   m = jax.tree.leaves(train_states0)[0].shape[0]
   if m < config.batch:
@@ -118,7 +120,8 @@ def finetune(env, policy_fn, variables, train_states0, num_steps: int, config: F
   step = jax.jit(update)
   take = lambda i: jax.tree.map(lambda x: x[(np.arange(config.batch) + i * config.batch) % m], train_states0)
   t0 = time.perf_counter()
-  compiled = step.lower(variables, opt_state, take(0), jax.random.split(key, config.batch)).compile()
+  if compiled is None:
+    compiled = step.lower(variables, opt_state, take(0), jax.random.split(key, config.batch)).compile()
   compile_s = time.perf_counter() - t0
   infos = []
   t0 = time.perf_counter()
@@ -133,4 +136,5 @@ def finetune(env, policy_fn, variables, train_states0, num_steps: int, config: F
           f"{'' if info['finite'] else ' (non-finite: skipped)'}, {time.perf_counter() - t0:.0f} s")
   history: dict[str, Any] = {k: np.stack([np.asarray(i[k]) for i in infos]) if infos else np.zeros((0,))
                              for k in ("objective", "performance", "spilled", "success", "grad_norm", "finite")}
-  return {"variables": variables, "history": history, "compile_s": compile_s, "run_s": time.perf_counter() - t0}
+  return {"variables": variables, "history": history, "compile_s": compile_s, "run_s": time.perf_counter() - t0,
+          "compiled": compiled}
