@@ -1,9 +1,10 @@
 """Command-line helpers shared by the entry points (experiments/, benchmarks/, tools/): absl flags parsed
-into fresh FlagValues, the command that reproduces a run, compiler options."""
+into fresh FlagValues, the command that reproduces a run and the commit it ran, compiler options."""
 
 from __future__ import annotations
 
 import shlex
+import subprocess
 import sys
 from collections.abc import Sequence
 
@@ -19,6 +20,16 @@ def compiler_options(items: Sequence[str]) -> tuple[tuple[str, object], ...]:
     return tuple(overrides.parse(list(items)).items())
   except ValueError as e:
     raise ValueError(f"--compiler_option: {e}") from None
+
+
+def git_commit() -> str:
+  """The short hash of the checkout's HEAD (the code a record was made with), or "unknown" outside git. Call
+  it when the run starts: a commit made while it runs is not the code it ran."""
+  try:
+    return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                          check=True).stdout.strip()
+  except (OSError, subprocess.CalledProcessError):
+    return "unknown"
 
 
 def command_line(module: str, fl: dict, repeatable: Sequence[str] = ()) -> str:

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import datetime
 import json
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -55,20 +54,12 @@ def define_flags(fv: flags.FlagValues) -> dict:
   }
 
 
-def _commit() -> str:
-  try:
-    return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                          check=True).stdout.strip()
-  except (OSError, subprocess.CalledProcessError):
-    return "unknown"
-
-
 def _take(tree, n):
   return jax.tree.map(lambda x: x[:n], tree)
 
 
 def run(fl) -> int:
-  commit = _commit()  # the code that runs
+  commit = cli.git_commit()  # the code that runs
   wd = fl["workdir"].value
   if not wd or not (Path(wd) / "config.json").is_file():
     print(f"error: --workdir: {wd!r} is no training run's work directory (no config.json)", file=sys.stderr)

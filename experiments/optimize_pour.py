@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import datetime
 import json
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -61,14 +60,6 @@ def define_flags(fv: flags.FlagValues) -> dict:
   }
 
 
-def _commit() -> str:
-  try:
-    return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                          check=True).stdout.strip()
-  except (OSError, subprocess.CalledProcessError):
-    return "unknown"
-
-
 def run(fl) -> int:
   for s in fl["starts"].value:
     if s not in STARTS:
@@ -82,7 +73,7 @@ def run(fl) -> int:
   if not lrs or min(lrs) <= 0:
     print(f"error: --learning_rate: give positive values, got {fl['learning_rate'].value}", file=sys.stderr)
     return 1
-  commit = _commit()  # the code that runs, not HEAD when the record is written
+  commit = cli.git_commit()  # the code that runs, not HEAD when the record is written
   cfg = train.get_preset(fl["preset"].value)
   # unroll_walls=False: bit-identical results, about half the CPU compile (BUILD_NOTES "Simulator").
   env_cfg = cfg.data.env.replace(unroll_walls=False, **overrides.parse(list(fl["set"].value)))

@@ -78,3 +78,9 @@ def test_bad_finetune_input_is_refused_before_any_compile():
   for field, bad in (("learning_rate", 0.0), ("batch", 0), ("max_grad_norm", -1.0)):
     with pytest.raises(ValueError, match=field):
       diff.FinetuneConfig(**{field: bad}).validate()
+
+
+def test_finetune_pour_names_a_missing_run(tmp_path, capsys):
+  from experiments import finetune_pour
+  assert finetune_pour.main([f"--workdir={tmp_path / 'none'}"]) == 1
+  assert "no training run's work directory" in capsys.readouterr().err
