@@ -151,7 +151,8 @@ def render(res: dict) -> str:
           f"{res['episodes_with_rejection']} episodes had a refused move")
   return "\n".join([head, "", "| fault | episodes with it | total (nan, overflow: sum; outside, below: max) |",
                     "|---|---|---|", *rows, "",
-                    *[f"episodes with {k}: {v}" for k, v in res.get("faulty_episodes", {}).items() if v], "PASS: no faults" if res["ok"] else "FAIL: faults above"])
+                    *[f"episodes with {k}: {v}" for k, v in res.get("faulty_episodes", {}).items() if v],
+                    "PASS: no faults" if res["ok"] else "FAIL: faults above"])
 
 
 def define_flags() -> dict:

@@ -20,10 +20,9 @@ into DIR, on that record's env and validation configuration, instead of running 
 
 from __future__ import annotations
 
+import json
 import os
 import time
-
-import json
 from pathlib import Path
 
 import jax

@@ -7,7 +7,7 @@
 # Parts:
 #   build   starts building torch_cluster (ToolFlowNet's fps / radius / knn CUDA ops) from the carried sdist
 #           .srcpkg/torch_cluster-*.tar.gz in the background (setsid: it outlives this call on a warm machine),
-#           sm_90 only, MAX_JOBS=${TC_JOBS:-16}; its log (it took > 24 min at 8 jobs, nice 19: start it first) goes to /tmp/tc/build.log
+#           sm_90 only, MAX_JOBS=${TC_JOBS:-16}; its log (it took > 25 min at 8 jobs, nice 19: start it first) goes to /tmp/tc/build.log
 #   robust  benchmarks.robustness: 10,000 episodes of random bounded actions, default env (4000 slots)
 #   sim     benchmarks.bench_sim at 25 and 1024 envs x 864 particles, twice with one persistent compilation cache
 #           (/tmp/jc_sim): the first compiles cold and fills it, the second reads it (compile times both)

@@ -56,9 +56,7 @@ def policy_objective(env, policy_fn, variables, state0, key: jax.Array, num_step
   """(surrogate of the final state (), aux) of one closed-loop episode from ``state0`` with ``policy_fn(variables,
   env_state, key) -> action (6,)`` in the loop (`evaluate.make_policy_fn`), the observation held fixed (module
   docstring). aux: {"final": the env's real final metrics, "smooth": the surrogate's parts}."""
-  step = env.step
-  if config.max_cotangent:
-    step = (lambda f: lambda st, a: f(rollout_lib.clip_cotangent(st, jnp.float32(config.max_cotangent)), a))(step)
+  step = rollout_lib.clipped_step(env, config.max_cotangent)
 
   def policy_step(variables, st, k):
     action = policy_fn(variables, jax.lax.stop_gradient(st), k)  # the cloud is a constant input

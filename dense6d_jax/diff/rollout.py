@@ -85,6 +85,14 @@ def action_bound(env) -> np.ndarray:
   return bound * mask
 
 
+def clipped_step(env, max_cotangent: float):
+  """``env.step`` with the cotangent of the state entering it clipped to global norm ``max_cotangent``
+  (`clip_cotangent`; 0 = ``env.step`` itself): the per-policy-step remedy of `replay` and `diff.finetune`."""
+  if not max_cotangent:
+    return env.step
+  return lambda st, a: env.step(clip_cotangent(st, jnp.float32(max_cotangent)), a)
+
+
 def replay(env, state, actions: jax.Array, *, checkpoint: bool = True, max_cotangent: float = 0.0,
            num_active: Any = None):
   """Run ``actions`` (T, 6) from ``state``: (final_state, metrics dict of (T,) arrays).
@@ -95,9 +103,7 @@ def replay(env, state, actions: jax.Array, *, checkpoint: bool = True, max_cotan
   num_active: None, or a () int (traced is fine): only the first ``num_active`` steps run, the rest keep the
     state (one compiled program for every horizon <= T).
   """
-  step = env.step
-  if max_cotangent:
-    step = (lambda f: lambda st, a: f(clip_cotangent(st, jnp.float32(max_cotangent)), a))(step)
+  step = clipped_step(env, max_cotangent)
   if checkpoint:
     step = jax.checkpoint(step)
   if num_active is not None:
