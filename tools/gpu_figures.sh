@@ -5,9 +5,9 @@
 #   device run:  PARTS="build robust sim camera" bash tools/gpu_figures.sh     (carry: carry/site.tar.xz, .srcpkg)
 #                PARTS="train torch grad" bash tools/gpu_figures.sh           (same carry)
 # Parts:
-#   build   starts building torch_cluster (ToolFlowNet's fps / radius / knn CUDA ops) from the carried sdist
-#           .srcpkg/torch_cluster-*.tar.gz in the background (setsid: it outlives this call on a warm machine),
-#           sm_90 only, MAX_JOBS=${TC_JOBS:-16}; its log (it took > 25 min at 8 jobs, nice 19: start it first) goes to /tmp/tc/build.log
+#   build   starts tools/build_torch_cluster.sh (torch_cluster, ToolFlowNet's fps / radius / knn CUDA ops, from
+#           the carried sdist .srcpkg/torch_cluster-*.tar.gz, its 9 ops compiled in parallel) in the background
+#           (setsid: it outlives this call on a warm machine); log in /tmp/tc/build.log
 #   robust  benchmarks.robustness: 10,000 episodes of random bounded actions, default env (4000 slots)
 #   sim     benchmarks.bench_sim at 25 and 1024 envs x 864 particles, twice with one persistent compilation cache
 #           (/tmp/jc_sim): the first compiles cold and fills it, the second reads it (compile times both)
@@ -30,9 +30,8 @@ if has build; then
     echo "[build] a built wheel is carried: no build"
   elif [ ! -f /tmp/tc/started ]; then
     touch /tmp/tc/started
-    setsid nohup nice -n ${TC_NICE:-0} env MAX_JOBS=${TC_JOBS:-16} TORCH_CUDA_ARCH_LIST=9.0 FORCE_CUDA=1 \
-      bash -c 't0=$SECONDS; python3 -m pip wheel --no-build-isolation --no-deps --no-cache-dir .srcpkg/torch_cluster-*.tar.gz -w /tmp/tc/wheel; echo "build rc=$? after $((SECONDS - t0))s"' \
-      > /tmp/tc/build.log 2>&1 < /dev/null &
+    setsid nohup nice -n ${TC_NICE:-0} bash tools/build_torch_cluster.sh $(ls .srcpkg/torch_cluster-*.tar.gz | head -1) \
+      /tmp/tc/wheel ${TC_JOBS:-9} > /tmp/tc/build.log 2>&1 < /dev/null &
     echo "[build] started in the background"
   else
     echo "[build] already started on this machine"
