@@ -23,6 +23,13 @@ finished are listed under the table with the epoch they reached. The hardware li
 runs were trained on. A head with no run of its own is taken from its readout twin's runs when their final
 evaluations hold it (`heads.readout_twins`, config `eval_twins`, on in the paper preset): SFP-Dense trains
 with RP-Dense's loss, so its row is the RP-Dense networks read out at point 0, paired by construction.
+
+  python -m experiments.table1 --preset=quick --assemble --workdir=runs/table1_quick \
+      --variant=runs/table1_quick_rp_tool:rp_dense,sfp_dense --variant=runs/table1_quick_lwp_softmax:lwp_dense
+
+`--variant=ROOT:HEADS` adds the finished runs of another config under ROOT (their own stored config, shared by
+its runs) as rows labelled with the fields in which it differs from the table's (`report.variant_label`), with
+their reading, and paired against the table's RP-Dense configuration by configuration.
 """
 
 from __future__ import annotations
@@ -52,6 +59,9 @@ def define_flags(flag_values=None) -> dict:
       "assemble": flags.DEFINE_bool("assemble", False, "Train nothing: tabulate the finished runs under "
                                     "--workdir (one vmapped job per head, or one work directory per seed: <head>, "
                                     "<head>_s1, ...).", **fv),
+      "variant": flags.DEFINE_multi_string("variant", [], "With --assemble: ROOT:HEAD[,HEAD...], the finished "
+                                           "runs of another config under ROOT as labelled rows beside the table's "
+                                           "(named by the fields they change; repeatable).", **fv),
   }
 
 
@@ -82,9 +92,32 @@ def run(fl: dict, command: str) -> int:
   config_line = report.config_line(base)
   results = Path(fl["results"].value or f"results/table1/{fl['preset'].value}")
   summaries = {}
+  variants = []
+  for spec in fl["variant"].value:
+    v_root, _, v_heads = spec.rpartition(":")
+    v_heads = [h.strip() for h in v_heads.split(",") if h.strip()]
+    bad = [h for h in v_heads if h not in report.PAPER]
+    if not v_root or not v_heads or bad:
+      print(f"error: --variant={spec!r}: want ROOT:HEAD[,HEAD...] with heads among {', '.join(report.PAPER)}",
+            file=sys.stderr)
+      return 1
+    variants.append((Path(v_root), v_heads))
+  if variants and not fl["assemble"].value:
+    print("error: --variant tabulates finished runs: it needs --assemble", file=sys.stderr)
+    return 1
   if fl["assemble"].value:
+    seed_list = list(range(base.seed, base.seed + seeds))
     try:
-      summaries, pending, trained_on = report.assemble(root, heads, list(range(base.seed, base.seed + seeds)), base)
+      summaries, pending, trained_on = report.assemble(root, heads, seed_list, base)
+      variant_lines = []
+      for v_root, v_heads in variants:
+        rows, v_pending, v_hw = report.assemble_variant(v_root, v_heads, seed_list, base)
+        summaries.update(rows)
+        pending = [*pending, *v_pending]
+        if rows:
+          label = next(iter(rows.values()))["variant"]
+          variant_lines.append(f"{label} ({v_root}; trained on {', '.join(v_hw['devices'])}, jax {v_hw['jax']}, "
+                               f"demos sha256 {str(v_hw['dataset_sha256'])[:16]}...)")
     except ValueError as e:
       print(f"error: {e}", file=sys.stderr)
       return 1
@@ -97,6 +130,8 @@ def run(fl: dict, command: str) -> int:
                "summary.json)", "cpu_count": hw["cpu_count"]}
     config_line += (f"; trained on {', '.join(trained_on['devices'])} (jax {trained_on['jax']}), demos sha256 "
                     f"{str(trained_on['dataset_sha256'])[:16]}... for every run; tabulated from {root}")
+    if variant_lines:
+      config_line += "; labelled variant rows, this config but for: " + "; ".join(variant_lines)
     atomic.write_text(results / "table1.md", report.render_table(summaries, command, hw_line, config_line, pending))
     report.plot_fig4(summaries, results / "fig4.png", report.fig_caption(command, hw_line, base))
     print(f"wrote {results / 'table1.md'} and {results / 'fig4.png'} ({len(summaries)}/{len(heads)} methods)",

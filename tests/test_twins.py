@@ -146,3 +146,41 @@ def test_assemble_takes_sfp_dense_from_the_rp_dense_runs(tmp_path):
   _record(other, "sfp_dense", dataclasses.replace(base, head="sfp_dense"), [0], 0.5)
   summaries, pending, _ = report.assemble(other, ["sfp_dense"], [0], base)
   assert not pending and summaries["sfp_dense"]["success"] == [0.5] and "readout_of" not in summaries["sfp_dense"]
+
+
+def test_a_variant_is_tabulated_beside_the_table_labelled_and_paired(tmp_path, capsys):
+  """`assemble_variant`: another config's runs as rows named by the fields they change, read out with their
+  twin too, paired against the table's RP-Dense; `experiments.table1 --variant` refuses a bad spec and a
+  variant without --assemble."""
+  base = config_lib.get_preset("test")
+  _record(tmp_path / "main", "rp_dense", dataclasses.replace(base, head="rp_dense", num_seeds=2), [0, 1], 1.0, 0.0)
+  tool = config_lib.apply_overrides(base, ["head=rp_dense", "head_options.dense_points=tool", "num_seeds=2"])
+  _record(tmp_path / "tool", "rp_dense", tool, [0, 1], 0.5, 0.25)
+  assert report.variant_label(tool, base) == ["head_options.dense_points=tool"]
+  with pytest.raises(ValueError, match="the table's own config"):
+    report.variant_label(dataclasses.replace(base, head="flow"), base)
+  rows, pending, _ = report.assemble_variant(tmp_path / "tool", ["rp_dense", "sfp_dense"], [0, 1], base)
+  assert not pending and sorted(rows) == ["rp_dense [head_options.dense_points=tool]",
+                                          "sfp_dense [head_options.dense_points=tool]"]
+  rp_v = rows["rp_dense [head_options.dense_points=tool]"]
+  assert rp_v["head"] == "rp_dense" and rp_v["success"] == [0.5, 0.5] and rp_v["reading"] == "ours: dense_points=tool, fps_start=fixed, dof=3"
+  assert rows["sfp_dense [head_options.dense_points=tool]"]["success"] == [0.25, 0.25]
+  summaries, _, _ = report.assemble(tmp_path / "main", ["rp_dense"], [0, 1], base)
+  md = report.render_table({**summaries, **rows}, "cmd", {"devices": ["cpu"], "backend": "cpu", "num_devices": 1,
+                                                          "cpu": "x", "cpu_count": 2, "jax": "x"}, "cfg")
+  assert "| RP-Dense [head_options.dense_points=tool] | ours: dense_points=tool, fps_start=fixed, dof=3 |" in md
+  # Paired against the table's own RP-Dense (success 1 on every configuration): 0.5 - 1 and 0.25 - 1.
+  assert "| RP-Dense [head_options.dense_points=tool] | `1111` | -0.50 ± 0.00 |" in md
+  assert "| SFP-Dense [head_options.dense_points=tool] | `0000` | -0.75 ± 0.00 |" in md  # its twin readout
+  assert md.count("was not trained apart") == 0  # the main table has no SFP-Dense row here
+
+  from experiments import table1
+  argv = ["--preset=test", "--seeds=2", f"--workdir={tmp_path}/main", f"--results={tmp_path}/res", "--heads=rp_dense"]
+  assert table1.main(argv + [f"--variant={tmp_path}/tool:rp_dense"]) == 1
+  assert "needs --assemble" in capsys.readouterr().err
+  assert table1.main(argv + ["--assemble", f"--variant={tmp_path}/tool"]) == 1
+  assert "want ROOT:HEAD" in capsys.readouterr().err
+  assert table1.main(argv + ["--assemble", f"--variant={tmp_path}/tool:rp_dense,sfp_dense"]) == 0
+  out = (tmp_path / "res" / "table1.md").read_text()
+  assert "| SFP-Dense [head_options.dense_points=tool] |" in out and "labelled variant rows" in out
+  assert (tmp_path / "res" / "fig4.png").read_bytes()[:4] == b"\x89PNG"

@@ -7,7 +7,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from dense6d_jax import heads as heads_lib
@@ -127,3 +127,47 @@ def assemble(root: Path, heads: Sequence[str], seeds: Sequence[int], base) -> tu
               "num_devices": 1, "jax": "/".join(sorted(jaxes)) or "?",
               "dataset_sha256": next(iter(datasets), None)}
   return summaries, pending, hardware
+
+
+def variant_label(config, base) -> list[str]:
+  """The config fields (dotted, `name=value`) in which a variant's run differs from the table's `base`, besides
+  head, seeds and the resumable fields: ["head_options.dense_points=tool"], ["data.observation=camera"], ..."""
+  same = dataclasses.replace(config, seed=base.seed, num_seeds=base.num_seeds)
+  diffs = config_lib.diff(same, dataclasses.replace(base, head=config.head))
+  if not diffs:
+    raise ValueError("a variant's runs have the table's own config: tabulate them as its rows, not as a variant")
+  parts = []
+  for k, (a, b) in sorted(diffs.items()):
+    if isinstance(a, Mapping) and isinstance(b, Mapping):  # backbone_overrides, head_options: the keys that differ
+      parts += [f"{k}.{sub}={a.get(sub)}" for sub in sorted(set(a) | set(b)) if a.get(sub) != b.get(sub)]
+    else:
+      parts.append(f"{k}={a}")
+  return parts
+
+
+def assemble_variant(root: Path, heads: Sequence[str], seeds: Sequence[int], base) -> tuple[dict, list[str], dict]:
+  """A variant's rows beside the table's: (summaries keyed "<head> [<label>]", pending lines, training hardware)
+  of the finished runs of `heads` under `root`, whose config is read from the runs themselves (they must share it
+  up to head and seeds, as in `assemble`). Each row keeps its `head`, names its reading (`report.reading`) and
+  its `variant` label (`variant_label` against the table's `base`), so it is shown and paired against the
+  table's RP-Dense as a labelled row."""
+  cfg = None
+  for head in heads:
+    for other in (head, *heads_lib.readout_twins(head)):
+      found = find_seed_runs(root, other, seeds)
+      if found:
+        cfg = ckpt_lib.read_config(next(iter(found.values()))[0])
+        break
+    if cfg is not None:
+      break
+  if cfg is None:
+    return {}, [f"variant {root}: no run of {', '.join(heads)} with seeds {list(seeds)}"], {}
+  parts = variant_label(cfg, base)
+  label = ", ".join(parts)
+  summaries, pending, hardware = assemble(root, heads, seeds, cfg)
+  rows = {}
+  for head, s in summaries.items():
+    rows[f"{head} [{label}]"] = {**s, "head": head, "variant": label, "variant_parts": parts,
+                                 "variant_root": str(root),
+                                 "reading": reading.reading(dataclasses.replace(cfg, head=head))}
+  return rows, [f"{line} [variant {label}]" for line in pending], hardware

@@ -11,7 +11,7 @@ import matplotlib.pyplot as plt  # pylint: disable=g-import-not-at-top,wrong-imp
 import numpy as np
 
 from dense6d_jax import atomic
-from dense6d_jax.report.table import PAPER, mean_se
+from dense6d_jax.report.table import PAPER, display_name, mean_se
 
 
 def plot_fig4(summaries: dict[str, dict], path: Path, caption: str = "") -> None:
@@ -21,11 +21,15 @@ def plot_fig4(summaries: dict[str, dict], path: Path, caption: str = "") -> None
   heads = list(summaries)
   x = np.arange(len(heads))
   ours = [mean_se(summaries[h].get("success", [0.0])) for h in heads]  # no rollouts (num_eval=0): 0
-  fig, ax = plt.subplots(figsize=(7, 4.2 if caption else 3.6), dpi=120)
+  fig, ax = plt.subplots(figsize=(max(7.0, 1.3 * len(heads)), 4.2 if caption else 3.6), dpi=120)
   ax.bar(x - 0.2, [m for m, _ in ours], 0.4, yerr=[0 if not np.isfinite(se) else se for _, se in ours],
          capsize=3, label="ours (mean ± SE over seeds)", color="tab:blue")
-  ax.bar(x + 0.2, [PAPER[h][3] for h in heads], 0.4, label="seed paper (Table I)", color="tab:gray")
-  ax.set_xticks(x, [PAPER[h][0] for h in heads])
+  ax.bar(x + 0.2, [PAPER[summaries[h].get("head", h)][3] for h in heads], 0.4, label="seed paper (Table I)",
+         color="tab:gray")
+  short = lambda parts: "\n".join(p.split("=", 1)[0].split(".")[-1] + "=" + p.split("=", 1)[1] for p in parts)
+  names = [PAPER[summaries[h].get("head", h)][0] + (f"\n{short(summaries[h]['variant_parts'])}"
+                                                   if summaries[h].get("variant_parts") else "") for h in heads]
+  ax.set_xticks(x, names, fontsize=7 if any("\n" in n for n in names) else None)
   ax.set_ylabel("success rate")
   ax.set_ylim(0, 1)
   ax.legend(loc="upper right", fontsize=8)

@@ -21,6 +21,12 @@ PAPER = {
 COLUMNS = ("train_loss", "test_loss", "success", "performance")
 
 
+def display_name(key: str, summary: dict) -> str:
+  """A row's method name: the paper's name of its head, with a variant's label (`assemble_variant`) after it."""
+  name = PAPER[summary.get("head", key)][0]
+  return f"{name} [{summary['variant']}]" if summary.get("variant") else name
+
+
 def mean_se(values) -> tuple[float, float]:
   """Mean and standard error (sample std / sqrt(n); NaN for one value)."""
   v = np.asarray(values, np.float64)
@@ -62,8 +68,8 @@ def render_table(summaries: dict[str, dict], command: str, hardware: dict, confi
       "|---|---|---|---|---|---|---|---|---|---|---|",
   ]
   for key, s in summaries.items():
-    head = s.get("head", key)
-    name, *paper = PAPER[head]
+    _, *paper = PAPER[s.get("head", key)]
+    name = display_name(key, s)
     ours = [s.get("reading", "?"), _cell(s["train_loss"], 4), _cell(s["test_loss"], 4),
             _cell(s.get("validation", {}).get("success"), 2), _cell(s.get("success"), 2),
             _cell(s.get("performance"), 2)]
@@ -71,9 +77,9 @@ def render_table(summaries: dict[str, dict], command: str, hardware: dict, confi
   seeds = {h: s["seeds"] for h, s in summaries.items()}
   lines += ["", f"Seeds per method: {seeds}. Epoch of the evaluated checkpoint: "
             f"{ {h: s['epoch'] for h, s in summaries.items()} }.", ""]
-  for head, s in summaries.items():
-    if s.get("readout_of"):
-      src = PAPER[s["readout_of"]][0]
+  for key, s in summaries.items():
+    if s.get("readout_of") and not s.get("variant"):
+      head, src = s.get("head", key), PAPER[s["readout_of"]][0]
       lines += [f"{PAPER[head][0]} was not trained apart: it is the {src} networks (same seeds) read out with "
                 f"{PAPER[head][0]}'s test-time point. The two train with the same loss (the seed paper: \"the "
                 f"training loss is the same as Equation 2\"), so a {PAPER[head][0]} run is a {src} run; its "
@@ -97,8 +103,9 @@ def per_config_lines(summaries: dict[str, dict]) -> list[str]:
   if not succ:
     return []
   ref = "rp_dense" if "rp_dense" in succ else next(iter(succ))
+  ref_name = display_name(ref, summaries[ref])
   rows = []
-  for head, sc in succ.items():  # sc: (seeds, configurations)
+  for head, sc in succ.items():  # sc: (seeds, configurations); head: the row's key
     pc = summaries[head]["per_config"]
     counts = "".join(str(int(c)) if c < 10 else "+" for c in np.round(sc.sum(0)).astype(int))
     if head == ref:
@@ -112,14 +119,14 @@ def per_config_lines(summaries: dict[str, dict]) -> list[str]:
     extra = ", ".join(f"{k} {float(np.mean(pc[k])):.3f}" for k in ("spilled", "in_tool", "rejected", "nan_action")
                       if k in pc)
     extra += failure_kinds(pc)
-    rows.append(f"| {PAPER[head][0]} | `{counts}` | {paired} | {extra} |")
+    rows.append(f"| {display_name(head, summaries[head])} | `{counts}` | {paired} | {extra} |")
   return ["Per held-out configuration (digit i: how many seeds succeeded on configuration i; the success "
-          f"difference to {PAPER[ref][0]} paired over the same configurations, ± its standard error over "
+          f"difference to {ref_name} paired over the same configurations, ± its standard error over "
           "configurations; means of the final water fractions and of the rejection / non-finite-action flags; "
           "the failed episodes by kind: stuck = the last move was rejected (the box pressed against the target "
           "box, the floor or the domain's edge), spilled = over a quarter of the water outside both boxes, "
           "under-poured = the rest, water left in the pouring box):",
-          "", f"| method | successes per configuration | success - {PAPER[ref][0]} (paired) | final state |",
+          "", f"| method | successes per configuration | success - {ref_name} (paired) | final state |",
           "|---|---|---|---|", *rows, ""]
 
 
