@@ -35,8 +35,9 @@ from absl import flags
 from dense6d_jax import geometry
 from dense6d_jax.data import dataset as dataset_lib
 from dense6d_jax.heads import dense as dense_heads
-from dense6d_jax.train import _inputs, load_policy
+from dense6d_jax.train import load_policy
 from experiments.cli import app_main, parse_flags
+from experiments.point_errors import network_outputs
 
 _CLASSES = ("tool", "target", "water")
 
@@ -107,17 +108,10 @@ def measure(workdir: str, split: str, num_samples: int, epoch: int | None) -> di
   head = policy.model.head
   if head.name != "lwp_dense":
     raise ValueError(f"{workdir}: head {head.name!r} is not lwp_dense")
-  ds = dataset_lib.load(policy.config.dataset_path())
-  data = ds.train if split == "train" else ds.test
-  m = len(data["points"])
-  idx = np.sort(np.random.default_rng(0).choice(m, size=min(num_samples, m), replace=False))
-  batch = {k: jnp.asarray(np.asarray(data[k])[idx], jnp.float32 if k != "mask" else bool)
-           for k in ("points", "classes", "mask", "action", "pivot")}
-  batch["indices"] = jax.tree.map(jnp.asarray, _inputs.precompute_indices(
-      policy.model, np.asarray(batch["points"]), np.asarray(batch["mask"])))
-  outputs, _ = policy.model.apply(policy.variables, batch, train=False)
+  outputs, batch = network_outputs(policy, split, num_samples)
   summary = summarize(weight_stats(head, outputs, batch))
-  return {"workdir": workdir, "epoch": policy.epoch, "seed": policy.seed, "split": split, "num_samples": len(idx),
+  return {"workdir": workdir, "epoch": policy.epoch, "seed": policy.seed, "split": split,
+          "num_samples": int(batch["points"].shape[0]),
           "head": {"mode": head.mode, "weighting": head.weighting, "dense_points": head.dense_points}, **summary}
 
 
