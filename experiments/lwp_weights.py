@@ -24,37 +24,22 @@ for a work directory that is not an lwp_dense run or holds no checkpoint.
 
 from __future__ import annotations
 
-import json
-import sys
-
 import jax
 import jax.numpy as jnp
 import numpy as np
-from absl import flags
 
 from dense6d_jax import geometry
-from dense6d_jax.data import dataset as dataset_lib
 from dense6d_jax.heads import dense as dense_heads
 from dense6d_jax.train import load_policy
-from experiments.cli import app_main, parse_flags
-from experiments.point_errors import network_outputs
+from experiments.cli import app_main, run_main
+from experiments.point_errors import network_outputs, observation_flags, run_measure
 
 _CLASSES = ("tool", "target", "water")
 
 
 def define_flags(flag_values=None) -> dict:
   """The CLI's flags, defined on ``flag_values`` (default absl's global FLAGS) only when called."""
-  fv = {"flag_values": flags.FLAGS if flag_values is None else flag_values}
-  out = {
-      "workdirs": flags.DEFINE_list("workdirs", None, "Comma-separated work directories of lwp_dense runs.", **fv),
-      "split": flags.DEFINE_enum("split", "train", ["train", "test"], "Dataset split of the observations.", **fv),
-      "num_samples": flags.DEFINE_integer("num_samples", 256, "Observations measured (a fixed random subset).",
-                                          lower_bound=1, **fv),
-      "epoch": flags.DEFINE_integer("epoch", None, "Checkpoint epoch (default: the latest).", **fv),
-      "out": flags.DEFINE_string("out", None, "Write the figures to this JSON file.", **fv),
-  }
-  flags.mark_flag_as_required("workdirs", **fv)
-  return out
+  return observation_flags(flag_values, "lwp_dense", "train")
 
 
 def weight_stats(head, outputs, batch) -> dict[str, np.ndarray]:
@@ -141,27 +126,12 @@ def render(rows: list[dict]) -> str:
 
 def run(fl: dict) -> int:
   """The measurement the parsed flags ask for; exit status 1 with the reason on stderr."""
-  from dense6d_jax.train.checkpoint import WorkdirError
-  try:
-    rows = [measure(w, fl["split"].value, fl["num_samples"].value, fl["epoch"].value) for w in fl["workdirs"].value]
-  except (ValueError, dataset_lib.DatasetError, WorkdirError, FileNotFoundError) as e:
-    print(f"error: {e}", file=sys.stderr)
-    return 1
-  print(render(rows))
-  if fl["out"].value:
-    with open(fl["out"].value, "w") as f:
-      json.dump(rows, f, indent=1)
-  return 0
+  return run_measure(fl, measure, render)
 
 
 def main(argv: list[str] | None = None) -> int:
   """``python -m experiments.lwp_weights`` with the flags in ``argv`` (without the program name)."""
-  try:
-    fl = parse_flags(define_flags, "experiments.lwp_weights", sys.argv[1:] if argv is None else argv)
-  except ValueError as e:
-    print(f"error: {e}", file=sys.stderr)
-    return 1
-  return run(fl)
+  return run_main(define_flags, "experiments.lwp_weights", run, argv)
 
 
 if __name__ == "__main__":

@@ -33,17 +33,19 @@ from dense6d_jax.data import dataset as dataset_lib
 from dense6d_jax.heads import _common
 from dense6d_jax.heads import dense as dense_heads
 from dense6d_jax.train import _inputs, load_policy
-from experiments.cli import app_main, parse_flags
+from experiments.cli import app_main, run_main
 
 HEADS = ("rp_dense", "sfp_dense", "sfp_single")
 
 
-def define_flags(flag_values=None) -> dict:
-  """The CLI's flags, defined on ``flag_values`` (default absl's global FLAGS) only when called."""
+def observation_flags(flag_values, runs: str, split: str) -> dict:
+  """The flags of a measurement over trained runs' network outputs (this one's and `lwp_weights`'): --workdirs
+  (of ``runs``), --split (default ``split``), --num_samples, --epoch, --out; defined on ``flag_values`` (None:
+  absl's global FLAGS)."""
   fv = {"flag_values": flags.FLAGS if flag_values is None else flag_values}
   out = {
-      "workdirs": flags.DEFINE_list("workdirs", None, "Comma-separated work directories of dense-head runs.", **fv),
-      "split": flags.DEFINE_enum("split", "test", ["train", "test"], "Dataset split of the observations.", **fv),
+      "workdirs": flags.DEFINE_list("workdirs", None, f"Comma-separated work directories of {runs} runs.", **fv),
+      "split": flags.DEFINE_enum("split", split, ["train", "test"], "Dataset split of the observations.", **fv),
       "num_samples": flags.DEFINE_integer("num_samples", 256, "Observations measured (a fixed random subset).",
                                           lower_bound=1, **fv),
       "epoch": flags.DEFINE_integer("epoch", None, "Checkpoint epoch (default: the latest).", **fv),
@@ -51,6 +53,29 @@ def define_flags(flag_values=None) -> dict:
   }
   flags.mark_flag_as_required("workdirs", **fv)
   return out
+
+
+def run_measure(fl: dict, measure, render, header: str = "") -> int:
+  """`measure(workdir, split, num_samples, epoch)` for every --workdirs entry, `render(rows)` printed (after
+  ``header``), the rows to --out as JSON; exit status 1 with the reason on stderr for a run it cannot read."""
+  from dense6d_jax.train.checkpoint import WorkdirError  # pylint: disable=g-import-not-at-top
+  try:
+    rows = [measure(w, fl["split"].value, fl["num_samples"].value, fl["epoch"].value) for w in fl["workdirs"].value]
+  except (ValueError, dataset_lib.DatasetError, WorkdirError, FileNotFoundError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 1
+  if header:
+    print(header)
+  print(render(rows))
+  if fl["out"].value:
+    with open(fl["out"].value, "w") as f:
+      json.dump(rows, f, indent=1)
+  return 0
+
+
+def define_flags(flag_values=None) -> dict:
+  """The CLI's flags, defined on ``flag_values`` (default absl's global FLAGS) only when called."""
+  return observation_flags(flag_values, "dense-head", "test")
 
 
 def network_outputs(policy, split: str, num_samples: int):
@@ -120,28 +145,13 @@ def render(rows: list[dict]) -> str:
 
 def run(fl: dict) -> int:
   """The measurement the parsed flags ask for; exit status 1 with the reason on stderr."""
-  from dense6d_jax.train.checkpoint import WorkdirError  # pylint: disable=g-import-not-at-top
-  try:
-    rows = [measure(w, fl["split"].value, fl["num_samples"].value, fl["epoch"].value) for w in fl["workdirs"].value]
-  except (ValueError, dataset_lib.DatasetError, WorkdirError, FileNotFoundError) as e:
-    print(f"error: {e}", file=sys.stderr)
-    return 1
-  print(f"# per-point errors on {fl['num_samples'].value} {fl['split'].value} observations, eval mode")
-  print(render(rows))
-  if fl["out"].value:
-    with open(fl["out"].value, "w") as f:
-      json.dump(rows, f, indent=1)
-  return 0
+  return run_measure(fl, measure, render, f"# per-point errors on {fl['num_samples'].value} {fl['split'].value} "
+                     "observations, eval mode")
 
 
 def main(argv: list[str] | None = None) -> int:
   """``python -m experiments.point_errors`` with the flags in ``argv`` (without the program name)."""
-  try:
-    fl = parse_flags(define_flags, "experiments.point_errors", sys.argv[1:] if argv is None else argv)
-  except ValueError as e:
-    print(f"error: {e}", file=sys.stderr)
-    return 1
-  return run(fl)
+  return run_main(define_flags, "experiments.point_errors", run, argv)
 
 
 if __name__ == "__main__":

@@ -11,7 +11,7 @@ import matplotlib.pyplot as plt  # pylint: disable=g-import-not-at-top,wrong-imp
 import numpy as np
 
 from dense6d_jax import atomic
-from dense6d_jax.report.table import PAPER, display_name, mean_se
+from dense6d_jax.report.table import PAPER, mean_se
 
 
 def plot_fig4(summaries: dict[str, dict], path: Path, caption: str = "") -> None:
