@@ -32,7 +32,7 @@ from dense6d_jax import geometry
 from dense6d_jax.heads import dense as dense_heads
 from dense6d_jax.train import load_policy
 from experiments.cli import app_main, run_main
-from experiments.point_errors import network_outputs, observation_flags, run_measure
+from experiments.point_errors import network_outputs, observation_batch, observation_flags, run_measure
 
 _CLASSES = ("tool", "target", "water")
 
@@ -93,8 +93,8 @@ def measure(workdir: str, split: str, num_samples: int, epoch: int | None) -> di
   head = policy.model.head
   if head.name != "lwp_dense":
     raise ValueError(f"{workdir}: head {head.name!r} is not lwp_dense")
-  outputs, batch = network_outputs(policy, split, num_samples)
-  summary = summarize(weight_stats(head, outputs, batch))
+  batch = observation_batch(policy, split, num_samples)
+  summary = summarize(weight_stats(head, network_outputs(policy, batch), batch))
   return {"workdir": workdir, "epoch": policy.epoch, "seed": policy.seed, "split": split,
           "num_samples": int(batch["points"].shape[0]),
           "head": {"mode": head.mode, "weighting": head.weighting, "dense_points": head.dense_points}, **summary}

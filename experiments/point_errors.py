@@ -78,9 +78,9 @@ def define_flags(flag_values=None) -> dict:
   return observation_flags(flag_values, "dense-head", "test")
 
 
-def network_outputs(policy, split: str, num_samples: int):
-  """(outputs (B, N, C), batch) of ``policy``'s network in eval mode on a fixed random subset of ``num_samples``
-  observations of its dataset's ``split``; the PointNet++ indices from `_inputs.precompute_indices`."""
+def observation_batch(policy, split: str, num_samples: int) -> dict:
+  """A fixed random subset of ``num_samples`` observations of ``policy``'s dataset split, as the network's batch,
+  with the PointNet++ indices from `_inputs.precompute_indices` (the same for every seed of a run)."""
   ds = dataset_lib.load(policy.config.dataset_path())
   data = ds.train if split == "train" else ds.test
   m = len(data["points"])
@@ -89,8 +89,12 @@ def network_outputs(policy, split: str, num_samples: int):
            for k in ("points", "classes", "mask", "action", "pivot")}
   batch["indices"] = jax.tree.map(jnp.asarray, _inputs.precompute_indices(
       policy.model, np.asarray(batch["points"]), np.asarray(batch["mask"])))
-  outputs, _ = policy.model.apply(policy.variables, batch, train=False)
-  return outputs, batch
+  return batch
+
+
+def network_outputs(policy, batch: dict) -> jax.Array:
+  """(B, N, C) outputs of ``policy``'s network in eval mode on ``batch`` (`observation_batch`)."""
+  return policy.model.apply(policy.variables, batch, train=False)[0]
 
 
 def point_stats(head, outputs, batch) -> dict[str, np.ndarray]:
@@ -116,11 +120,11 @@ def measure(workdir: str, split: str, num_samples: int, epoch: int | None) -> di
   policy = load_policy(workdir, epoch=epoch)
   if policy.config.head not in HEADS:
     raise ValueError(f"{workdir}: head {policy.config.head!r} is not one of {HEADS}")
+  batch = observation_batch(policy, split, num_samples)  # the seeds share the data and the indices
   seeds = []
   for i, seed in enumerate(policy.config.seeds):
     p = load_policy(workdir, seed_index=i, epoch=policy.epoch) if i else policy
-    outputs, batch = network_outputs(p, split, num_samples)
-    stats = point_stats(p.model.head, outputs, batch)
+    stats = point_stats(p.model.head, network_outputs(p, batch), batch)
     seeds.append({"seed": seed, **{k: float(np.mean(v)) for k, v in stats.items()}})
   mean = {k: float(np.mean([s[k] for s in seeds])) for k in seeds[0] if k != "seed"}
   return {"workdir": workdir, "epoch": policy.epoch, "split": split, "num_samples": num_samples,
