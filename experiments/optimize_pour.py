@@ -52,7 +52,18 @@ def define_flags(fv: flags.FlagValues) -> dict:
                                     flag_values=fv),
       "direction": flags.DEFINE_enum("direction", d.direction, list(diff.DIRECTIONS),
                                      "gradient: Adam on the surrogate's gradient; random: the same steps in random "
-                                     "directions (the baseline)", flag_values=fv),
+                                     "directions (the baseline); smoothed: randomised smoothing (antithetic "
+                                     "zeroth-order estimate from forward rollouts)", flag_values=fv),
+      "num_samples": flags.DEFINE_integer("num_samples", d.num_samples, "smoothed: antithetic pairs per iteration",
+                                          flag_values=fv),
+      "sigma": flags.DEFINE_float("sigma", d.sigma, "smoothed: perturbation std (units of the action bound)",
+                                  flag_values=fv),
+      "knots": flags.DEFINE_integer("knots", d.knots, "smoothed: perturbations drawn at this many knots over the "
+                                    "horizon, linear between them (0: every policy step)", flag_values=fv),
+      "smoothed_objective": flags.DEFINE_enum("smoothed_objective", d.smoothed_objective,
+                                              list(diff.SMOOTHED_OBJECTIVES), "smoothed: the function smoothed",
+                                              flag_values=fv),
+      "seed": flags.DEFINE_integer("seed", d.seed, "seed of the random / smoothed directions", flag_values=fv),
       "max_seconds": flags.DEFINE_float("max_seconds", 0.0, "run-time budget of the optimisation (0: none)",
                                         flag_values=fv),
       "set": flags.DEFINE_multi_string("set", [], "env override FIELD=VALUE on top of the preset's env", flag_values=fv),
@@ -72,6 +83,15 @@ def run(fl) -> int:
     return 1
   if not lrs or min(lrs) <= 0:
     print(f"error: --learning_rate: give positive values, got {fl['learning_rate'].value}", file=sys.stderr)
+    return 1
+  try:
+    tc = diff.TrajectoryConfig(iterations=fl["iterations"].value, learning_rate=lrs[0],
+                               temperature=fl["temperature"].value, spill_weight=fl["spill_weight"].value,
+                               max_cotangent=fl["max_cotangent"].value, direction=fl["direction"].value,
+                               num_samples=fl["num_samples"].value, sigma=fl["sigma"].value, knots=fl["knots"].value,
+                               smoothed_objective=fl["smoothed_objective"].value, seed=fl["seed"].value).validate()
+  except ValueError as e:
+    print(f"error: {e}", file=sys.stderr)
     return 1
   commit = cli.git_commit()  # the code that runs, not HEAD when the record is written
   cfg = train.get_preset(fl["preset"].value)
@@ -95,9 +115,6 @@ def run(fl) -> int:
   groups = [(s, lr) for s in starts for lr in lrs]  # batch = groups x configurations
   actions0 = jnp.asarray(np.concatenate([inits[s] for s, _ in groups]))
   states = jax.tree.map(lambda x: jnp.concatenate([x] * len(groups)), state0)
-  tc = diff.TrajectoryConfig(iterations=fl["iterations"].value, learning_rate=lrs[0],
-                             temperature=fl["temperature"].value, spill_weight=fl["spill_weight"].value,
-                             max_cotangent=fl["max_cotangent"].value, direction=fl["direction"].value)
   out = Path(fl["out"].value)
   out.mkdir(parents=True, exist_ok=True)
   res = diff.optimize(env, states, actions0, tc, log=lambda s: print(s, flush=True),

@@ -225,6 +225,8 @@ def test_optimize_pour_names_bad_flags_before_any_work(tmp_path, capsys):
   assert "positive" in capsys.readouterr().err
   assert optimize_pour.main(["--learning_rate=fast", f"--out={out}"]) == 1
   assert "--learning_rate" in capsys.readouterr().err
+  assert optimize_pour.main(["--direction=smoothed", "--knots=1", f"--out={out}"]) == 1
+  assert "TrajectoryConfig.knots=1" in capsys.readouterr().err
   assert not out.exists()
 
 
@@ -266,3 +268,60 @@ def test_docs_gradient_example_runs():
   assert float(performance) == float(metrics["performance"][-1])
   grad = np.asarray(scope["grad"])
   assert np.all(grad[:, [1, 3, 5]] == 0)  # 3-DoF: the ignored components get no gradient
+
+
+def test_smoothed_gradient_is_exact_for_a_quadratic():
+  """The antithetic estimate: for f(x) = x'Ax/2 + b'x the central difference along e is exactly e'grad f(x), so
+  the estimate is mean_i e_i e_i' grad f(x) (float64 NumPy); with the N = d coordinate directions it is grad f."""
+  rng = np.random.default_rng(0)
+  d = 5
+  m = rng.normal(size=(d, d))
+  a, b, x = m @ m.T, rng.normal(size=d), rng.normal(size=d)
+  f = lambda xs: 0.5 * jnp.einsum("ni,ij,nj->n", xs, a, xs) + xs @ b
+  e = rng.normal(size=(7, d))
+  with jax.enable_x64(True):
+    est, values = diff.smoothed_gradient(f, jnp.asarray(x), jnp.asarray(e), 0.3)
+    grad = a @ x + b
+    np.testing.assert_allclose(np.asarray(est), (e.T @ (e @ grad)) / 7, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(values[:7]), [0.5 * v @ a @ v + b @ v for v in x + 0.3 * e], rtol=1e-12)
+    est, _ = diff.smoothed_gradient(f, jnp.asarray(x), jnp.eye(d) * np.sqrt(d), 0.3)
+    np.testing.assert_allclose(np.asarray(est), grad, rtol=1e-12)
+
+
+def test_knot_basis_interpolates_linearly_between_evenly_spaced_knots():
+  rng = np.random.default_rng(1)
+  v = rng.normal(size=4)
+  basis = diff.knot_basis(10, 4)
+  np.testing.assert_allclose(basis @ v, np.interp(np.arange(10), np.linspace(0, 9, 4), v), rtol=1e-6, atol=1e-6)
+  np.testing.assert_allclose(basis.sum(1), 1.0, rtol=1e-6)
+  np.testing.assert_array_equal(diff.knot_basis(10, 0), np.eye(10))
+  np.testing.assert_array_equal(diff.knot_basis(10, 12), np.eye(10))
+  for field, value in (("knots", 1), ("sigma", 0.0), ("num_samples", 0), ("smoothed_objective", "spill")):
+    with pytest.raises(ValueError, match=f"TrajectoryConfig.{field}="):
+      diff.TrajectoryConfig(**{field: value}).validate()
+
+
+@pytest.mark.slow
+def test_smoothed_direction_takes_adam_sign_steps_of_the_antithetic_estimate(tiny):
+  """direction="smoothed": the first iterate is x0 + lr sign(g) on the active components, g the antithetic
+  estimate recomputed here from the same seeded perturbations and separate rollouts of x0 +- sigma e."""
+  env, state = tiny
+  env = diff.with_gradient(env, "walls")
+  actions = jnp.asarray(_actions(3), jnp.float32)
+  cfg = diff.TrajectoryConfig(iterations=1, learning_rate=0.01, direction="smoothed", num_samples=2, sigma=0.1,
+                              knots=2, seed=4)
+  a = diff.optimize(env, jax.tree.map(lambda x: x[None], state), actions[None], cfg, log=None)["actions"]
+  key = jax.random.split(jax.random.fold_in(jax.random.key(4), 0), 1)[0]  # `optimize`'s key of iteration 0
+  bound = diff.action_bound(env)
+  active = bound > 0
+  e = jax.random.normal(key, (2, 2, 6), jnp.float32)
+  e = np.asarray(jnp.einsum("tk,nkd->ntd", diff.knot_basis(3, 2), e)) * active
+  x0 = np.asarray(diff.to_unit(env, actions))
+  j = lambda x: float(diff.pour_objective(env, state, diff.from_unit(env, jnp.clip(jnp.asarray(x), -1, 1)),
+                                          temperature=cfg.temperature)[0])
+  g = sum((j(x0 + 0.1 * ei) - j(x0 - 0.1 * ei)) / 0.2 * ei for ei in e) / 2
+  assert np.count_nonzero(g[:, active]) == g[:, active].size  # every active component moves
+  step = (a[1, 0] - a[0, 0])[:, active] / bound[active]
+  ga = g[:, active]
+  np.testing.assert_allclose(step, 0.01 * ga / (np.abs(ga) + 1e-8), rtol=1e-4)  # Adam's first step, eps 1e-8
+  assert np.all(a[1, 0][:, ~active] == 0)

@@ -27,9 +27,15 @@ class TrajectoryConfig:
   """iterations: Adam steps. learning_rate: Adam's step in units of the action bound. temperature (m) and
   spill_weight: the surrogate's (`surrogate.objective`). max_cotangent: `replay`'s clipping (0 = none).
   checkpoint: `replay`'s rematerialisation per policy step. direction: "gradient" (Adam on the surrogate's
-  gradient) or "random" (the same Adam steps on a standard normal direction instead, drawn from ``seed`` per
+  gradient), "random" (the same Adam steps on a standard normal direction instead, drawn from ``seed`` per
   iteration and sequence: the baseline that says how much of a change comes from the gradient, and how much from
-  moving the actions at that step size and keeping the best iterate)."""
+  moving the actions at that step size and keeping the best iterate) or "smoothed" (randomised smoothing: Adam on
+  the antithetic zeroth-order estimate of the gradient of E[J(x + sigma e)], e ~ N(0, I), from ``num_samples``
+  pairs of forward rollouts; no backward pass, so no chaos in it, and J may be the real ``performance``).
+  sigma: the smoothing's standard deviation (units of the bound). knots: "smoothed" draws e at this many knots
+  evenly over the horizon and interpolates it linearly between them (0: independently at every policy step).
+  smoothed_objective: J of "smoothed": "surrogate" (the objective the gradient sees) or "performance" (the real
+  final performance, which reports use)."""
   iterations: int = 8
   learning_rate: float = 0.001  # the validation sweep's (results/optimize_pour/lr_sweep_*): 0.003 and up break pours
   temperature: float = 0.02
@@ -38,18 +44,47 @@ class TrajectoryConfig:
   checkpoint: bool = True
   direction: str = "gradient"
   seed: int = 0
+  num_samples: int = 8
+  sigma: float = 0.05
+  knots: int = 0
+  smoothed_objective: str = "surrogate"
 
   def validate(self) -> "TrajectoryConfig":
     checks = {"iterations": self.iterations >= 0, "learning_rate": self.learning_rate > 0,
               "temperature": self.temperature > 0, "spill_weight": self.spill_weight >= 0,
-              "max_cotangent": self.max_cotangent >= 0, "direction": self.direction in DIRECTIONS}
+              "max_cotangent": self.max_cotangent >= 0, "direction": self.direction in DIRECTIONS,
+              "num_samples": self.num_samples >= 1, "sigma": self.sigma > 0, "knots": self.knots == 0 or self.knots >= 2,
+              "smoothed_objective": self.smoothed_objective in SMOOTHED_OBJECTIVES}
     for name, ok in checks.items():
       if not ok:
         raise ValueError(f"TrajectoryConfig.{name}={getattr(self, name)!r} is out of range")
     return self
 
 
-DIRECTIONS = ("gradient", "random")
+DIRECTIONS = ("gradient", "random", "smoothed")
+SMOOTHED_OBJECTIVES = ("surrogate", "performance")
+
+
+def knot_basis(num_steps: int, knots: int) -> np.ndarray:
+  """(T, K) float32 hat functions: row t interpolates linearly between K knots spaced evenly over steps 0..T-1
+  (knot k at step k (T - 1) / (K - 1)); K = 0 (or K >= T) is the identity, one knot per step."""
+  if knots == 0 or knots >= num_steps:
+    return np.eye(num_steps, dtype=np.float32)
+  if knots < 2:
+    raise ValueError(f"knots={knots}: give 0 (every step) or at least 2")
+  at = np.linspace(0.0, num_steps - 1.0, knots)
+  t = np.arange(num_steps, dtype=np.float64)[:, None]
+  return np.maximum(0.0, 1.0 - np.abs(t - at[None]) / (at[1] - at[0])).astype(np.float32)
+
+
+def smoothed_gradient(f, x: jax.Array, noise: jax.Array, sigma: float):
+  """Antithetic estimate of the gradient of E[f(x + sigma e)] from the directions ``noise`` (N, *x.shape):
+  mean_i (f(x + sigma e_i) - f(x - sigma e_i)) / (2 sigma) e_i (exact for a quadratic f and directions spanning
+  x's space). ``f`` maps a batch (2N, *x.shape) to (2N,) values. Returns (estimate, the 2N values)."""
+  n = noise.shape[0]
+  values = f(jnp.concatenate([x[None] + sigma * noise, x[None] - sigma * noise]))
+  diffs = (values[:n] - values[n:]) / (2.0 * sigma)
+  return jnp.tensordot(diffs, noise, axes=1) / n, values
 
 
 def to_unit(env, actions: jax.Array) -> jax.Array:
@@ -65,7 +100,8 @@ def from_unit(env, x: jax.Array) -> jax.Array:
 def make_update(env, config: TrajectoryConfig):
   """(tx, evaluate, update) for one environment. ``update(state0, x, opt_state, lr, key) -> (x', opt_state',
   info)``: one Adam step of size ``lr`` (() float, units of the bound; Adam is linear in it) on x (T, 6) from the
-  reset state ``state0`` (``key`` draws the direction under ``direction="random"``, else unused); ``info`` holds
+  reset state ``state0`` (``key`` draws the direction under ``direction="random"`` and the perturbations under
+  "smoothed", else unused); ``info`` holds
   the surrogate ("objective", "smooth_*"),
   the real final metrics of x (before the step) and the gradient's norm. ``evaluate(state0, x) -> info`` without
   the gradient. Pure; vmap over (state0, x, opt_state)."""
@@ -85,10 +121,20 @@ def make_update(env, config: TrajectoryConfig):
     out.update({k: aux["final"][k] for k in ("performance", "spilled", "in_tool", "success", "rejected")})
     return out
 
+  def smoothed_value(x, state0):  # the "smoothed" direction's J; the env clips to the bound (unit box) itself
+    v, aux = value(jnp.clip(x, -1.0, 1.0), state0)
+    return v if config.smoothed_objective == "surrogate" else aux["final"]["performance"].astype(v.dtype)
+
   def update(state0, x, opt_state, lr, key):
     if config.direction == "random":  # no backward pass
       v, aux = value(x, state0)
       g = jax.random.normal(key, x.shape, x.dtype) * active
+    elif config.direction == "smoothed":  # forward rollouts only: 2 num_samples perturbed ones and the iterate
+      basis = jnp.asarray(knot_basis(x.shape[0], config.knots))
+      e = jax.random.normal(key, (config.num_samples, basis.shape[1], x.shape[1]), x.dtype)
+      e = jnp.einsum("tk,nkd->ntd", basis, e) * active
+      g, _ = smoothed_gradient(jax.vmap(lambda xi: smoothed_value(xi, state0)), x, e, config.sigma)
+      v, aux = value(x, state0)
     else:
       (v, aux), g = jax.value_and_grad(value, has_aux=True)(x, state0)
     g = jnp.where(jnp.isfinite(g), g, 0.0)  # an overflowed component (full gradient, long horizon) moves nothing
