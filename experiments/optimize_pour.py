@@ -68,10 +68,15 @@ def define_flags(fv: flags.FlagValues) -> dict:
                                         flag_values=fv),
       "set": flags.DEFINE_multi_string("set", [], "env override FIELD=VALUE on top of the preset's env", flag_values=fv),
       "out": flags.DEFINE_string("out", "results/optimize_pour/quick", "output directory", flag_values=fv),
+      "recheck": flags.DEFINE_string("recheck", None, "no optimisation: replay the start, last and best iterates "
+                                     "of the record in this directory in this program (another batch, machine or "
+                                     "backend) and write recheck_<backend>.md / .json beside it", flag_values=fv),
   }
 
 
 def run(fl) -> int:
+  if fl["recheck"].value:
+    return recheck(Path(fl["recheck"].value))
   for s in fl["starts"].value:
     if s not in STARTS:
       print(f"error: --starts: unknown start {s!r}; valid: {STARTS}", file=sys.stderr)
@@ -182,6 +187,72 @@ def run(fl) -> int:
                       learning_rates=np.array([lr for _, lr in groups]), seeds=seeds)
   (out / "record.md").write_text(_markdown(record))
   print(f"wrote {out}/record.json, record.md, actions.npz")
+  return 0
+
+
+def recheck(folder: Path) -> int:
+  """Replays a record's start, last and best iterates in this program: the pour amplifies round-off, so a gain
+  that holds only in the program that found it is noise. Also the demonstrator's closed loop here."""
+  try:
+    rec = json.loads((folder / "record.json").read_text())
+    actions = np.load(folder / "actions.npz")["actions"]  # (K+1, B, T, 6)
+  except (OSError, ValueError, KeyError) as e:
+    print(f"error: --recheck={folder}: no readable record.json / actions.npz ({e})", file=sys.stderr)
+    return 1
+  fields = {k: tuple(v) if isinstance(v, list) else v for k, v in rec["env"].items()}
+  env = diff.with_gradient(envs.pour_water.PourWater(envs.pour_water.Config().replace(**fields)),
+                           fields.get("gradient", "all"))
+  seeds = np.asarray(rec["validation_seeds"], np.int32)
+  num, rows = len(seeds), rec["rows"]
+  if actions.shape[1] != len(rows) or len(rows) % num:
+    print(f"error: --recheck={folder}: actions {actions.shape} do not match {len(rows)} rows", file=sys.stderr)
+    return 1
+  params = dataset.unflatten_params(env, collect.sample_configurations(env, seeds), "validation configurations")
+  state0 = jax.jit(jax.vmap(env.reset_from_params))(params)
+  _, demo_perf = diff.demonstrator_actions(env, state0, actions.shape[2])
+  demo_perf = np.asarray(demo_perf)
+  picks = {"before": 0, "after": actions.shape[0] - 1}
+  batch = [actions[picks["before"]], actions[picks["after"]],
+           np.stack([actions[r["best_iteration"], b] for b, r in enumerate(rows)])]
+  groups = len(rows) // num
+  states = jax.tree.map(lambda x: jnp.concatenate([x] * (3 * groups)), state0)
+  _, evaluate, _ = diff.make_update(env, diff.TrajectoryConfig())
+  x = jax.vmap(lambda a: diff.to_unit(env, a))(jnp.asarray(np.concatenate(batch)))  # evaluate takes units of the bound
+  perf = np.asarray(jax.jit(jax.vmap(evaluate))(states, x)["performance"])
+  perf = perf.reshape(3, len(rows))
+  out = {"record": str(folder), "date": datetime.date.today().isoformat(), "commit": cli.git_commit(),
+         "hardware": hardware.describe(), "demonstrator_closed_loop": demo_perf.tolist(), "rows": []}
+  for b, r in enumerate(rows):
+    out["rows"].append({**{k: r[k] for k in ("config", "seed", "start", "learning_rate", "before", "after", "best")},
+                        "here_before": float(perf[0, b]), "here_after": float(perf[1, b]),
+                        "here_best": float(perf[2, b]), "here_demonstrator": float(demo_perf[r["config"]])})
+  hw = out["hardware"]
+  lines = [f"# Recheck of `{folder}` ({rec['hardware']['backend']}, commit {rec['commit']}) in another program", "",
+           f"Command: `python -m experiments.optimize_pour --recheck={folder}`  ",
+           f"Date {out['date']}, commit {out['commit']}, {hw['cpu']} ({hw['backend']}, jax {hw['jax']}); the "
+           f"{len(rows)} sequences' start, last and best iterates in one batch of {3 * len(rows)}, and the "
+           "demonstrator's closed loop on the same configurations.", "",
+           "| config | start | lr | record: before / after / best | here: before / after / best | demonstrator here |",
+           "|---|---|---|---|---|---|"]
+  for r in out["rows"]:
+    lines.append(f"| {r['config']} | {r['start']} | {r['learning_rate']:g} | {r['before']:.3f} / {r['after']:.3f} / "
+                 f"{r['best']:.3f} | {r['here_before']:.3f} / {r['here_after']:.3f} / {r['here_best']:.3f} | "
+                 f"{r['here_demonstrator']:.3f} |")
+  lines.append("")
+  for j in range(groups):
+    rs = out["rows"][j * num:(j + 1) * num]
+    m = lambda k: np.mean([r[k] for r in rs])
+    above = lambda k: sum(r[k] > r["here_demonstrator"] for r in rs)
+    summary = (f"{rs[0]['start']}, lr {rs[0]['learning_rate']:g}: record {m('before'):.3f} -> {m('after'):.3f} "
+               f"(best {m('best'):.3f}); here {m('here_before'):.3f} -> {m('here_after'):.3f} (best "
+               f"{m('here_best'):.3f}), demonstrator {m('here_demonstrator'):.3f}; above the demonstrator here: "
+               f"last {above('here_after')}/{num}, best {above('here_best')}/{num}")
+    print(summary)
+    lines.append(f"- {summary}")
+  name = f"recheck_{hw['backend']}"
+  (folder / f"{name}.json").write_text(json.dumps(out, indent=1) + "\n")
+  (folder / f"{name}.md").write_text("\n".join(lines) + "\n")
+  print(f"wrote {folder}/{name}.md, {name}.json")
   return 0
 
 
