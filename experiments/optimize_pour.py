@@ -216,16 +216,20 @@ def recheck(folder: Path) -> int:
            np.stack([actions[r["best_iteration"], b] for b, r in enumerate(rows)])]
   groups = len(rows) // num
   states = jax.tree.map(lambda x: jnp.concatenate([x] * (3 * groups)), state0)
-  _, evaluate, _ = diff.make_update(env, diff.TrajectoryConfig())
+  tc = rec["trajectory_config"]  # the record's surrogate
+  _, evaluate, _ = diff.make_update(env, diff.TrajectoryConfig(temperature=tc["temperature"],
+                                                               spill_weight=tc["spill_weight"]))
   x = jax.vmap(lambda a: diff.to_unit(env, a))(jnp.asarray(np.concatenate(batch)))  # evaluate takes units of the bound
-  perf = np.asarray(jax.jit(jax.vmap(evaluate))(states, x)["performance"])
-  perf = perf.reshape(3, len(rows))
+  info = jax.jit(jax.vmap(evaluate))(states, x)
+  perf, surr = (np.asarray(info[k]).reshape(3, len(rows)) for k in ("performance", "objective"))
   out = {"record": str(folder), "date": datetime.date.today().isoformat(), "commit": cli.git_commit(),
          "hardware": hardware.describe(), "demonstrator_closed_loop": demo_perf.tolist(), "rows": []}
   for b, r in enumerate(rows):
     out["rows"].append({**{k: r[k] for k in ("config", "seed", "start", "learning_rate", "before", "after", "best")},
                         "here_before": float(perf[0, b]), "here_after": float(perf[1, b]),
-                        "here_best": float(perf[2, b]), "here_demonstrator": float(demo_perf[r["config"]])})
+                        "here_best": float(perf[2, b]), "here_demonstrator": float(demo_perf[r["config"]]),
+                        "surrogate_before": r["surrogate_before"], "surrogate_after": r["surrogate_after"],
+                        "here_surrogate_before": float(surr[0, b]), "here_surrogate_after": float(surr[1, b])})
   hw = out["hardware"]
   lines = [f"# Recheck of `{folder}` ({rec['hardware']['backend']}, commit {rec['commit']}) in another program", "",
            f"Command: `python -m experiments.optimize_pour --recheck={folder}`  ",

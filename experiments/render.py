@@ -14,7 +14,7 @@ env's own tests, ``env.water_in_boxes``); the title has the policy step and the 
 the first frame with < 70% of the water left in the pouring box).
 
 ``--optimized=DIR`` replays, open loop, the action sequence of one iterate (``--iterate``; 0 = the start, -1 =
-the last) of one configuration (``--config``, its row in the record) that ``experiments.optimize_pour`` wrote
+the last) of one sequence (``--config``, its row in the record: configuration x start x learning rate) that ``experiments.optimize_pour`` wrote
 into DIR, on that record's env and validation configuration, instead of running the demonstrator.
 """
 
@@ -59,14 +59,18 @@ def optimized_episode(directory: str, config: int, iterate: int):
     raise ValueError(f"--optimized: {d} holds no record.json + actions.npz of experiments.optimize_pour")
   rec = json.loads((d / "record.json").read_text())
   actions = np.load(d / "actions.npz")["actions"]  # (K + 1, B, T, 6)
-  seeds = rec["validation_seeds"]
+  rows = rec.get("rows")  # one per sequence (configuration x start x learning rate), in the actions' order
+  if rows is not None and len(rows) == actions.shape[1]:
+    seeds = [r["seed"] for r in rows]
+  elif actions.shape[1] == len(rec["validation_seeds"]):
+    seeds = rec["validation_seeds"]
+  else:
+    raise ValueError(f"--optimized: {d} holds {actions.shape[1]} sequences for {len(rec['validation_seeds'])} "
+                     "configurations (several starts or learning rates) and no rows naming them")
   if not 0 <= config < len(seeds):
     raise ValueError(f"--config must be in [0, {len(seeds)}) for {d}, got {config}")
   if not -actions.shape[0] <= iterate < actions.shape[0]:
     raise ValueError(f"--iterate must be in [{-actions.shape[0]}, {actions.shape[0]}) for {d}, got {iterate}")
-  if actions.shape[1] != len(seeds):
-    raise ValueError(f"--optimized: {d} holds {actions.shape[1]} sequences for {len(seeds)} configurations "
-                     "(several starts or learning rates): render one start's record")
   env_kw = {k: tuple(v) if isinstance(v, list) else v for k, v in rec["env"].items()}
   env = envs.make("pour_water", **env_kw)
   flat = collect.sample_configurations(env, np.asarray(seeds[config:config + 1], np.int32))

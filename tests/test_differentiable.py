@@ -227,7 +227,34 @@ def test_optimize_pour_names_bad_flags_before_any_work(tmp_path, capsys):
   assert "--learning_rate" in capsys.readouterr().err
   assert optimize_pour.main(["--direction=smoothed", "--knots=1", f"--out={out}"]) == 1
   assert "TrajectoryConfig.knots=1" in capsys.readouterr().err
+  assert optimize_pour.main([f"--recheck={out}"]) == 1
+  assert "no readable record.json" in capsys.readouterr().err
   assert not out.exists()
+
+
+@pytest.mark.slow
+def test_optimize_pour_smoothed_run_and_its_recheck(tmp_path, capsys):
+  """End to end at the test preset: one smoothed iteration from the demonstrator's actions, its record, and the
+  record's recheck in another program (a batch of another size) with the same configurations and actions."""
+  import json
+  from experiments import optimize_pour
+  out = tmp_path / "op"
+  assert optimize_pour.main(["--preset=test", "--num_configs=2", "--iterations=1", "--starts=demonstrator",
+                             "--direction=smoothed", "--num_samples=1", "--knots=2", f"--out={out}"]) == 0
+  rec = json.loads((out / "record.json").read_text())
+  assert rec["trajectory_config"]["direction"] == "smoothed" and len(rec["rows"]) == 2
+  assert optimize_pour.main([f"--recheck={out}"]) == 0
+  check = json.loads((out / "recheck_cpu.json").read_text())
+  assert [r["seed"] for r in check["rows"]] == [r["seed"] for r in rec["rows"]]
+  for r, c in zip(rec["rows"], check["rows"]):
+    # Iterate 0 is the demonstrator's actions: replayed here its performance is the demonstrator's closed loop
+    # up to round-off (the test preset's short pour moves no water: both 0), and the surrogate of the start and
+    # of the last iterate are the record's up to the round-off of another batch size over a short horizon.
+    assert c["here_before"] == c["here_demonstrator"] == r["before"]
+    assert c["here_surrogate_before"] > 1e-6  # a few particles near the target's hull
+    np.testing.assert_allclose([c["here_surrogate_before"], c["here_surrogate_after"]],
+                               [r["surrogate_before"], r["surrogate_after"]], rtol=1e-3)
+  assert "| config | start | lr |" in (out / "recheck_cpu.md").read_text()
 
 
 def test_reverse_mode_needs_the_xla_solver_and_with_gradient_picks_it():

@@ -163,3 +163,9 @@ def test_a_bad_optimized_record_or_index_is_named(tmp_path):
   (two / "record.json").write_text('{"env": {}, "validation_seeds": [1, 2]}')
   with pytest.raises(ValueError, match="several starts"):
     render.optimized_episode(str(two), config=0, iterate=0)
+  # With the record's rows (one per sequence), --config picks a sequence and its configuration's seed.
+  (two / "record.json").write_text('{"env": {}, "validation_seeds": [1, 2], "rows": [{"seed": 1}, {"seed": 2}, '
+                                   '{"seed": 1}]}')
+  assert "validation seed 2" in render.optimized_episode(str(two), config=1, iterate=0)[3]
+  with pytest.raises(ValueError, match="--config"):
+    render.optimized_episode(str(two), config=3, iterate=0)
