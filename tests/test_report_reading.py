@@ -21,6 +21,7 @@ def test_the_presets_read_the_paper_literally(preset):
     (["data.env.initial_pose=upright"], ["initial_pose=upright"]),
     (["data.demo_style=rise_first", "data.action_noise=0.005"], ["demo_style=rise_first", "action_noise=0.005"]),
     (["ema_decay=0.998"], ["ema_decay=0.998"]),
+    (["data.observation=surface"], ["observation=surface"]),
     # Scale is not a reading: the quick preset's sizes, lr and dropout name no difference.
     (["lr=3e-4", "backbone_overrides.dropout=0.5", "data.num_demos=8", "epochs=3"], []),
 ])

@@ -161,9 +161,11 @@ def test_flat_config_json_of_earlier_runs_loads_as_the_same_run():
   assert "num_points" in old and "collect_overrides" in old  # the flat layout
   c = config_lib.TrainConfig.from_dict(old)
   paper = config_lib.get_preset("paper")
-  # The record is the 3-DoF task with the fixed FPS start: what the paper preset differs in, and nothing else.
-  assert c.data == dataclasses.replace(paper.data, env=paper.data.env.replace(dof=3))
-  assert config_lib.diff(paper, c) == {"data.env.dof": (6, 3), "backbone_overrides": (
+  # The record is the 3-DoF task with the fixed FPS start on surface points: what the paper preset differs in, and
+  # nothing else (a field the record predates takes the class default, as when the run was made).
+  assert c.data == dataclasses.replace(paper.data, env=paper.data.env.replace(dof=3), observation="surface")
+  assert config_lib.diff(paper, c) == {"data.env.dof": (6, 3), "data.observation": ("camera", "surface"),
+                                       "backbone_overrides": (
       {"fused": True, "fps_start": "random", "fps_impl": "auto"}, {"fused": True})}
   flat = {**{k: v for k, v in old.items() if k not in ("collect_overrides", "env")},
           "env": {"water_dim_range": [4, 4], "num_particles": 256, "unroll_walls": False},

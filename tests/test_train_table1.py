@@ -129,7 +129,7 @@ def test_assemble_tabulates_per_seed_and_vmapped_runs_and_lists_the_rest(tmp_pat
   md = (tmp_path / "results" / "table1.md").read_text()
   cell = lambda v: "{:.4f} ± {:.4f}".format(*report.mean_se(v))
   # Each row names its reading: the test preset's differences from the paper protocol.
-  read = "ours: fps_start=fixed, dof=3"
+  read = "ours: fps_start=fixed, dof=3, observation=surface"
   assert f"| RP-Dense | {read} | {cell([rp0['train_loss'][0], rp1['train_loss'][0]])} | " \
          f"{cell([rp0['test_loss'][0], rp1['test_loss'][0]])} |" in md
   assert f"| ToolFlowNet | {read} | {cell(fl['train_loss'])} | {cell(fl['test_loss'])} |" in md

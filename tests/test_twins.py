@@ -132,7 +132,7 @@ def test_assemble_takes_sfp_dense_from_the_rp_dense_runs(tmp_path):
   assert sfp["train_loss"] == rp["train_loss"] and sfp["per_config"]["success"] == [[0.0] * 4] * 2
   # Validation success from each readout's own record; the reading names the test preset's differences.
   assert rp["validation"]["success"] == [0.5, 0.5] and sfp["validation"]["success"] == [0.125, 0.125]
-  assert rp["reading"] == sfp["reading"] == "ours: fps_start=fixed, dof=3"
+  assert rp["reading"] == sfp["reading"] == "ours: fps_start=fixed, dof=3, observation=surface"
   md = report.render_table(summaries, "cmd", {"devices": ["cpu"], "backend": "cpu", "num_devices": 1,
                                               "cpu": "x", "cpu_count": 2, "jax": "x"}, "cfg")
   assert "SFP-Dense was not trained apart: it is the RP-Dense networks" in md
@@ -163,12 +163,12 @@ def test_a_variant_is_tabulated_beside_the_table_labelled_and_paired(tmp_path, c
   assert not pending and sorted(rows) == ["rp_dense [head_options.dense_points=tool]",
                                           "sfp_dense [head_options.dense_points=tool]"]
   rp_v = rows["rp_dense [head_options.dense_points=tool]"]
-  assert rp_v["head"] == "rp_dense" and rp_v["success"] == [0.5, 0.5] and rp_v["reading"] == "ours: dense_points=tool, fps_start=fixed, dof=3"
+  assert rp_v["head"] == "rp_dense" and rp_v["success"] == [0.5, 0.5] and rp_v["reading"] == "ours: dense_points=tool, fps_start=fixed, dof=3, observation=surface"
   assert rows["sfp_dense [head_options.dense_points=tool]"]["success"] == [0.25, 0.25]
   summaries, _, _ = report.assemble(tmp_path / "main", ["rp_dense"], [0, 1], base)
   md = report.render_table({**summaries, **rows}, "cmd", {"devices": ["cpu"], "backend": "cpu", "num_devices": 1,
                                                           "cpu": "x", "cpu_count": 2, "jax": "x"}, "cfg")
-  assert "| RP-Dense [head_options.dense_points=tool] | ours: dense_points=tool, fps_start=fixed, dof=3 |" in md
+  assert "| RP-Dense [head_options.dense_points=tool] | ours: dense_points=tool, fps_start=fixed, dof=3, observation=surface |" in md
   # Paired against the table's own RP-Dense (success 1 on every configuration): 0.5 - 1 and 0.25 - 1.
   assert "| RP-Dense [head_options.dense_points=tool] | `1111` | -0.50 ± 0.00 |" in md
   assert "| SFP-Dense [head_options.dense_points=tool] | `0000` | -0.75 ± 0.00 |" in md  # its twin readout

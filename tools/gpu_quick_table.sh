@@ -6,14 +6,15 @@
 # is left of TOTAL_S, default 560); work directories under /tmp/quick_table/<part>, so a part cut off by its
 # timeout resumes from its last checkpoint in a later call on the same warm machine:
 #   main        experiments.table1 --preset=quick: RP-Dense (+ SFP-Dense read out), ToolFlowNet, SFP-Single,
-#               LWP-Dense (the paper's readings)
+#               LWP-Dense (the paper's readings; the preset's observation, the depth camera)
 #   lwp_softmax LWP-Dense with softmax-normalised weights (head_options.weighting=softmax)
 #   rp_tool     RP-Dense (+ SFP-Dense) supervised and read out on tool points only (dense_points=tool)
 #   q_paper     RP-Dense with the paper's optimiser values at the quick scale (lr 1e-4 constant, dropout 0.5),
 #               the validation check of the quick preset's own values
 #   fps_fixed   RP-Dense (+ SFP-Dense) with the FPS start fixed at index 0, the pivot (backbone fps_start=fixed)
 #   cam_rp, cam_flow, cam_sfp_single, cam_lwp
-#               the main table's heads, one part each, on depth-camera observations (data.observation=camera),
+#               the main table's heads, one part each, with data.observation=camera set explicitly (the quick
+#               preset's own observation now; the variants above run on it too),
 #               all in /tmp/quick_table/camera (one demo dataset; `experiments.table1 --assemble` tabulates them)
 # Every finished part's work directories come back without their checkpoints (config, summary, metrics,
 # dataset record) in runs.tgz, with the logs in logs.tgz.

@@ -2,7 +2,8 @@
 
 The reading is what the paper fixes beyond scale: the head's rule (its options against the registered
 defaults, which are the paper's readings), the FPS start, the task variant and its start pose, the
-demonstrator and the perturbations of its demos, and the optimiser's parameter average. Scale (demos, N,
+demonstrator and the perturbations of its demos, the observation (ToolFlowNet's depth camera), and the
+optimiser's parameter average. Scale (demos, N,
 epochs, backbone sizes, learning rate, dropout) is the table's config line, not a reading: a quick-scale row
 can be paper-literal in its reading while its scale is not the paper's.
 """
@@ -15,8 +16,9 @@ from dense6d_jax import heads
 from dense6d_jax.models import pointnet2
 from dense6d_jax.train import config as config_lib
 
-# CollectConfig fields that change what the demos show (the paper: SoftGym's scripted demonstrator, clean).
-_DEMO_FIELDS = ("demo_style", "action_noise", "rotation_noise", "noise_phases", "init_lift_max")
+# CollectConfig fields that change what the demos show (the paper: SoftGym's scripted demonstrator, clean, seen
+# through the depth camera).
+_DEMO_FIELDS = ("demo_style", "action_noise", "rotation_noise", "noise_phases", "init_lift_max", "observation")
 # Env fields that change the task variant.
 _TASK_FIELDS = ("dof", "initial_pose")
 

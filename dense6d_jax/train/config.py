@@ -240,22 +240,25 @@ def _paper() -> TrainConfig:
   # fused: SA1's MLP + max through the fused Pallas kernels (same params and maths, faster on a GPU; on a CPU
   # the same maths in XLA). eval_twins: SFP-Dense trains exactly as RP-Dense and differs only in its test-time
   # point, so its row is read out of the RP-Dense networks (paired by construction, BUILD_NOTES, Training).
+  # observation "camera": ToolFlowNet's segmented depth camera (its pose, 45 degree field of view, 128 x 128),
+  # chosen over surface sampling on the validation configurations (quick Table I, BUILD_NOTES, Data).
   return TrainConfig(preset="paper", backbone_overrides={"fused": True, "fps_start": "random", "fps_impl": "auto"},
                      eval_twins=True,
-                     data=CollectConfig(env=envs.pour_water.Config(dof=6)))
+                     data=CollectConfig(env=envs.pour_water.Config(dof=6), observation="camera"))
 
 
 def _quick() -> TrainConfig:
   return TrainConfig(
       preset="quick", lr=1e-3, lr_schedule="cosine", batch_size=16, epochs=40,
       data=CollectConfig(num_demos=16, num_test_demos=2, num_points=256, num_eval=25, num_steps=100,
-                         batch_size=6, eval_demonstrator=False,
+                         batch_size=6, eval_demonstrator=False, observation="camera",
                          env=envs.pour_water.Config(dof=6, water_dim_range=(4, 4), num_particles=256)),
       backbone="small", backbone_overrides={"dropout": 0.1, "fps_start": "random"}, eval_twins=True,
       eval_every=0, ckpt_every=5, log_every=1)
 
 
 def _test() -> TrainConfig:
+  # observation: the library's default, surface sampling (no renderer: the suite's seconds), not the paper's camera.
   env = envs.pour_water.Config().replace(water_dim_range=(3, 3), num_particles=108, settle_steps=10,
                                          unroll_walls=False)  # same results as unrolled, ~2x shorter CPU compile
   return TrainConfig(
