@@ -12,8 +12,9 @@ redrawn, so the box sweeps, tilts and pours rather than jittering in place. Epis
 
   nan          policy steps whose state held a non-finite particle position or velocity
   outside      the largest number of valid particles on or outside a face of the fluid domain
-               (`PBFParams.domain_lo/hi`, within EDGE = 0.1 mm): the solver clamps particles into the domain,
-               so one that reached its edge sits on the face, held there (lost to the scene)
+               (`PBFParams.domain_lo/hi`, within EDGE = 1.1 mm: the clamp's per-particle inset and 0.1 mm): the
+               solver clamps particles into the domain, so one that reached its edge sits there, held (lost to
+               the scene)
   below        the largest number of valid particles below the ground's top (z < 0), i.e. lost through it
   overflow     neighbour candidates dropped by the fixed-capacity neighbour search, summed over the episode
   rejected     policy steps with a refused move (informational: random actions often hit the rules)
@@ -35,9 +36,12 @@ import numpy as np
 
 from dense6d_jax import envs
 from dense6d_jax import overrides
+from dense6d_jax.sim import pbf as pbf_lib
 
 FAULTS = ("nan", "outside", "below", "overflow")
-EDGE = 1e-4  # m: a particle this close to a face of the fluid domain is held there by the solver's clamp
+# m: a particle this close to a face of the fluid domain is held there by the solver's clamp (whose per-particle
+# inset, sim.pbf.DOMAIN_INSET, is below 1 mm)
+EDGE = pbf_lib.DOMAIN_INSET + 1e-4
 
 
 def state_faults(state, lo, hi):

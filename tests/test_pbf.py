@@ -210,3 +210,32 @@ def test_unrolled_and_looped_walls_agree_bitwise_float32():
   a = jax.jit(sim.collide, static_argnums=(4, 6))(x, p, w0, w1, 0.003, act, True)
   b = jax.jit(sim.collide, static_argnums=(4, 6))(x, p, w0, w1, 0.003, act, False)
   np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_the_domain_clamp_keeps_particles_at_a_corner_apart(monkeypatch):
+  """Water thrown past a corner of the fluid domain: the clamp holds every particle inside, each at its own
+  inset (distinct per slot, below 1 mm), so none coincide; with one shared clamp (inset 0) they land on one
+  point, the density constraint has no direction there, and they stay coincident (the overflow's cause)."""
+  lo, hi = np.asarray(PP.domain_lo), np.asarray(PP.domain_hi)
+  n = 24
+  rng = np.random.default_rng(0)
+  pos = lo + 0.05 + rng.uniform(0, 0.02, (n, 3))
+  vel = np.tile([-20.0, -20.0, -20.0], (n, 1))  # 10 cm and more past the corner in one 5 ms substep
+  fluid = sim.Fluid(pos=jnp.asarray(pos, jnp.float32), vel=jnp.asarray(vel, jnp.float32), valid=jnp.ones(n, bool),
+                    overflow=jnp.int32(0))
+  walls = _box_walls()
+
+  def min_distance():
+    p = np.asarray(jax.jit(lambda f: sim.substep(f, walls, walls, 0.005, PP))(fluid).pos, np.float64)
+    assert np.all(p >= lo - 1e-6) and np.all(p <= hi + 1e-6)
+    d = np.linalg.norm(p[:, None] - p[None], axis=-1)
+    return d[~np.eye(n, dtype=bool)].min(), p
+
+  inset = np.asarray(sim.pbf.domain_inset(n))[:, 0]
+  assert len(set(inset.tolist())) == n and inset.min() >= 0 and inset.max() < sim.pbf.DOMAIN_INSET
+  d, p = min_distance()
+  assert d > 1e-5
+  assert np.all(p[:, :2].mean(0) < pos[:, :2].mean(0) - 0.02)  # thrown into the corner's edge, held there
+  monkeypatch.setattr(sim.pbf, "DOMAIN_INSET", 0.0)
+  d, _ = min_distance()
+  assert d == 0.0

@@ -34,6 +34,12 @@ KERNEL_IMPLS = ("auto", "xla", "pallas", "interpret")
 # as free particles bounced by the walls (BUILD_NOTES "Differentiable pouring").
 GRADIENTS = ("all", "walls")
 
+# The fluid domain's clamp holds particle i inside [lo + s_i, hi - s_i], s_i = DOMAIN_INSET frac(0.618 (i + 1)) in
+# [0, 1 mm): particles that reach the same edge or corner of the domain stay apart (a shared clamp would put them
+# on one point, where the density constraint has no direction, and the pile grew until the neighbour search
+# overflowed: BUILD_NOTES "Simulator"). A particle that never comes within 1 mm of the domain's faces is unaffected.
+DOMAIN_INSET = 1e-3
+
 
 def resolve_kernels(kernels: str) -> str:
   """The implementation ``kernels`` (KERNEL_IMPLS) runs as here: "auto" -> "pallas" on a GPU default
@@ -221,6 +227,12 @@ def _xla_viscosity(p, v, take, mask, co: _pallas.Coefficients):
   return jnp.stack([jnp.sum(w * (take(v[:, a]) - v[:, a][:, None]), 1) for a in range(3)], -1)
 
 
+def domain_inset(num: int, dtype=jnp.float32) -> jax.Array:
+  """(num, 1) each particle slot's inset of the domain clamp, DOMAIN_INSET frac(0.618 (i + 1)): distinct per slot."""
+  i = np.arange(1, num + 1, dtype=np.float64)
+  return jnp.asarray(DOMAIN_INSET * np.mod(i * 0.6180339887498949, 1.0), dtype)[:, None]
+
+
 def substep(fluid: Fluid, walls0: Walls, walls1: Walls, dt: float, params: PBFParams) -> Fluid:
   """Advance one PBF substep of length ``dt`` (s); walls move from pose ``walls0`` to ``walls1``."""
   kernels = resolve_kernels(params.kernels)
@@ -229,8 +241,9 @@ def substep(fluid: Fluid, walls0: Walls, walls1: Walls, dt: float, params: PBFPa
   x = fluid.pos
   v = jnp.where(valid[:, None], fluid.vel + jnp.array([0.0, 0.0, params.gravity], x.dtype) * dt, 0.0)
   p = x + v * dt
-  lo = jnp.asarray(params.domain_lo, x.dtype)
-  hi = jnp.asarray(params.domain_hi, x.dtype)
+  inset = domain_inset(x.shape[0], x.dtype)
+  lo = jnp.asarray(params.domain_lo, x.dtype) + inset
+  hi = jnp.asarray(params.domain_hi, x.dtype) - inset
   if params.pallas_walls and kernels != "xla":
     def wall_pass(q):
       return _pallas_walls.collide_pallas(x, q, walls0, walls1, params.margin, valid, params.unroll_walls,

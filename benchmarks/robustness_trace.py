@@ -1,0 +1,77 @@
+r"""Per policy step, what happens in named episodes of `benchmarks.robustness`: its neighbour overflow, the
+particles held at each face of the fluid domain, the performance and the spilled fraction.
+
+  python -m benchmarks.robustness_trace --episode_ids=3943,5933          # CPU: minutes (default env, 4000 slots)
+
+Episode i is `benchmarks.robustness`'s episode i (key fold_in(PRNGKey(seed), i), the same random bounded actions
+held ``--hold`` steps), so the episodes a GPU run names can be traced on a CPU; the pour amplifies round-off, so
+another backend or batch can differ in detail. Prints one line every ``--every`` policy steps per episode.
+"""
+
+from __future__ import annotations
+
+from absl import app, flags
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dense6d_jax import envs, overrides
+from benchmarks import robustness
+
+_IDS = flags.DEFINE_list("episode_ids", None, "episodes to trace (indices as benchmarks.robustness names them)")
+_SEED = flags.DEFINE_integer("seed", 0, "benchmarks.robustness's --seed")
+_HOLD = flags.DEFINE_integer("hold", 10, "benchmarks.robustness's --hold")
+_EVERY = flags.DEFINE_integer("every", 5, "print every this many policy steps")
+_ENV = flags.DEFINE_multi_string("env", [], "env config override key=value, as benchmarks.robustness's --env")
+
+
+def trace(env, keys, hold: int):
+  """Per episode and policy step: overflow (T,), particles within robustness.EDGE of each face (T, 6: x-, y-,
+  z-, x+, y+, z+), performance and spilled (T,); and the water count. Same actions as `robustness.make_episode`."""
+  cfg = env.config
+  pbf = cfg.pbf_params()
+  lo, hi = jnp.asarray(pbf.domain_lo, jnp.float32), jnp.asarray(pbf.domain_hi, jnp.float32)
+  bound = jnp.asarray([cfg.translation_bound] * 3 + [cfg.rotation_bound] * 3, jnp.float32) * cfg.action_repeat
+
+  def episode(key):
+    k_params, k_act = jax.random.split(key)
+    state = env.reset(k_params)
+
+    def body(carry, t):
+      st, key, action = carry
+      k_new, key = jax.random.split(key)
+      fresh = jax.random.uniform(k_new, (6,), minval=-1.0, maxval=1.0) * bound
+      action = jnp.where(t % hold == 0, fresh, action)
+      st = env.step(st, action)
+      p, v = st.fluid.pos, st.fluid.valid
+      faces = jnp.stack([jnp.sum(v & (p[:, d] <= lo[d] + robustness.EDGE)) for d in range(3)]
+                        + [jnp.sum(v & (p[:, d] >= hi[d] - robustness.EDGE)) for d in range(3)])
+      m = st.metrics
+      return (st, key, action), (m["overflow"], faces, m["performance"], m["spilled"])
+
+    _, out = jax.lax.scan(body, (state, k_act, jnp.zeros(6, jnp.float32)), jnp.arange(cfg.episode_length))
+    return out, state.params.num_water
+
+  return jax.device_get(jax.jit(jax.vmap(episode))(keys))
+
+
+def main(_):
+  if not _IDS.value:
+    raise app.UsageError("--episode_ids: name at least one episode")
+  ids = [int(i) for i in _IDS.value]
+  env = envs.make("pour_water", **overrides.parse(list(_ENV.value)))
+  base = jax.random.PRNGKey(_SEED.value)
+  (ov, faces, perf, spill), num_water = trace(env, jnp.stack([jax.random.fold_in(base, i) for i in ids]), _HOLD.value)
+  print(f"{jax.devices()[0].device_kind} ({jax.default_backend()}, jax {jax.__version__}); faces within "
+        f"{robustness.EDGE * 1e3:.1f} mm of the fluid domain's")
+  for j, i in enumerate(ids):
+    first = int(np.argmax(ov[j] > 0)) if ov[j].any() else -1
+    print(f"episode {i}: water {num_water[j]}, overflow total {ov[j].sum()}, first overflow step {first}, "
+          f"steps with overflow {(ov[j] > 0).sum()}")
+    for t in range(0, len(ov[j]), _EVERY.value):
+      print(f"  t={t:3d} overflow {ov[j][t]:7d} faces(x-,y-,z-,x+,y+,z+) {faces[j][t].tolist()} "
+            f"perf {perf[j][t]:.3f} spilled {spill[j][t]:.3f}")
+
+
+if __name__ == "__main__":
+  app.run(main)
