@@ -54,37 +54,45 @@ def state_faults(state, lo, hi):
   return (~jnp.all(finite)).astype(jnp.int32), jnp.sum(out, dtype=jnp.int32), jnp.sum(below, dtype=jnp.int32)
 
 
+def random_rollout(env, key, steps: int, hold: int, probe):
+  """Episode ``key``: reset from sampled params, then `steps` policy steps of uniform random actions over the
+  action box, each held `hold` steps. Returns (reset state, final state, ``probe(state)`` after every step, stacked
+  over steps). Episode i of `run` is this with key fold_in(PRNGKey(seed), i)."""
+  cfg = env.config
+  bound = jnp.asarray([cfg.translation_bound] * 3 + [cfg.rotation_bound] * 3, jnp.float32) * cfg.action_repeat
+  k_params, k_act = jax.random.split(key)
+  state0 = env.reset(k_params)
+
+  def body(carry, t):
+    st, key, action = carry
+    k_new, key = jax.random.split(key)
+    fresh = jax.random.uniform(k_new, (6,), minval=-1.0, maxval=1.0) * bound
+    action = jnp.where(t % hold == 0, fresh, action)
+    st = env.step(st, action)
+    return (st, key, action), probe(st)
+
+  (state, _, _), out = jax.lax.scan(body, (state0, k_act, jnp.zeros(6, jnp.float32)), jnp.arange(steps))
+  return state0, state, out
+
+
 def make_episode(env, steps: int, hold: int, domain=None):
   """key -> per-episode fault counts (dict of () arrays): reset from sampled params, `steps` random actions.
 
   domain: ((3,), (3,)) world box a particle must stay in; default the fluid domain of the env's PBFParams.
   """
-  cfg = env.config
   if domain is None:
-    pbf = cfg.pbf_params()
+    pbf = env.config.pbf_params()
     domain = (pbf.domain_lo, pbf.domain_hi)
   lo, hi = jnp.asarray(domain[0], jnp.float32), jnp.asarray(domain[1], jnp.float32)
-  bound = jnp.asarray([cfg.translation_bound] * 3 + [cfg.rotation_bound] * 3, jnp.float32) * cfg.action_repeat
-
   faults = lambda state: state_faults(state, lo, hi)
 
+  def probe(st):
+    m = st.metrics
+    return (*faults(st), m["overflow"], m["rejected"], m["performance"])
+
   def episode(key):
-    k_params, k_act = jax.random.split(key)
-    state = env.reset(k_params)
-
-    def body(carry, t):
-      st, key, action = carry
-      k_new, key = jax.random.split(key)
-      fresh = jax.random.uniform(k_new, (6,), minval=-1.0, maxval=1.0) * bound
-      action = jnp.where(t % hold == 0, fresh, action)
-      st = env.step(st, action)
-      n, o, b = faults(st)
-      m = st.metrics
-      return (st, key, action), (n, o, b, m["overflow"], m["rejected"], m["performance"])
-
-    n0, o0, b0 = faults(state)  # after the settle steps of reset
-    init = (state, k_act, jnp.zeros(6, jnp.float32))
-    (state, _, _), (n, o, b, overflow, rejected, perf) = jax.lax.scan(body, init, jnp.arange(steps))
+    state0, state, (n, o, b, overflow, rejected, perf) = random_rollout(env, key, steps, hold, probe)
+    n0, o0, b0 = faults(state0)  # after the settle steps of reset
     return {"nan": n0 + jnp.sum(n), "outside": jnp.maximum(o0, jnp.max(o)), "below": jnp.maximum(b0, jnp.max(b)),
             "overflow": jnp.sum(overflow),
             "rejected": jnp.sum(rejected > 0), "performance": perf[-1], "num_water": state.params.num_water}

@@ -27,30 +27,20 @@ _ENV = flags.DEFINE_multi_string("env", [], "env config override key=value, as b
 
 def trace(env, keys, hold: int):
   """Per episode and policy step: overflow (T,), particles within robustness.EDGE of each face (T, 6: x-, y-,
-  z-, x+, y+, z+), performance and spilled (T,); and the water count. Same actions as `robustness.make_episode`."""
-  cfg = env.config
-  pbf = cfg.pbf_params()
+  z-, x+, y+, z+), performance and spilled (T,); and the water count. `robustness.random_rollout`'s actions."""
+  pbf = env.config.pbf_params()
   lo, hi = jnp.asarray(pbf.domain_lo, jnp.float32), jnp.asarray(pbf.domain_hi, jnp.float32)
-  bound = jnp.asarray([cfg.translation_bound] * 3 + [cfg.rotation_bound] * 3, jnp.float32) * cfg.action_repeat
+
+  def probe(st):
+    p, v = st.fluid.pos, st.fluid.valid
+    faces = jnp.stack([jnp.sum(v & (p[:, d] <= lo[d] + robustness.EDGE)) for d in range(3)]
+                      + [jnp.sum(v & (p[:, d] >= hi[d] - robustness.EDGE)) for d in range(3)])
+    m = st.metrics
+    return m["overflow"], faces, m["performance"], m["spilled"]
 
   def episode(key):
-    k_params, k_act = jax.random.split(key)
-    state = env.reset(k_params)
-
-    def body(carry, t):
-      st, key, action = carry
-      k_new, key = jax.random.split(key)
-      fresh = jax.random.uniform(k_new, (6,), minval=-1.0, maxval=1.0) * bound
-      action = jnp.where(t % hold == 0, fresh, action)
-      st = env.step(st, action)
-      p, v = st.fluid.pos, st.fluid.valid
-      faces = jnp.stack([jnp.sum(v & (p[:, d] <= lo[d] + robustness.EDGE)) for d in range(3)]
-                        + [jnp.sum(v & (p[:, d] >= hi[d] - robustness.EDGE)) for d in range(3)])
-      m = st.metrics
-      return (st, key, action), (m["overflow"], faces, m["performance"], m["spilled"])
-
-    _, out = jax.lax.scan(body, (state, k_act, jnp.zeros(6, jnp.float32)), jnp.arange(cfg.episode_length))
-    return out, state.params.num_water
+    state0, _, out = robustness.random_rollout(env, key, env.config.episode_length, hold, probe)
+    return out, state0.params.num_water
 
   return jax.device_get(jax.jit(jax.vmap(episode))(keys))
 
