@@ -53,7 +53,8 @@ class TrajectoryConfig:
     checks = {"iterations": self.iterations >= 0, "learning_rate": self.learning_rate > 0,
               "temperature": self.temperature > 0, "spill_weight": self.spill_weight >= 0,
               "max_cotangent": self.max_cotangent >= 0, "direction": self.direction in DIRECTIONS,
-              "num_samples": self.num_samples >= 1, "sigma": self.sigma > 0, "knots": self.knots == 0 or self.knots >= 2,
+              "num_samples": self.num_samples >= 1, "sigma": self.sigma > 0,
+              "knots": self.knots == 0 or self.knots >= 2,
               "smoothed_objective": self.smoothed_objective in SMOOTHED_OBJECTIVES}
     for name, ok in checks.items():
       if not ok:

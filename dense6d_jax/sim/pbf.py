@@ -36,8 +36,8 @@ GRADIENTS = ("all", "walls")
 
 # The fluid domain's clamp holds particle i inside [lo + s_i, hi - s_i], s_i = DOMAIN_INSET frac(0.618 (i + 1)) in
 # [0, 1 mm): particles that reach the same edge or corner of the domain stay apart (a shared clamp would put them
-# on one point, where the density constraint has no direction, and the pile grew until the neighbour search
-# overflowed: BUILD_NOTES "Simulator"). A particle that never comes within 1 mm of the domain's faces is unaffected.
+# on one point, where the density constraint has no direction, and the pile grows until the neighbour search
+# overflows: BUILD_NOTES "Simulator"). A particle that never comes within 1 mm of the domain's faces is unaffected.
 DOMAIN_INSET = 1e-3
 
 
