@@ -3,6 +3,7 @@ into fresh FlagValues, the command that reproduces a run and the commit it ran, 
 
 from __future__ import annotations
 
+import os
 import shlex
 import subprocess
 import sys
@@ -24,7 +25,11 @@ def compiler_options(items: Sequence[str]) -> tuple[tuple[str, object], ...]:
 
 def git_commit() -> str:
   """The short hash of the checkout's HEAD (the code a record was made with), or "unknown" outside git. Call
-  it when the run starts: a commit made while it runs is not the code it ran."""
+  it when the run starts: a commit made while it runs is not the code it ran. ``$DENSE6D_COMMIT``, where set,
+  names it instead: for a copied tree whose ``.git`` is not the code that was copied (an export, a job's
+  snapshot)."""
+  if os.environ.get("DENSE6D_COMMIT"):
+    return os.environ["DENSE6D_COMMIT"]
   try:
     return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                           check=True).stdout.strip()

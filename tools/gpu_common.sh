@@ -6,6 +6,9 @@
 # bench_backbone --profile trace and HLO from PROFDIR as bb_trace.json.gz / bb_step_hlo.txt.gz.
 OUT=${OUT:-./gpu_out}; mkdir -p "$OUT"; OUT=$(cd "$OUT" && pwd)
 export PYTHONUNBUFFERED=1
+# The device's copy of .git can lag the tree that was sent: the sender names its commit (experiments.cli.git_commit
+# reads DENSE6D_COMMIT), e.g. `DENSE6D_COMMIT=<git rev-parse --short HEAD, run here> PARTS=... bash tools/...`.
+[ -n "${DENSE6D_COMMIT:-}" ] || echo "DENSE6D_COMMIT unset: records name the copied .git's HEAD, $(git rev-parse --short HEAD 2>/dev/null)"
 . "$(dirname "${BASH_SOURCE[0]}")/mujoco_site.sh"
 if [ -z "${NO_WHEELS:-}" ] && { [ -f carry/site.tar.xz ] || ls .whl/*.whl >/dev/null 2>&1; }; then
   install_mujoco || exit 1
