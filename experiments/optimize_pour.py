@@ -63,6 +63,14 @@ def define_flags(fv: flags.FlagValues) -> dict:
       "smoothed_objective": flags.DEFINE_enum("smoothed_objective", d.smoothed_objective,
                                               list(diff.SMOOTHED_OBJECTIVES), "smoothed: the function smoothed",
                                               flag_values=fv),
+      "replicas": flags.DEFINE_integer("replicas", d.replicas, "> 0: also measure every iterate's real performance "
+                                       "as the mean over this many copies of the reset state with jittered water "
+                                       "(the best iterate and \"above the demonstrator\" then use it); with "
+                                       "smoothed, each antithetic pair starts from its own jittered copy",
+                                       flag_values=fv),
+      "jitter": flags.DEFINE_float("jitter", d.jitter, "replicas: std of the water's jitter (m)", flag_values=fv),
+      "schedule": flags.DEFINE_enum("schedule", d.schedule, list(diff.SCHEDULES), "step size over the iterations",
+                                    flag_values=fv),
       "seed": flags.DEFINE_integer("seed", d.seed, "seed of the random / smoothed directions", flag_values=fv),
       "max_seconds": flags.DEFINE_float("max_seconds", 0.0, "run-time budget of the optimisation (0: none)",
                                         flag_values=fv),
@@ -94,7 +102,9 @@ def run(fl) -> int:
                                temperature=fl["temperature"].value, spill_weight=fl["spill_weight"].value,
                                max_cotangent=fl["max_cotangent"].value, direction=fl["direction"].value,
                                num_samples=fl["num_samples"].value, sigma=fl["sigma"].value, knots=fl["knots"].value,
-                               smoothed_objective=fl["smoothed_objective"].value, seed=fl["seed"].value).validate()
+                               smoothed_objective=fl["smoothed_objective"].value, seed=fl["seed"].value,
+                               replicas=fl["replicas"].value, jitter=fl["jitter"].value,
+                               schedule=fl["schedule"].value).validate()
   except ValueError as e:
     print(f"error: {e}", file=sys.stderr)
     return 1
@@ -124,9 +134,11 @@ def run(fl) -> int:
   out.mkdir(parents=True, exist_ok=True)
   res = diff.optimize(env, states, actions0, tc, log=lambda s: print(s, flush=True),
                       max_seconds=fl["max_seconds"].value,
-                      learning_rates=np.repeat([lr for _, lr in groups], num))
+                      learning_rates=np.repeat([lr for _, lr in groups], num),
+                      config_ids=np.tile(np.arange(num), len(groups)))
   h = res["history"]
-  best = diff.best_iterate(h)
+  robust = "performance_replicas" in h  # the replicas' mean: what "best" and "above the demonstrator" use
+  best = diff.best_iterate(h, "performance_replicas" if robust else "performance")
   # The demonstrator's reference: its actions replayed in this very program (the demonstrator start's iterate 0)
   # where that start runs, else its closed-loop pour from the reset batch. The two differ by round-off amplified
   # over the pour (a batch of another size is another XLA program; BUILD_NOTES "Differentiable pouring").
@@ -134,6 +146,13 @@ def run(fl) -> int:
     reference = h["performance"][0, starts.index("demonstrator") * len(lrs) * num:][:num]
   else:
     reference = np.asarray(demo_perf)
+  if robust and "demonstrator" in starts:
+    reference_r = h["performance_replicas"][0, starts.index("demonstrator") * len(lrs) * num:][:num]
+  elif robust:  # the demonstrator's actions over the same replicas
+    _, evaluate, _ = diff.make_update(env, tc)
+    x = jax.vmap(lambda a: diff.to_unit(env, a))(jnp.asarray(inits["demonstrator"]))
+    reference_r = np.asarray(jax.jit(jax.vmap(evaluate))(state0, x, diff.replica_keys(tc.seed, np.arange(num)))[
+        "performance_replicas"])
   rows = []
   for j, (start, lr) in enumerate(groups):
     for i in range(num):
@@ -147,6 +166,10 @@ def run(fl) -> int:
                    "surrogate_after": float(h["objective"][-1, b]),
                    "success_after": bool(h["performance"][-1, b] > env_cfg.success_threshold),
                    "success_best": bool(h["performance"][best[b], b] > env_cfg.success_threshold)})
+      if robust:
+        pr = h["performance_replicas"]
+        rows[-1].update({"demonstrator_replicas": float(reference_r[i]), "replicas_before": float(pr[0, b]),
+                         "replicas_after": float(pr[-1, b]), "replicas_best": float(pr[best[b], b])})
   print(f"{'cfg':>3} {'seed':>8} {'start':>12} {'lr':>6} {'before':>7} {'after':>7} {'best':>7} {'@it':>4} "
         f"{'surr0':>7} {'surrK':>7}")
   for r in rows:
@@ -170,6 +193,15 @@ def run(fl) -> int:
     print(f"[{name}] mean performance {s['mean_before']:.3f} -> {s['mean_after']:.3f} (best iterate {s['mean_best']:.3f});"
           f" above the demonstrator on {s['above_demonstrator_after']}/{num} (best: {s['above_demonstrator_best']}/{num});"
           f" success {s['success_before']} -> {s['success_after']} (best: {s['success_best']})")
+    if robust:
+      s.update({f"mean_replicas_{k}": float(np.mean([r[f"replicas_{k}"] for r in rs])) for k in ("before", "after", "best")})
+      s.update({f"above_demonstrator_replicas_{k}": int(sum(r[f"replicas_{k}"] > r["demonstrator_replicas"] for r in rs))
+                for k in ("after", "best")})
+      s["mean_demonstrator_replicas"] = float(np.mean([r["demonstrator_replicas"] for r in rs]))
+      print(f"[{name}] over {tc.replicas} replicas: mean {s['mean_replicas_before']:.3f} -> {s['mean_replicas_after']:.3f} "
+            f"(best {s['mean_replicas_best']:.3f}; demonstrator {s['mean_demonstrator_replicas']:.3f}); above the "
+            f"demonstrator on {s['above_demonstrator_replicas_after']}/{num} (best: "
+            f"{s['above_demonstrator_replicas_best']}/{num})")
   print(f"{k} iterations, compile {res['compile_s']:.0f} s, run {res['run_s']:.0f} s "
         f"({res['run_s'] / max(k, 1):.0f} s per iteration for {len(rows)} sequences)")
   record = {
@@ -216,12 +248,19 @@ def recheck(folder: Path) -> int:
            np.stack([actions[r["best_iteration"], b] for b, r in enumerate(rows)])]
   groups = len(rows) // num
   states = jax.tree.map(lambda x: jnp.concatenate([x] * (3 * groups)), state0)
-  tc = rec["trajectory_config"]  # the record's surrogate
+  tc = rec["trajectory_config"]  # the record's surrogate and replicas
+  reps = dict(replicas=tc.get("replicas", 0), jitter=tc.get("jitter", diff.TrajectoryConfig.jitter))
   _, evaluate, _ = diff.make_update(env, diff.TrajectoryConfig(temperature=tc["temperature"],
-                                                               spill_weight=tc["spill_weight"]))
+                                                               spill_weight=tc["spill_weight"], **reps))
   x = jax.vmap(lambda a: diff.to_unit(env, a))(jnp.asarray(np.concatenate(batch)))  # evaluate takes units of the bound
-  info = jax.jit(jax.vmap(evaluate))(states, x)
+  ids = [r["config"] for r in rows] * 3
+  info = jax.jit(jax.vmap(evaluate))(states, x, diff.replica_keys(tc.get("seed", 0), ids))
   perf, surr = (np.asarray(info[k]).reshape(3, len(rows)) for k in ("performance", "objective"))
+  if reps["replicas"]:  # the replicas here, and the demonstrator's actions over them
+    perf_r = np.asarray(info["performance_replicas"]).reshape(3, len(rows))
+    xd = jax.vmap(lambda a: diff.to_unit(env, a))(diff.demonstrator_actions(env, state0, actions.shape[2])[0])
+    demo_r = np.asarray(jax.jit(jax.vmap(evaluate))(state0, xd, diff.replica_keys(tc.get("seed", 0), np.arange(num)))[
+        "performance_replicas"])
   out = {"record": str(folder), "date": datetime.date.today().isoformat(), "commit": cli.git_commit(),
          "hardware": hardware.describe(), "demonstrator_closed_loop": demo_perf.tolist(), "rows": []}
   for b, r in enumerate(rows):
@@ -230,6 +269,10 @@ def recheck(folder: Path) -> int:
                         "here_best": float(perf[2, b]), "here_demonstrator": float(demo_perf[r["config"]]),
                         "surrogate_before": r["surrogate_before"], "surrogate_after": r["surrogate_after"],
                         "here_surrogate_before": float(surr[0, b]), "here_surrogate_after": float(surr[1, b])})
+    if reps["replicas"]:
+      out["rows"][-1].update({"here_replicas_before": float(perf_r[0, b]), "here_replicas_after": float(perf_r[1, b]),
+                              "here_replicas_best": float(perf_r[2, b]),
+                              "here_demonstrator_replicas": float(demo_r[r["config"]])})
   hw = out["hardware"]
   lines = [f"# Recheck of `{folder}` ({rec['hardware']['backend']}, commit {rec['commit']}) in another program", "",
            f"Command: `python -m experiments.optimize_pour --recheck={folder}`  ",
@@ -251,6 +294,12 @@ def recheck(folder: Path) -> int:
                f"(best {m('best'):.3f}); here {m('here_before'):.3f} -> {m('here_after'):.3f} (best "
                f"{m('here_best'):.3f}), demonstrator {m('here_demonstrator'):.3f}; above the demonstrator here: "
                f"last {above('here_after')}/{num}, best {above('here_best')}/{num}")
+    if reps["replicas"]:
+      above_r = lambda k: sum(r[k] > r["here_demonstrator_replicas"] for r in rs)
+      summary += (f"; over {reps['replicas']} replicas here {m('here_replicas_before'):.3f} -> "
+                  f"{m('here_replicas_after'):.3f} (best {m('here_replicas_best'):.3f}), demonstrator "
+                  f"{m('here_demonstrator_replicas'):.3f}; above it: last {above_r('here_replicas_after')}/{num}, "
+                  f"best {above_r('here_replicas_best')}/{num}")
     print(summary)
     lines.append(f"- {summary}")
   name = f"recheck_{hw['backend']}"
@@ -269,16 +318,31 @@ def _markdown(rec: dict) -> str:
            " \"above the demonstrator\"); they differ by round-off amplified over the pour.", "",
            "| config | seed | start | lr | demonstrator (closed loop) | demonstrator (replayed) | before | after |"
            " best (iteration) |", "|---|---|---|---|---|---|---|---|---|"]
+  robust = "replicas_before" in rec["rows"][0]
+  if robust:
+    tc = rec["trajectory_config"]
+    lines[-4] += (f" Replicas: each iterate also poured from {tc['replicas']} copies of the reset state with the water"
+                  f" jittered by {tc['jitter']:g} m (std per coordinate), the same copies at every iterate; the "
+                  "best iterate and \"above the demonstrator\" use their mean (\"replicas\" columns).")
+    lines[-2] += " demonstrator (replicas) | before / after / best (replicas) |"
+    lines[-1] += "---|---|"
   for r in rec["rows"]:
     lines.append(f"| {r['config']} | {r['seed']} | {r['start']} | {r['learning_rate']:g} | "
                  f"{r['demonstrator_closed_loop']:.3f} | {r['demonstrator']:.3f} | {r['before']:.3f} | "
-                 f"{r['after']:.3f} | {r['best']:.3f} ({r['best_iteration']}) |")
+                 f"{r['after']:.3f} | {r['best']:.3f} ({r['best_iteration']}) |"
+                 + (f" {r['demonstrator_replicas']:.3f} | {r['replicas_before']:.3f} / {r['replicas_after']:.3f} / "
+                    f"{r['replicas_best']:.3f} |" if robust else ""))
   lines.append("")
   for start, s in rec["summary"].items():
     lines.append(f"- {start}: mean performance {s['mean_before']:.3f} -> {s['mean_after']:.3f} (best iterate "
                  f"{s['mean_best']:.3f}); above the demonstrator on {s['above_demonstrator_after']} (best "
                  f"{s['above_demonstrator_best']}); success {s['success_before']} -> {s['success_after']} (best "
                  f"{s['success_best']})")
+    if robust:
+      lines.append(f"- {start}, over the replicas: mean {s['mean_replicas_before']:.3f} -> {s['mean_replicas_after']:.3f} "
+                   f"(best iterate {s['mean_replicas_best']:.3f}; demonstrator {s['mean_demonstrator_replicas']:.3f});"
+                   f" above the demonstrator on {s['above_demonstrator_replicas_after']} (best "
+                   f"{s['above_demonstrator_replicas_best']})")
   return "\n".join(lines) + "\n"
 
 

@@ -352,3 +352,50 @@ def test_smoothed_direction_takes_adam_sign_steps_of_the_antithetic_estimate(tin
   ga = g[:, active]
   np.testing.assert_allclose(step, 0.01 * ga / (np.abs(ga) + 1e-8), rtol=1e-4)  # Adam's first step, eps 1e-8
   assert np.all(a[1, 0][:, ~active] == 0)
+
+
+def test_step_size_schedules_and_the_replicas_options():
+  assert [diff.step_size_factor("constant", k, 4) for k in range(4)] == [1.0] * 4
+  np.testing.assert_allclose([diff.step_size_factor("cosine", k, 4) for k in range(4)],
+                             [1.0, (1 + np.sqrt(0.5)) / 2, 0.5, (1 - np.sqrt(0.5)) / 2], rtol=1e-12)
+  with pytest.raises(ValueError, match="schedule='linear'"):
+    diff.step_size_factor("linear", 0, 4)
+  for field, value in (("replicas", -1), ("jitter", 0.0), ("schedule", "linear")):
+    with pytest.raises(ValueError, match=f"TrajectoryConfig.{field}="):
+      diff.TrajectoryConfig(**{field: value}).validate()
+
+
+def test_jitter_moves_the_valid_water_only_and_replica_keys_follow_the_configuration(tiny):
+  _, state = tiny
+  st = state.replace(fluid=state.fluid.replace(valid=state.fluid.valid.at[-4:].set(False)))
+  moved = diff.jitter_water(st, jax.random.key(0), 1e-3)
+  d = np.asarray(moved.fluid.pos - st.fluid.pos)
+  valid = np.asarray(st.fluid.valid)
+  assert np.all(d[~valid] == 0) and np.all(d[valid] != 0)
+  assert 0.7e-3 < d[valid].std() < 1.3e-3  # 84 normal draws of std 1e-3
+  np.testing.assert_array_equal(np.asarray(moved.fluid.vel), np.asarray(st.fluid.vel))
+  k = jax.random.key_data(diff.replica_keys(0, [0, 1, 0]))
+  np.testing.assert_array_equal(k[0], k[2])
+  assert not np.array_equal(k[0], k[1])
+
+
+@pytest.mark.slow
+def test_replica_metrics_are_the_mean_over_separately_jittered_pours(tiny):
+  """replicas = 2: each iterate's "objective_replicas" is the mean surrogate of its actions poured from the two
+  jittered copies of the reset state that `replica_keys` names, recomputed here by separate rollouts; iterate
+  0's and the last's copies are the same (the replicas do not change with the iterate)."""
+  env, state = tiny
+  env = diff.with_gradient(env, "walls")
+  actions = jnp.asarray(_actions(3), jnp.float32)
+  cfg = diff.TrajectoryConfig(iterations=1, learning_rate=0.01, direction="smoothed", num_samples=1, sigma=0.1,
+                              knots=2, replicas=2, jitter=2e-3, seed=5)
+  res = diff.optimize(env, jax.tree.map(lambda x: x[None], state), actions[None], cfg, log=None, config_ids=[7])
+  keys = jax.random.split(diff.replica_keys(5, [7])[0], 2)
+  for k, a in enumerate(res["actions"][:, 0]):
+    values = [float(diff.pour_objective(env, diff.jitter_water(state, key, 2e-3), jnp.asarray(a),
+                                        temperature=cfg.temperature)[0]) for key in keys]
+    # The two copies' pours differ by 10-30 % and differ from the unjittered one's by 1-5 %; the recomputation
+    # is another program, whose round-off over 3 steps moves the surrogate by ~1e-3 relative.
+    assert abs(values[0] - values[1]) > 0.1 * np.mean(values)
+    np.testing.assert_allclose(res["history"]["objective_replicas"][k, 0], np.mean(values), rtol=5e-3)
+    assert abs(res["history"]["objective"][k, 0] - np.mean(values)) > 0.01 * np.mean(values)

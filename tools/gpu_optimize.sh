@@ -7,14 +7,17 @@
 # TOTAL_S, default 560); records under $OUT/<part>/ (record.md, record.json, actions.npz):
 #   demo     from the demonstrator's actions, smoothing the real performance, lr 0.001 / 0.003 / 0.01
 #   tilt     from "tilt in place", smoothing the surrogate, lr 0.003 / 0.01 / 0.03
-# Settings (env): NUM_CONFIGS (8), ITERS (40), SAMPLES (8 antithetic pairs), SIGMA (0.05), KNOTS (10); PART_S
+# Settings (env): NUM_CONFIGS (8), ITERS (40), SAMPLES (8 antithetic pairs), SIGMA (0.05), KNOTS (10), REPLICAS
+# (0; > 0: --replicas, the jittered copies every iterate is also measured on), JITTER (1e-4 m), SCHEDULE (constant
+# or cosine); tilt's step sizes TILT_LR (0.003,0.01,0.03), demo's DEMO_LR (0.001,0.003,0.01); PART_S
 # (280): the most seconds one part takes (its compile included; the optimiser stops PART_S - 150 s into its run).
 set -u
 TOTAL=${1:-560}
 . "$(dirname "$0")/gpu_common.sh"
 left() { echo $(( TOTAL - SECONDS - 20 )); }
 common="--num_configs=${NUM_CONFIGS:-8} --iterations=${ITERS:-40} --direction=smoothed --num_samples=${SAMPLES:-8}
-  --sigma=${SIGMA:-0.05} --knots=${KNOTS:-10}"
+  --sigma=${SIGMA:-0.05} --knots=${KNOTS:-10} --replicas=${REPLICAS:-0} --jitter=${JITTER:-1e-4}
+  --schedule=${SCHEDULE:-constant}"
 run_part() {  # run_part NAME ARGS...
   local name=$1; shift
   local t; t=$(left); [ "$t" -gt "${PART_S:-280}" ] && t=${PART_S:-280}
@@ -24,8 +27,8 @@ run_part() {  # run_part NAME ARGS...
 }
 for p in ${PARTS:-demo tilt}; do
   case $p in
-    demo) run_part demo --starts=demonstrator --smoothed_objective=performance --learning_rate=0.001,0.003,0.01 ;;
-    tilt) run_part tilt --starts=tilt --smoothed_objective=surrogate --learning_rate=0.003,0.01,0.03 ;;
+    demo) run_part demo --starts=demonstrator --smoothed_objective=performance --learning_rate=${DEMO_LR:-0.001,0.003,0.01} ;;
+    tilt) run_part tilt --starts=tilt --smoothed_objective=surrogate --learning_rate=${TILT_LR:-0.003,0.01,0.03} ;;
     *) echo "unknown part $p" ;;
   esac
 done
