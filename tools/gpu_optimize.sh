@@ -9,7 +9,8 @@
 #   tilt     from "tilt in place", smoothing the surrogate, lr 0.003 / 0.01 / 0.03
 # Settings (env): NUM_CONFIGS (8), ITERS (40), SAMPLES (8 antithetic pairs), SIGMA (0.05), KNOTS (10), REPLICAS
 # (0; > 0: --replicas, the jittered copies every iterate is also measured on), JITTER (1e-4 m), SCHEDULE (constant
-# or cosine); tilt's step sizes TILT_LR (0.003,0.01,0.03), demo's DEMO_LR (0.001,0.003,0.01); PART_S
+# or cosine); tilt's step sizes TILT_LR (0.003,0.01,0.03), demo's DEMO_LR (0.001,0.003,0.01); tilt's own
+# TILT_SIGMA, TILT_SAMPLES (default: SIGMA, SAMPLES; the last of a repeated flag wins); PART_S
 # (280): the most seconds one part takes (its compile included; the optimiser stops PART_S - 150 s into its run).
 set -u
 TOTAL=${1:-560}
@@ -28,7 +29,8 @@ run_part() {  # run_part NAME ARGS...
 for p in ${PARTS:-demo tilt}; do
   case $p in
     demo) run_part demo --starts=demonstrator --smoothed_objective=performance --learning_rate=${DEMO_LR:-0.001,0.003,0.01} ;;
-    tilt) run_part tilt --starts=tilt --smoothed_objective=surrogate --learning_rate=${TILT_LR:-0.003,0.01,0.03} ;;
+    tilt) run_part tilt --starts=tilt --smoothed_objective=surrogate --learning_rate=${TILT_LR:-0.003,0.01,0.03} \
+            ${TILT_SIGMA:+--sigma=$TILT_SIGMA} ${TILT_SAMPLES:+--num_samples=$TILT_SAMPLES} ;;
     *) echo "unknown part $p" ;;
   esac
 done
