@@ -84,7 +84,9 @@ def define_flags(fv: flags.FlagValues) -> dict:
 
 def run(fl) -> int:
   if fl["recheck"].value:
-    return recheck(Path(fl["recheck"].value))
+    replicas = fl["replicas"].value if fl["replicas"].present else None
+    jitter = fl["jitter"].value if fl["jitter"].present else None
+    return recheck(Path(fl["recheck"].value), replicas, jitter)
   for s in fl["starts"].value:
     if s not in STARTS:
       print(f"error: --starts: unknown start {s!r}; valid: {STARTS}", file=sys.stderr)
@@ -222,9 +224,11 @@ def run(fl) -> int:
   return 0
 
 
-def recheck(folder: Path) -> int:
+def recheck(folder: Path, replicas: int | None = None, jitter: float | None = None) -> int:
   """Replays a record's start, last and best iterates in this program: the pour amplifies round-off, so a gain
-  that holds only in the program that found it is noise. Also the demonstrator's closed loop here."""
+  that holds only in the program that found it is noise. Also the demonstrator's closed loop here. ``replicas``
+  / ``jitter`` (None: the record's) measure each of them, and the demonstrator's actions, over that many
+  jittered copies of the reset state as well."""
   try:
     rec = json.loads((folder / "record.json").read_text())
     actions = np.load(folder / "actions.npz")["actions"]  # (K+1, B, T, 6)
@@ -249,7 +253,12 @@ def recheck(folder: Path) -> int:
   groups = len(rows) // num
   states = jax.tree.map(lambda x: jnp.concatenate([x] * (3 * groups)), state0)
   tc = rec["trajectory_config"]  # the record's surrogate and replicas
-  reps = dict(replicas=tc.get("replicas", 0), jitter=tc.get("jitter", diff.TrajectoryConfig.jitter))
+  reps = dict(replicas=tc.get("replicas", 0) if replicas is None else replicas,
+              jitter=tc.get("jitter", diff.TrajectoryConfig.jitter) if jitter is None else jitter)
+  if reps["replicas"] < 0 or reps["jitter"] <= 0:
+    print(f"error: --replicas={reps['replicas']} / --jitter={reps['jitter']}: give replicas >= 0, jitter > 0",
+          file=sys.stderr)
+    return 1
   _, evaluate, _ = diff.make_update(env, diff.TrajectoryConfig(temperature=tc["temperature"],
                                                                spill_weight=tc["spill_weight"], **reps))
   x = jax.vmap(lambda a: diff.to_unit(env, a))(jnp.asarray(np.concatenate(batch)))  # evaluate takes units of the bound
@@ -261,7 +270,7 @@ def recheck(folder: Path) -> int:
     xd = jax.vmap(lambda a: diff.to_unit(env, a))(diff.demonstrator_actions(env, state0, actions.shape[2])[0])
     demo_r = np.asarray(jax.jit(jax.vmap(evaluate))(state0, xd, diff.replica_keys(tc.get("seed", 0), np.arange(num)))[
         "performance_replicas"])
-  out = {"record": str(folder), "date": datetime.date.today().isoformat(), "commit": cli.git_commit(),
+  out = {"record": str(folder), "date": datetime.date.today().isoformat(), "commit": cli.git_commit(), **reps,
          "hardware": hardware.describe(), "demonstrator_closed_loop": demo_perf.tolist(), "rows": []}
   for b, r in enumerate(rows):
     out["rows"].append({**{k: r[k] for k in ("config", "seed", "start", "learning_rate", "before", "after", "best")},
@@ -274,17 +283,26 @@ def recheck(folder: Path) -> int:
                               "here_replicas_best": float(perf_r[2, b]),
                               "here_demonstrator_replicas": float(demo_r[r["config"]])})
   hw = out["hardware"]
+  flags_given = (f" --replicas={replicas}" if replicas is not None else "") + (
+      f" --jitter={jitter:g}" if jitter is not None else "")
   lines = [f"# Recheck of `{folder}` ({rec['hardware']['backend']}, commit {rec['commit']}) in another program", "",
-           f"Command: `python -m experiments.optimize_pour --recheck={folder}`  ",
+           f"Command: `python -m experiments.optimize_pour --recheck={folder}{flags_given}`  ",
            f"Date {out['date']}, commit {out['commit']}, {hw['cpu']} ({hw['backend']}, jax {hw['jax']}); the "
            f"{len(rows)} sequences' start, last and best iterates in one batch of {3 * len(rows)}, and the "
-           "demonstrator's closed loop on the same configurations.", "",
-           "| config | start | lr | record: before / after / best | here: before / after / best | demonstrator here |",
-           "|---|---|---|---|---|---|"]
+           "demonstrator's closed loop on the same configurations."
+           + (f" Replicas: each also poured from {reps['replicas']} copies of the reset state with the water jittered"
+              f" by {reps['jitter']:g} m (std per coordinate), the demonstrator's actions too." if reps["replicas"]
+              else ""), "",
+           "| config | start | lr | record: before / after / best | here: before / after / best | demonstrator here |"
+           + (" here over the replicas: before / after / best | demonstrator over the replicas |" if reps["replicas"]
+              else ""),
+           "|---|---|---|---|---|---|" + ("---|---|" if reps["replicas"] else "")]
   for r in out["rows"]:
     lines.append(f"| {r['config']} | {r['start']} | {r['learning_rate']:g} | {r['before']:.3f} / {r['after']:.3f} / "
                  f"{r['best']:.3f} | {r['here_before']:.3f} / {r['here_after']:.3f} / {r['here_best']:.3f} | "
-                 f"{r['here_demonstrator']:.3f} |")
+                 f"{r['here_demonstrator']:.3f} |"
+                 + (f" {r['here_replicas_before']:.3f} / {r['here_replicas_after']:.3f} / {r['here_replicas_best']:.3f}"
+                    f" | {r['here_demonstrator_replicas']:.3f} |" if reps["replicas"] else ""))
   lines.append("")
   for j in range(groups):
     rs = out["rows"][j * num:(j + 1) * num]
@@ -302,7 +320,7 @@ def recheck(folder: Path) -> int:
                   f"best {above_r('here_replicas_best')}/{num}")
     print(summary)
     lines.append(f"- {summary}")
-  name = f"recheck_{hw['backend']}"
+  name = f"recheck_{hw['backend']}" + (f"_replicas{reps['replicas']}" if replicas is not None else "")
   (folder / f"{name}.json").write_text(json.dumps(out, indent=1) + "\n")
   (folder / f"{name}.md").write_text("\n".join(lines) + "\n")
   print(f"wrote {folder}/{name}.md, {name}.json")

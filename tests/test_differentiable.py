@@ -255,6 +255,12 @@ def test_optimize_pour_smoothed_run_and_its_recheck(tmp_path, capsys):
     np.testing.assert_allclose([c["here_surrogate_before"], c["here_surrogate_after"]],
                                [r["surrogate_before"], r["surrogate_after"]], rtol=1e-3)
   assert "| config | start | lr |" in (out / "recheck_cpu.md").read_text()
+  # --replicas on a recheck: a file of its own, every sequence also over the jittered copies (the test preset's
+  # short pour moves no water, so 0 there as in the one replay)
+  assert optimize_pour.main([f"--recheck={out}", "--replicas=2"]) == 0
+  rep = json.loads((out / "recheck_cpu_replicas2.json").read_text())
+  assert rep["replicas"] == 2 and (out / "recheck_cpu.json").exists()
+  assert all(r["here_replicas_before"] == r["here_demonstrator_replicas"] == 0 for r in rep["rows"])
 
 
 def test_reverse_mode_needs_the_xla_solver_and_with_gradient_picks_it():
