@@ -30,9 +30,8 @@ The JSON (`--out`) is rewritten after every stage, so a run cut short keeps what
 the tool still (zero action); the simulator's shapes are static (fixed neighbour and stencil capacities), so
 its cost should not depend on the motion, and `policy` - `sim+observe+indices` is the network and the head.
 
-On a GPU machine (the image has no MuJoCo; carry ["carry/site.tar.xz"]), as one device command:
-  bash -c '. experiments/_mujoco_site.sh && install_mujoco && python -m benchmarks.bench_eval \
-      --out=$OUT/bench_eval.json'
+On a GPU machine with MuJoCo installed: `python -m benchmarks.bench_eval --out=bench_eval.json` (tools/gpu_eval.sh
+runs it as part of one GPU job).
 
 `--profile_dir=DIR` traces one more call of stage 4 (first batch size) with jax.profiler (perfetto JSON) and
 writes its compiled HLO as DIR/policy_hlo.txt.gz; the GPU's command buffers are then switched off for the
