@@ -162,7 +162,7 @@ def summarize_trace(trace_path, hlo_text, updates, top=40):
     print("| module | ms/update | share |\n|---|---|---|")
     for g, us in sorted(groups.items(), key=lambda kv: -kv[1]):
       print(f"| {g} | {us / 1e3 / updates:.4f} | {us / max(total, 1e-9):.1%} |")
-    print(f"\n| ms/update | share | calls/update | module | hlo op | kernel |\n|---|---|---|---|---|---|")
+    print("\n| ms/update | share | calls/update | module | hlo op | kernel |\n|---|---|---|---|---|---|")
     for name, (us, cnt, kname) in sorted(d.items(), key=lambda kv: -kv[1][0])[:top]:
       print(f"| {us / 1e3 / updates:.4f} | {us / max(total, 1e-9):.1%} | {cnt / updates:.1f} | "
             f"{group(name) or '-'} | {name[:40]} | {kname[:60]} |")

@@ -58,7 +58,7 @@ import numpy as np
 from absl import app, flags
 
 from dense6d_jax import atomic, envs
-from dense6d_jax.data import collect, observation
+from dense6d_jax.data import observation
 from dense6d_jax.models import pointnet2
 from dense6d_jax.train import config as config_lib
 from dense6d_jax.train import evaluate as eval_lib

@@ -29,9 +29,7 @@ r"""One GPU call for the fused SA MLP + max kernels (dense6d_jax.models._fused_m
 
 from __future__ import annotations
 
-import json
 import os
-import sys
 import tempfile
 import time
 import traceback

@@ -106,7 +106,7 @@ def main(_):
     base = diff.with_gradient(envs.pour_water.PourWater(env_cfg), "all")  # the XLA solver on a GPU
     mask = np.asarray(diff.action_bound(base) > 0)
     rng = np.random.default_rng(0)
-    print(f"\n| mode | T | J | grad norm | g.v | fd(eps) | fd(10 eps) | rel err | sign | s per grad |")
+    print("\n| mode | T | J | grad norm | g.v | fd(eps) | fd(10 eps) | rel err | sign | s per grad |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for mode in _MODES.value:
       if mode not in ("all", "walls", "walls_clip"):

@@ -1,7 +1,6 @@
 """PointNet++ backbone: a NumPy float64 forward pass as reference, mask invariance, precomputed
 indices, no retracing."""
 
-import dataclasses
 
 import jax
 import jax.numpy as jnp

@@ -129,9 +129,7 @@ def _fake_optimizer_record(d, actions):
 @pytest.mark.slow
 def test_optimized_iterate_is_replayed_open_loop(tmp_path):
   import jax
-  from dense6d_jax import envs
   from dense6d_jax.data import collect, dataset
-  rng = np.random.default_rng(0)
   acts = np.zeros((2, 1, 2, 6), np.float32)
   acts[1, 0, :, 0] = [0.01, -0.004]   # iterate 1: +x then -x (m per policy step), small enough to be accepted
   acts[1, 0, :, 2] = [0.006, 0.006]

@@ -114,7 +114,6 @@ class Dataset:
     """The evaluation configurations as a batched ``TaskParams`` (leading dim E), for
     ``jax.vmap(env.reset_from_params)``. Builds the env from ``meta`` to get the pytree structure, so this
     (unlike the rest of the dataset) needs the simulator."""
-    from dense6d_jax import envs  # pylint: disable=g-import-not-at-top
     return unflatten_params(self._env(), self.eval_params_arrays)
 
   @property

@@ -152,7 +152,7 @@ def eval_line(epoch: int, ev: dict) -> str:
                   for n, t in ev.get("twins", {}).items())
   if "raw" in ev:  # ema_decay: the line's figures are the moving average's; the trained parameters' too
     r = ev["raw"]
-    twins += (f" | raw (no EMA): " + "".join(f"success {f(x['success'])} ({s}), " for s, x in sets(r))
+    twins += (" | raw (no EMA): " + "".join(f"success {f(x['success'])} ({s}), " for s, x in sets(r))
               + f"test loss {f(r['test_loss'])}")
   return (f"eval epoch {epoch}: {roll}train loss {f(ev['train_loss'])} | test loss {f(ev['test_loss'])} | "
           f"{ev['eval_s']:.1f}s{twins}")

@@ -7,7 +7,6 @@ each split into ``substeps`` PBF substeps. Pure single-environment functions; ba
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Any, Callable
 
 import jax
