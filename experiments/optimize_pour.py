@@ -151,10 +151,7 @@ def run(fl) -> int:
   if robust and "demonstrator" in starts:
     reference_r = h["performance_replicas"][0, starts.index("demonstrator") * len(lrs) * num:][:num]
   elif robust:  # the demonstrator's actions over the same replicas
-    _, evaluate, _ = diff.make_update(env, tc)
-    x = jax.vmap(lambda a: diff.to_unit(env, a))(jnp.asarray(inits["demonstrator"]))
-    reference_r = np.asarray(jax.jit(jax.vmap(evaluate))(state0, x, diff.replica_keys(tc.seed, np.arange(num)))[
-        "performance_replicas"])
+    reference_r = _over_replicas(env, diff.make_update(env, tc)[1], state0, inits["demonstrator"], tc.seed)
   rows = []
   for j, (start, lr) in enumerate(groups):
     for i in range(num):
@@ -245,7 +242,7 @@ def recheck(folder: Path, replicas: int | None = None, jitter: float | None = No
     return 1
   params = dataset.unflatten_params(env, collect.sample_configurations(env, seeds), "validation configurations")
   state0 = jax.jit(jax.vmap(env.reset_from_params))(params)
-  _, demo_perf = diff.demonstrator_actions(env, state0, actions.shape[2])
+  demo_actions, demo_perf = diff.demonstrator_actions(env, state0, actions.shape[2])
   demo_perf = np.asarray(demo_perf)
   picks = {"before": 0, "after": actions.shape[0] - 1}
   batch = [actions[picks["before"]], actions[picks["after"]],
@@ -267,9 +264,7 @@ def recheck(folder: Path, replicas: int | None = None, jitter: float | None = No
   perf, surr = (np.asarray(info[k]).reshape(3, len(rows)) for k in ("performance", "objective"))
   if reps["replicas"]:  # the replicas here, and the demonstrator's actions over them
     perf_r = np.asarray(info["performance_replicas"]).reshape(3, len(rows))
-    xd = jax.vmap(lambda a: diff.to_unit(env, a))(diff.demonstrator_actions(env, state0, actions.shape[2])[0])
-    demo_r = np.asarray(jax.jit(jax.vmap(evaluate))(state0, xd, diff.replica_keys(tc.get("seed", 0), np.arange(num)))[
-        "performance_replicas"])
+    demo_r = _over_replicas(env, evaluate, state0, demo_actions, tc.get("seed", 0))
   out = {"record": str(folder), "date": datetime.date.today().isoformat(), "commit": cli.git_commit(), **reps,
          "hardware": hardware.describe(), "demonstrator_closed_loop": demo_perf.tolist(), "rows": []}
   for b, r in enumerate(rows):
@@ -325,6 +320,14 @@ def recheck(folder: Path, replicas: int | None = None, jitter: float | None = No
   (folder / f"{name}.md").write_text("\n".join(lines) + "\n")
   print(f"wrote {folder}/{name}.md, {name}.json")
   return 0
+
+
+def _over_replicas(env, evaluate, state0, actions, seed: int) -> np.ndarray:
+  """(C,) the mean performance over the replicas of the action sequences ``actions`` (C, T, 6), sequence i on
+  configuration i (``state0`` batched over C), with ``evaluate`` of `diff.make_update` (replicas > 0)."""
+  x = jax.vmap(lambda a: diff.to_unit(env, a))(jnp.asarray(actions))
+  keys = diff.replica_keys(seed, np.arange(x.shape[0]))
+  return np.asarray(jax.jit(jax.vmap(evaluate))(state0, x, keys)["performance_replicas"])
 
 
 def _markdown(rec: dict) -> str:

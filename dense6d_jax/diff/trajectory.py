@@ -162,9 +162,12 @@ def make_update(env, config: TrajectoryConfig):
     v, aux = value(jnp.clip(x, -1.0, 1.0), state0)
     return v if config.smoothed_objective == "surrogate" else aux["final"]["performance"].astype(v.dtype)
 
+  def copies(state0, keys):  # one jittered copy of state0 per key, batched
+    return jax.vmap(lambda k: jitter_water(state0, k, config.jitter))(keys)
+
   def with_replicas(out, state0, x, rkey):
     if config.replicas:
-      states = jax.vmap(lambda k: jitter_water(state0, k, config.jitter))(jax.random.split(rkey, config.replicas))
+      states = copies(state0, jax.random.split(rkey, config.replicas))
       v, aux = jax.vmap(lambda s: value(x, s))(states)
       out["performance_replicas"] = jnp.mean(aux["final"]["performance"].astype(jnp.float32))
       out["objective_replicas"] = jnp.mean(v)
@@ -180,7 +183,7 @@ def make_update(env, config: TrajectoryConfig):
       e = jnp.einsum("tk,nkd->ntd", basis, e) * active
       if config.replicas:  # each pair from its own jittered copy (a stream apart from e's: e is unchanged)
         skeys = jax.random.split(jax.random.fold_in(key, _REPLICA_STREAM), config.num_samples)
-        states = jax.vmap(lambda k: jitter_water(state0, k, config.jitter))(skeys)
+        states = copies(state0, skeys)
         states = jax.tree.map(lambda a: jnp.concatenate([a, a]), states)
         f = lambda xs: jax.vmap(smoothed_value)(xs, states)
       else:
