@@ -89,7 +89,7 @@ def step_size_factor(schedule: str, k: int, iterations: int) -> float:
 
 def jitter_water(state, key: jax.Array, std: float):
   """``state`` with its valid particles moved by N(0, std^2) per coordinate (m), velocities kept: an initial
-  condition the pour cannot tell apart at its scale (particles ~1 cm apart) whose round-off history differs."""
+  condition the pour cannot tell apart at its scale (particles ~1.8 cm apart) whose round-off history differs."""
   f = state.fluid
   noise = jax.random.normal(key, f.pos.shape, f.pos.dtype) * jnp.asarray(std, f.pos.dtype)
   return state.replace(fluid=f.replace(pos=f.pos + jnp.where(f.valid[:, None], noise, 0.0)))
