@@ -3,6 +3,7 @@ r"""Where an evaluation's time goes: the trainer's policy-in-the-loop rollouts, 
   python -m benchmarks.bench_eval --out=results/bench_eval_gpu.json          # GPU: paper preset, C = 25
   python -m benchmarks.bench_eval --batches=64 --repeats=2 --out=results/bench_eval_gpu_64.json
   python -m benchmarks.bench_eval --stages=policy --profile_dir=/tmp/eval_trace   # + a trace of stage 4
+  python -m benchmarks.bench_eval --stages=evaluator --repeats=2   # the trainer's whole evaluation, per part
   python -m benchmarks.bench_eval --set num_seeds=2 --head=flow --set backbone_overrides.fused=False  # variants
   python -m benchmarks.bench_eval --preset=test --batches=2 --steps=2 --split_samples=8   # CPU, ~1 min (compiles)
 
@@ -20,12 +21,17 @@ parameters (`train.step.init_state`, the preset's seeds), one jitted `lax.scan` 
                         (observe -> model.act -> env.step), jitted as `Evaluator` jits it
   split_loss            apart: the Evaluator's split-loss pass (`evaluator.jitted_split_loss`, chunks of
                         eval_batch_size) over `--split_samples` synthetic samples of N points (0: skip)
+  evaluator             apart: the trainer's whole final evaluation, `Evaluator` itself (split losses over
+                        synthetic splits of the preset's sizes or `--evaluator_samples`, then the validation
+                        and held-out rollouts of the head and its eval_twins), per part (`eval_parts_s`)
 
 Per stage: compile seconds (`lower().compile()`), run seconds (best of `--repeats` calls, each ending in
 `block_until_ready`; no untimed warm-up, the first call's seconds are in the JSON), ms per policy step
 (run seconds / steps: the whole batch of episodes advancing one step, the reset amortised over the episode)
 and its increment over the stage before it in `--stages`. `policy`'s run seconds are one rollout set of the
 Evaluator (its eval_twins readouts are further sets of the same cost). The split-loss rows give ms per sample.
+The evaluator row jits as the trainer does (at its first call, so with default compiler options): its
+first call's seconds include those compiles, the best of the next `--repeats` calls is the warm figure.
 The JSON (`--out`) is rewritten after every stage, so a run cut short keeps what it measured. Stages 0-3 hold
 the tool still (zero action); the simulator's shapes are static (fixed neighbour and stencil capacities), so
 its cost should not depend on the motion, and `policy` - `sim+observe+indices` is the network and the head.
@@ -68,7 +74,7 @@ from dense6d_jax.train._model import build_model
 from experiments import cli
 
 ROLLOUT_STAGES = ("reset", "sim", "sim+observe", "sim+observe+indices", "policy")
-STAGES = ROLLOUT_STAGES + ("split_loss",)
+STAGES = ROLLOUT_STAGES + ("split_loss", "evaluator")
 _MULTI_FLAGS = ("set", "compiler_option")  # repeatable flags
 
 
@@ -88,6 +94,7 @@ class BenchConfig:
   repeats: int = 3
   stages: tuple[str, ...] = STAGES
   split_samples: int = 1000
+  evaluator_samples: tuple[int, int] | None = None  # (train, test) split samples; None: the preset's
   profile_dir: str | None = None
   compiler_options: tuple[tuple[str, object], ...] = ()  # XLA options of every timed program's compile
 
@@ -113,6 +120,8 @@ def validate(cfg: BenchConfig) -> None:
     raise UsageError(f"--batches must be positive integers, got {cfg.batches}")
   if cfg.steps is not None and cfg.steps < 1:
     raise UsageError(f"--steps must be >= 1, got {cfg.steps}")
+  if cfg.evaluator_samples is not None and (len(cfg.evaluator_samples) != 2 or min(cfg.evaluator_samples) < 1):
+    raise UsageError(f"--evaluator_samples must be two positive integers TRAIN,TEST, got {cfg.evaluator_samples}")
   if cfg.repeats < 1 or cfg.split_samples < 0:
     raise UsageError(f"--repeats must be >= 1 and --split_samples >= 0, got {cfg.repeats}, {cfg.split_samples}")
 
@@ -124,6 +133,7 @@ class Setup:
   env: object
   model: object        # train._model.Model
   variables: dict      # stacked over the S seeds, as the Evaluator passes them
+  state: object        # the TrainState they come from (the evaluator stage's input)
   num_seeds: int
   steps: int
   points_per_wall: int
@@ -142,13 +152,14 @@ def build(cfg: BenchConfig) -> Setup:
   state = init(seeds)
   variables = {"params": state.params, **state.model_state}
   ppw = config.data.points_per_wall
-  return Setup(config=config, env=env, model=model, variables=variables, num_seeds=config.num_seeds,
+  return Setup(config=config, env=env, model=model, variables=variables, state=state, num_seeds=config.num_seeds,
                steps=cfg.steps or config.data.num_steps, points_per_wall=ppw)
 
 
-def eval_params(setup: Setup, num: int, options=()):
-  """``num`` held-out configurations, sampled as ``data.collect`` samples the dataset's (leading dim num)."""
-  start = int(setup.config.data.eval_seed_start)
+def eval_params(setup: Setup, num: int, options=(), start: int | None = None):
+  """``num`` held-out configurations (from seed ``start``, default the held-out seeds' start), sampled as
+  ``data.collect`` samples the dataset's (leading dim num)."""
+  start = int(setup.config.data.eval_seed_start if start is None else start)
   seeds = jnp.arange(start, start + num, dtype=jnp.int32)
   keys = jax.vmap(lambda s: jax.random.split(jax.random.key(s))[0])(seeds)
   sample, _, _ = _compile(jax.jit(jax.vmap(setup.env.sample_params)), (keys,), options)
@@ -341,7 +352,46 @@ def run(cfg: BenchConfig, log=print, on_row=None) -> dict:
       row["error"] = "out of memory"
       log(f"[M={m} split_loss] out of memory")
     add(row)
+  if "evaluator" in cfg.stages:
+    add(evaluator_row(setup, cfg, batches[0], log))
   return out
+
+
+def evaluator_row(setup: Setup, cfg: BenchConfig, c: int, log=print) -> dict:
+  """The trainer's whole evaluation, ``train.evaluator.Evaluator`` called on the setup's state as the final
+  evaluation calls it: the split losses (synthetic splits of the preset's sizes, or ``evaluator_samples``)
+  and the rollouts of the validation (num_val) and ``c`` held-out configurations, by the head and each of its
+  eval_twins. ``repeats + 1`` calls: the first compiles (its own jits, default compiler options), the best of
+  the rest is the warm figure; ``parts_s`` is that call's ``eval_parts_s``."""
+  config, s = setup.config, setup.num_seeds
+  m_train, m_test = cfg.evaluator_samples or (config.data.num_demos * setup.steps,
+                                              config.data.num_test_demos * setup.steps)
+  nv = config.data.num_val
+  row = {"stage": "evaluator", "batch": c, "validation": nv, "train_samples": m_train, "test_samples": m_test,
+         "seeds": s, "steps": setup.steps}
+  try:
+    t0 = time.perf_counter()
+    splits = {"train": synthetic_split(setup, m_train, cfg.compiler_options),
+              "test": synthetic_split(setup, m_test, cfg.compiler_options)}
+    jax.block_until_ready(splits)
+    row["splits_s"] = time.perf_counter() - t0
+    val = eval_params(setup, nv, cfg.compiler_options, start=config.data.val_seed_start) if nv else None
+    ev = evaluator.Evaluator(setup.env, setup.model, config, eval_params(setup, c, cfg.compiler_options), splits,
+                             setup.points_per_wall, val_params=val, observe_kwargs=config.data.observe_kwargs())
+    calls = [ev(setup.state) for _ in range(cfg.repeats + 1)]
+  except Exception as err:  # noqa: BLE001
+    if not _is_oom(err):
+      raise
+    row["error"] = "out of memory"
+    log(f"[C={c} evaluator] out of memory")
+    return row
+  warm = min(calls[1:], key=lambda r: r["eval_s"])
+  row.update(rollout_sets=warm["rollout_sets"], first_s=calls[0]["eval_s"], run_s=warm["eval_s"],
+             parts_s=warm["eval_parts_s"], first_parts_s=calls[0]["eval_parts_s"])
+  row["periodic_s"] = sum(t for k, t in warm["eval_parts_s"].items() if not k.endswith("heldout"))
+  log(f"[C={c} evaluator] first call {row['first_s']:.1f} s (compiles included), warm {row['run_s']:.3f} s "
+      f"(validation only, as during training: ~{row['periodic_s']:.3f} s)")
+  return row
 
 
 # ------------------------------------------------------------------------------------------ output
@@ -359,11 +409,11 @@ def markdown(result: dict) -> str:
       f"episodes per call; best of {su['repeats']} calls"
       + ("; GPU command buffers OFF (--profile_dir)" if su["command_buffers_off"] else "")
       + (f"; compiler options {su['compiler_options']}" if su["compiler_options"] else ""),
-      "",
-      "| C | episodes | stage | compile s | run s | ms/step | +ms/step | share of policy |",
-      "|---|---|---|---|---|---|---|---|",
   ]
   rollouts = [r for r in result["rows"] if r["stage"] in ROLLOUT_STAGES]
+  if rollouts:
+    lines += ["", "| C | episodes | stage | compile s | run s | ms/step | +ms/step | share of policy |",
+              "|---|---|---|---|---|---|---|---|"]
   for r in rollouts:
     if "error" in r:
       lines.append(f"| {r['batch']} | {r['episodes']} | {r['stage']} | {r['error']} | - | - | - | - |")
@@ -382,6 +432,21 @@ def markdown(result: dict) -> str:
       else:
         lines.append(f"| {r['samples']} | {r['seeds']} | {r['compile_s']:.1f} | {r['run_s']:.3f} | "
                      f"{r['ms_per_sample']:.4f} | {r['samples'] / r['run_s']:,.0f} |")
+  for r in (r for r in result["rows"] if r["stage"] == "evaluator"):
+    lines += ["", f"the trainer's whole evaluation (train.evaluator.Evaluator, the final evaluation's sets): "
+                  f"{r['validation']} validation + {r['batch']} held-out configurations x {r['seeds']} seed(s), "
+                  f"split losses over {r['train_samples']} train + {r['test_samples']} test synthetic samples; "
+                  f"first call (compiles included) vs the best of the rest:", ""]
+    if "error" in r:
+      lines.append(f"{r['error']}")
+      continue
+    lines += ["| part | first call s | warm s | share of warm |", "|---|---|---|---|"]
+    for k, t in r["parts_s"].items():
+      lines.append(f"| {k} | {r['first_parts_s'][k]:.2f} | {t:.3f} | {100 * t / r['run_s']:.1f}% |")
+    lines.append(f"| whole evaluation ({r['rollout_sets']} rollout sets) | {r['first_s']:.2f} | {r['run_s']:.3f} | "
+                 f"100.0% |")
+    lines.append(f"| validation only (as during training; sum of its parts) | - | {r['periodic_s']:.3f} | "
+                 f"{100 * r['periodic_s'] / r['run_s']:.1f}% |")
   return "\n".join(lines) + "\n"
 
 
@@ -404,6 +469,9 @@ def define_flags(flag_values=None):
                                   **fv),
       "split_samples": flags.DEFINE_integer("split_samples", 1000, "Samples M of the split-loss pass "
                                             "(0: skip it).", **fv),
+      "evaluator_samples": flags.DEFINE_list("evaluator_samples", None, "TRAIN,TEST: the evaluator stage's "
+                                             "split sizes (default the preset's num_demos and num_test_demos "
+                                             "x num_steps).", **fv),
       "profile_dir": flags.DEFINE_string("profile_dir", None, "Trace one call of stage 4 into DIR "
                                          "(switches the GPU's command buffers off).", **fv),
       "compiler_option": flags.DEFINE_multi_string(
@@ -431,7 +499,9 @@ def config_from_flags(fl) -> BenchConfig:
   cfg = BenchConfig(preset=fl["preset"].value, head=fl["head"].value, overrides=tuple(fl["set"].value),
                     batches=ints("batches") if fl["batches"].value else None, steps=fl["steps"].value,
                     repeats=fl["repeats"].value, stages=tuple(fl["stages"].value),
-                    split_samples=fl["split_samples"].value, profile_dir=fl["profile_dir"].value,
+                    split_samples=fl["split_samples"].value,
+                    evaluator_samples=ints("evaluator_samples") if fl["evaluator_samples"].value else None,
+                    profile_dir=fl["profile_dir"].value,
                     compiler_options=compiler_options(fl["compiler_option"].value))
   validate(cfg)
   train_config(cfg)  # unknown head / field, malformed --set: UsageError now, before anything is built

@@ -10,7 +10,7 @@ from benchmarks import bench_eval
 
 # The test preset with the cheapest simulator and network shapes that still run every stage, compiled with
 # LLVM optimisation off (CPU compiles dominate: ~17 s of the ~22 s on 2 cores).
-_TINY = ["--preset=test", "--batches=2", "--steps=2", "--repeats=2", "--split_samples=6",
+_TINY = ["--preset=test", "--batches=2", "--steps=2", "--repeats=2", "--split_samples=6", "--evaluator_samples=5,3",
          "--compiler_option=xla_backend_optimization_level=0",
          "--set=data.num_points=32", "--set=eval_batch_size=4", "--set", "data.env.settle_steps=0",
          "--set=data.env.action_repeat=1", "--set=data.env.substeps=1", "--set=data.env.pbf.iterations=1",
@@ -40,7 +40,12 @@ def test_main_prints_every_stage_and_writes_json(tmp_path, capsys):
   assert all(r[0] == "| 2" and r[1] == "2" for r in rows)
   assert table[6] == "| M | seeds | compile s | run s | ms/sample | samples/s |"
   assert table[7].startswith("| 6 | 1 | ")
-  assert len(table) == 8
+  # the whole evaluation: test preset, 2 validation + 2 held-out configurations, no twins
+  assert table[8] == "| part | first call s | warm s | share of warm |"
+  assert [ln.split(" | ")[0] for ln in table[9:]] == [
+      "| train_loss", "| test_loss", "| validation", "| heldout", "| whole evaluation (2 rollout sets)",
+      "| validation only (as during training; sum of its parts)"]
+  assert "2 validation + 2 held-out configurations x 1 seed(s), split losses over 5 train + 3 test" in text
   assert "device: cpu" in text and "jax " in text and "preset test" in text and "N = 32 points" in text
   assert "P = 32 particle slots per env" in text and "2 policy steps x 1 simulator steps" in text
 
@@ -53,7 +58,12 @@ def test_main_prints_every_stage_and_writes_json(tmp_path, capsys):
   assert su["compiler_options"] == {"xla_backend_optimization_level": 0}
   assert su["config"]["data"]["env"]["water_dim_range"] == [2, 2] and su["config"]["backbone_overrides"]["norm"] == "none"
   assert [r["stage"] for r in data["rows"]] == list(bench_eval.STAGES)
-  for r in data["rows"]:
+  ev = data["rows"][6]
+  assert (ev["stage"], ev["train_samples"], ev["test_samples"], ev["rollout_sets"]) == ("evaluator", 5, 3, 2)
+  assert list(ev["parts_s"]) == ["train_loss", "test_loss", "validation", "heldout"]
+  assert 0 < sum(ev["parts_s"].values()) <= ev["run_s"] and ev["first_s"] >= ev["run_s"]
+  assert ev["periodic_s"] == pytest.approx(sum(ev["parts_s"][k] for k in ("train_loss", "test_loss", "validation")))
+  for r in data["rows"][:6]:
     assert "error" not in r
     assert r["compile_s"] > 0 and r["run_s"] > 0 and r["first_s"] >= r["run_s"]
   rollouts = data["rows"][:5]
@@ -87,6 +97,8 @@ def test_bad_head_set_and_stage_are_named():
     _run_main(["--preset=test", "--stages=sim,physics"])
   with pytest.raises(bench_eval.UsageError, match="--batches must be integers"):
     _run_main(["--preset=test", "--batches=2,x"])
+  with pytest.raises(bench_eval.UsageError, match="--evaluator_samples must be two positive integers"):
+    _run_main(["--preset=test", "--evaluator_samples=5"])
   with pytest.raises(bench_eval.UsageError, match="must end in .json"):
     _run_main(["--preset=test", "--out=x.md"])
   with pytest.raises(bench_eval.UsageError, match="--compiler_option: override 'O0' is not of the form"):

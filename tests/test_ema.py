@@ -101,6 +101,7 @@ def test_training_with_ema_resumes_exactly_and_evaluates_both(tmp_path):
   assert a.ema_params is not None
   # The run evaluates the average and reports the trained parameters under "raw"; load_policy follows it.
   assert set(summary["raw"]) == {"train_loss", "test_loss"} and summary["raw"]["test_loss"] != summary["test_loss"]
+  assert list(summary["eval_parts_s"]) == ["train_loss", "test_loss", "raw/train_loss", "raw/test_loss"]
   evals = [r for r in metrics_log.MetricsLog(tmp_path / "straight").read() if r["kind"] == "eval"]
   assert [r["epoch"] for r in evals] == [1, 2, 3] and all("raw" in r for r in evals)
   one = _one_seed(a)

@@ -91,6 +91,7 @@ def test_eval_twins_equal_the_twin_heads_own_evaluation():
 
   with_twin, sfp = run("rp_dense", True), run("sfp_dense", False)
   assert sorted(with_twin["twins"]) == ["sfp_dense"] and "twins" not in sfp
+  assert list(with_twin["eval_parts_s"]) == ["heldout", "sfp_dense/heldout"]  # where eval_s goes
   for k in ("success", "performance", "per_config"):
     assert with_twin["twins"]["sfp_dense"][k] == sfp[k]  # the twin's == an sfp_dense evaluation
   assert np.asarray(sfp["per_config"]["performance"]).shape == (2, NUM_CONFIGS)

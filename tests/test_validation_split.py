@@ -178,6 +178,8 @@ def test_evaluator_rolls_out_each_set_on_its_own_configurations():
   assert periodic["validation"] == full["validation"]
   assert not {"heldout", "success", "per_config"} & set(periodic)
   assert (periodic["rollout_sets"], full["rollout_sets"], ev.rollout_sets) == (1, 2, 2)
+  assert list(full["eval_parts_s"]) == ["validation", "heldout"] and list(periodic["eval_parts_s"]) == ["validation"]
+  assert sum(full["eval_parts_s"].values()) <= full["eval_s"]
   line = evaluator.eval_line(1, {**full, "train_loss": [0.1, 0.1], "test_loss": [0.2, 0.2]})
   assert "validation: success" in line and "held-out: success" in line
   assert evaluator.evaluation_key(cfg, "heldout").tolist() == jax.random.fold_in(

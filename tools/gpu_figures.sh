@@ -17,6 +17,9 @@
 #           with the persistent compilation cache the first filled (/tmp/jc_train)
 #   torch   benchmarks.torch_pointnet2 with torch_cluster if the build finished (waits up to TC_WAIT s for it),
 #           graphs recomputed every step (ToolFlowNet's way) and precomputed; plain-PyTorch ops alongside
+#   eval    benchmarks.bench_eval --stages=evaluator: the trainer's whole final evaluation at the paper preset
+#           (split losses over 10,000 + 1,000 samples, 25 validation + 25 held-out rollouts by RP-Dense and its
+#           SFP-Dense twin), per part, first call (compiles) apart from the warm ones
 #   grad    benchmarks.grad_horizon's memory table at the paper preset's env (full size), float32, one env, over
 #           100 policy steps (its compile took > 120 s at T = 1: give it T_GRAD >= 300)
 set -u
@@ -86,6 +89,10 @@ if has torch; then
   part torch_plain_pre 60 python -m benchmarks.torch_pointnet2 --tf32 --ops=plain-torch --precompute --out_dims 3 \
     --out="$OUT/torch_plain_pre.json"
   grep -h "updates/s\|backend\|^|" "$OUT"/torch_*.log 2>/dev/null | cut -c1-170
+fi
+if has eval; then
+  part eval ${T_EVAL:-420} python -m benchmarks.bench_eval --stages=evaluator --repeats=2 --out="$OUT/evaluator.json"
+  grep -h "^|\|evaluator\]" "$OUT/eval.log" | cut -c1-170 | tail -12
 fi
 if has grad; then
   part grad ${T_GRAD:-300} python -m benchmarks.grad_horizon --preset=paper --horizons=100 --modes=walls \

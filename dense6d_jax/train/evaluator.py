@@ -61,7 +61,8 @@ class Evaluator:
   were rolled out, their results are also the top-level `success`, `performance` and `per_config` (of the
   head, of each twin, of raw): those keys mean the held-out configurations in every record
   (experiments.table1 and the training printout read them); an evaluation of the validation set only has
-  none."""
+  none. `eval_parts_s` gives the seconds of each part of `eval_s` (each split's loss, each set's rollouts per
+  readout), the first call's with its compiles."""
 
   def __init__(self, env, model: Model, config: TrainConfig, eval_params, splits: dict[str, dict],
                points_per_wall: int | None = None, val_params=None, observe_kwargs: dict | None = None):
@@ -97,24 +98,31 @@ class Evaluator:
       raise ValueError(f"unknown configuration sets {sorted(set(sets) - set(CONFIG_SETS))}; valid: "
                        f"{', '.join(CONFIG_SETS)}")
     sets = [n for n in CONFIG_SETS if n in self.configs and (sets is None or n in sets)]
+    parts: dict[str, float] = {}  # seconds of each part, each ending in a device_get (compiles included)
 
-    def evaluate(params, twins: bool) -> dict:
+    def timed(part: str, fn: Callable[[], Any]) -> Any:
+      t = time.perf_counter()
+      out = fn()
+      parts[part] = time.perf_counter() - t
+      return out
+
+    def evaluate(params, twins: bool, prefix: str = "") -> dict:
       variables = {"params": params, **state.model_state}
       res: dict[str, Any] = {}
       for name, data in self.splits.items():
-        losses = jax.device_get(self._split_loss(variables, data))
+        losses = timed(f"{prefix}{name}_loss", lambda: jax.device_get(self._split_loss(variables, data)))
         res[f"{name}_loss"] = np.asarray(losses["loss"]).tolist()
-      def rollout_results(fn, name) -> dict:  # success, performance per seed; per_config (seeds, configurations)
-        final = jax.device_get(fn(variables, self.configs[name], self.keys[name])[0])
+      def rollout_results(fn, name, part) -> dict:  # success, performance per seed; per_config (seeds, configs)
+        final = timed(part, lambda: jax.device_get(fn(variables, self.configs[name], self.keys[name])[0]))
         summ = eval_lib.summarize_rollouts(final)
         return {"success": summ["success"].tolist(), "performance": summ["performance"].tolist(),
                 "per_config": eval_lib.per_config_metrics(final)}
 
       for name in sets:
-        res[name] = rollout_results(self._rollouts, name)
+        res[name] = rollout_results(self._rollouts, name, f"{prefix}{name}")
         if twins and self._twin_rollouts:  # same key: the same noise as the head's own rollouts
           for twin, fn in self._twin_rollouts.items():
-            res.setdefault("twins", {}).setdefault(twin, {})[name] = rollout_results(fn, name)
+            res.setdefault("twins", {}).setdefault(twin, {})[name] = rollout_results(fn, name, f"{twin}/{name}")
       if "heldout" in sets:  # the top-level keys: the held-out configurations'
         res.update(res["heldout"])
         for t in res.get("twins", {}).values():
@@ -124,8 +132,9 @@ class Evaluator:
     ema = getattr(state, "ema_params", None)  # any object with params and model_state will do
     out = evaluate(state.params if ema is None else ema, twins=True)
     if ema is not None:
-      out["raw"] = evaluate(state.params, twins=False)
+      out["raw"] = evaluate(state.params, twins=False, prefix="raw/")
     out["eval_s"] = time.perf_counter() - t0
+    out["eval_parts_s"] = parts  # "train_loss", "validation", "sfp_dense/heldout", "raw/test_loss", ...
     out["rollout_sets"] = self._per_set * len(sets) or 1  # batches of rollouts timed in eval_s (head's, twins', raw)
     out["first_eval_includes_compile"] = not self.compiled
     self.compiled = True
