@@ -73,6 +73,18 @@ def test_collide_pallas_equals_collide(unroll, block):
   np.testing.assert_array_equal(np.asarray(got)[~np.asarray(active)], np.asarray(p)[~np.asarray(active)])
 
 
+def test_collide_pallas_equals_collide_with_offsets():
+  """Per-particle offsets of the collision radius (sim.pbf's wall inset), up to 5 mm here."""
+  x, p, w0, w1, active = _case(7)
+  off = jnp.asarray(np.random.default_rng(7).uniform(0.0, 0.005, p.shape[0]), jnp.float32)
+  want = jax.jit(sim.collide, static_argnums=(4, 6))(x, p, w0, w1, MARGIN, active, False, off)
+  got = jax.jit(lambda x, p, w0, w1, a, o: _pallas_walls.collide_pallas(
+      x, p, w0, w1, MARGIN, a, False, o, interpret=True))(x, p, w0, w1, active, off)
+  _assert_close(got, want, p, "offsets")
+  plain = _xla(x, p, w0, w1, MARGIN, active, False)
+  assert float(jnp.mean(jnp.any(plain != want, axis=1))) > 0.01  # the offsets do act
+
+
 def test_invalid_wall_is_ignored():
   x, p, w0, w1, active = _case(1)
   only = lambda w: jax.tree.map(lambda a: a[1:2], w)  # wall 1 alone: invalid

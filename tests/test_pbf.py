@@ -153,19 +153,24 @@ def _random_walls(rng, n):
   return mk(c0, r0), mk(c1, r1)
 
 
-@pytest.mark.parametrize("unroll", [True, False])
-def test_fused_collide_equals_vectorised_reference_float64(unroll):
+@pytest.mark.parametrize("unroll,offset", [(True, False), (False, False), (True, True)])
+def test_fused_collide_equals_vectorised_reference_float64(unroll, offset):
   """The component-wise, unrolled `collide` applies exactly the swept-projection rule of the vectorised
-  reference (argmax/argmin tie order included) to every particle of 6 moving, rotated walls; float64 so
-  that summation-order round-off cannot flip a branch."""
+  reference (argmax/argmin tie order included) to every particle of 6 moving, rotated walls, with and
+  without per-particle offsets of the collision radius (sim.pbf's wall inset); float64 so that
+  summation-order round-off cannot flip a branch."""
   with jax.enable_x64(True):
     rng = np.random.default_rng(3)
     w0, w1 = _random_walls(rng, 6)
     x = jnp.asarray(rng.uniform(-0.15, 0.15, (4000, 3)))
     p = x + jnp.asarray(rng.normal(0.0, 0.03, (4000, 3)))
     active = jnp.asarray(rng.uniform(size=4000) < 0.95)
-    got = np.asarray(jax.jit(sim.collide, static_argnums=(4, 6))(x, p, w0, w1, 0.003, active, unroll))
-    want = np.asarray(jax.jit(_reference.collide, static_argnums=4)(x, p, w0, w1, 0.003, active))
+    off = jnp.asarray(rng.uniform(0.0, 0.01, 4000)) if offset else None  # up to 1 cm: changes many outcomes
+    got = np.asarray(jax.jit(sim.collide, static_argnums=(4, 6))(x, p, w0, w1, 0.003, active, unroll, off))
+    want = np.asarray(jax.jit(_reference.collide, static_argnums=4)(x, p, w0, w1, 0.003, active, off))
+    if offset:  # the offsets do act: without them, other particles are moved
+      plain = np.asarray(jax.jit(_reference.collide, static_argnums=4)(x, p, w0, w1, 0.003, active))
+      assert np.mean(np.any(plain != want, axis=1)) > 0.01
     assert np.mean(np.any(got != p, axis=1)) > 0.05  # the walls do act on a good share of particles
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
 
@@ -237,5 +242,37 @@ def test_the_domain_clamp_keeps_particles_at_a_corner_apart(monkeypatch):
   assert d > 1e-5
   assert np.all(p[:, :2].mean(0) < pos[:, :2].mean(0) - 0.02)  # thrown into the corner's edge, held there
   monkeypatch.setattr(sim.pbf, "DOMAIN_INSET", 0.0)
+  monkeypatch.setattr(sim.pbf, "WALL_INSET", 0.0)  # the floor's projection is per slot too
   d, _ = min_distance()
   assert d == 0.0
+
+
+def test_the_walls_keep_particles_pressed_into_a_box_corner_apart(monkeypatch):
+  """Water thrown into an inner corner of a box (floor, end wall, side wall): each wall puts a particle back
+  on its face at the collision radius plus the particle slot's own wall inset (distinct per slot, below
+  1 mm), so none coincide; with one shared radius (inset 0) they land on one point, where the density
+  constraint has no direction, and stay coincident (the overflow seen at the target box's corners)."""
+  length, b = _BOX["length"], _BOX["b"]
+  n = 24
+  rng = np.random.default_rng(1)
+  corner = np.array([-length / 2, -length / 2, b])  # the box's inner corner at (-x, -y, floor)
+  pos = corner + np.array([0.03, 0.03, 0.03]) + rng.uniform(0, 0.01, (n, 3))
+  vel = np.tile([-12.0, -12.0, -12.0], (n, 1))  # 6 cm in one 5 ms substep: past all three faces
+  fluid = sim.Fluid(pos=jnp.asarray(pos, jnp.float32), vel=jnp.asarray(vel, jnp.float32), valid=jnp.ones(n, bool),
+                    overflow=jnp.int32(0))
+  walls = _box_walls()
+
+  def run():
+    p = np.asarray(jax.jit(lambda f: sim.substep(f, walls, walls, 0.005, PP))(fluid).pos, np.float64)
+    d = np.linalg.norm(p[:, None] - p[None], axis=-1)
+    return d[~np.eye(n, dtype=bool)].min(), p
+
+  inset = np.asarray(sim.pbf.wall_inset(n))
+  assert inset.shape == (n,) and len(set(inset.tolist())) == n and 0 <= inset.min() and inset.max() < 1e-3
+  d, p = run()
+  np.testing.assert_array_less(PP.margin - 1e-5, p - corner)  # inside the box, off its faces
+  assert d > 1e-5  # apart: the density constraint has spread them from the corner
+  monkeypatch.setattr(sim.pbf, "WALL_INSET", 0.0)
+  d, p = run()
+  assert d == 0.0
+  np.testing.assert_allclose(p - corner, PP.margin, atol=1e-5)  # all on the one corner point

@@ -48,13 +48,14 @@ def wall_table(walls0: walls_lib.Walls, walls1: walls_lib.Walls, margin: float, 
   return jnp.concatenate([c.astype(dtype) for c in cols], axis=1).reshape(-1)
 
 
-def _kernel(x_ref, p_ref, active_ref, table_ref, out_ref, *, num: int, num_walls: int, block: int,
-            unroll: bool):
+def _kernel(x_ref, p_ref, active_ref, offset_ref, table_ref, out_ref, *, num: int, num_walls: int,
+            block: int, unroll: bool):
   """One block of particles against every wall.
 
   x_ref, p_ref: (3P,) start / predicted positions, world frame (m), particle-major (x, y, z of particle
-  i at 3i, 3i + 1, 3i + 2); active_ref: (P,) bool; table_ref: (W * 28,) ``wall_table``; out_ref: (3P,)
-  projected p, same layout. ``num`` = P; ``unroll``: the walls unrolled (static indices into the
+  i at 3i, 3i + 1, 3i + 2); active_ref: (P,) bool; offset_ref: (P,) each particle's addition to the
+  collision radius (zeros for none); table_ref: (W * 28,) ``wall_table``; out_ref: (3P,) projected p,
+  same layout. ``num`` = P; ``unroll``: the walls unrolled (static indices into the
   table) or a ``fori_loop`` (dynamic scalar loads; shorter compiles, same result).
   """
   i = pl.program_id(0) * block + lax.broadcasted_iota(jnp.int32, (block,), 0)
@@ -62,10 +63,12 @@ def _kernel(x_ref, p_ref, active_ref, table_ref, out_ref, *, num: int, num_walls
   xs = [plt.load(x_ref.at[3 * i + k], mask=ok, other=0.0) for k in range(3)]
   ps = tuple(plt.load(p_ref.at[3 * i + k], mask=ok, other=0.0) for k in range(3))
   active = plt.load(active_ref.at[i], mask=ok, other=False)
+  offset = plt.load(offset_ref.at[i], mask=ok, other=0.0)
 
   def one_wall(w, ps):
     row = [table_ref[w * _FIELDS + f] for f in range(_FIELDS)]
-    c0, c1, e = row[0:3], row[12:15], row[24:27]
+    c0, c1 = row[0:3], row[12:15]
+    e = [ek + offset for ek in row[24:27]]  # (half size + margin) + offset_i, as walls._collide_one
     r0 = {(j, k): row[3 + 3 * j + k] for j in range(3) for k in range(3)}
     r1 = {(j, k): row[15 + 3 * j + k] for j in range(3) for k in range(3)}
     x_loc = walls_lib._to_local(xs, c0, r0)
@@ -87,8 +90,8 @@ def _kernel(x_ref, p_ref, active_ref, table_ref, out_ref, *, num: int, num_walls
 
 
 def collide_pallas(x: jax.Array, p: jax.Array, walls0: walls_lib.Walls, walls1: walls_lib.Walls,
-                   margin: float, active: jax.Array, unroll: bool = True, *, block: int = BLOCK,
-                   warps: int = WARPS, interpret: bool = False) -> jax.Array:
+                   margin: float, active: jax.Array, unroll: bool = True, offset: jax.Array | None = None, *,
+                   block: int = BLOCK, warps: int = WARPS, interpret: bool = False) -> jax.Array:
   """``walls.collide`` (same arguments and (P, 3) result) as one Pallas kernel.
 
   Args:
@@ -97,6 +100,7 @@ def collide_pallas(x: jax.Array, p: jax.Array, walls0: walls_lib.Walls, walls1: 
     walls0, walls1: wall poses at the start / end of the substep (W walls each).
     margin: particle collision radius (m).
     active: (P,) bool; inactive particles are returned unchanged.
+    offset: optional (P,) per-particle addition to the collision radius (m), as walls.collide's.
     unroll: the loop over the W walls unrolled in the kernel (True) or a ``fori_loop`` in it (False:
       shorter compiles, notably the interpreter's; bit-identical results).
     block: particles per program (a power of two); warps: Triton num_warps.
@@ -113,7 +117,8 @@ def collide_pallas(x: jax.Array, p: jax.Array, walls0: walls_lib.Walls, walls1: 
   params = _pallas_compat.compiler_params(warps, 1, interpret)
   out = pl.pallas_call(
       kern, grid=(-(-num // block),), name="pbf_walls", interpret=interpret,
-      in_specs=[whole(3 * num), whole(3 * num), whole(num), whole(table.shape[0])],
+      in_specs=[whole(3 * num), whole(3 * num), whole(num), whole(num), whole(table.shape[0])],
       out_specs=whole(3 * num), out_shape=jax.ShapeDtypeStruct((3 * num,), p.dtype), **params)(
-          x.astype(p.dtype).reshape(-1), p.reshape(-1), active, table)
+          x.astype(p.dtype).reshape(-1), p.reshape(-1), active,
+          jnp.zeros(num, p.dtype) if offset is None else offset.astype(p.dtype), table)
   return out.reshape(num, 3)

@@ -32,12 +32,13 @@ def project_one(x_loc, p_loc, e):
   return jnp.where(entering, p_hit, jnp.where(p_inside, p_near, p_loc))
 
 
-def collide(x, p, walls0, walls1, margin, active):
+def collide(x, p, walls0, walls1, margin, active, offset=None):
   """Same contract as ``walls.collide``; a ``fori_loop`` over the walls."""
-  project = jax.vmap(project_one, in_axes=(0, 0, None))
+  project = jax.vmap(project_one, in_axes=(0, 0, 0))
+  offset = jnp.zeros(p.shape[0], p.dtype) if offset is None else offset
 
   def body(w, p):
-    e = walls1.half_size[w] + margin
+    e = (walls1.half_size[w] + margin)[None] + offset[:, None]  # (P, 3): each particle's inflated box
     x_loc = (x - walls0.center[w]) @ walls0.rot[w]
     p_loc = (p - walls1.center[w]) @ walls1.rot[w]
     q_loc = project(x_loc, p_loc, e)

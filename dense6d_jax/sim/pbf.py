@@ -39,6 +39,10 @@ GRADIENTS = ("all", "walls")
 # on one point, where the density constraint has no direction, and the pile grows until the neighbour search
 # overflows: BUILD_NOTES "Simulator"). A particle that never comes within 1 mm of the domain's faces is unaffected.
 DOMAIN_INSET = 1e-3
+# The walls' counterpart: particle i sees every box inflated by the collision radius plus its own
+# WALL_INSET frac(0.618 (i + 1)) in [0, 1 mm), so water pressed into an inner corner of a box (where the
+# projections from its faces meet) does not land on one point either.
+WALL_INSET = 1e-3
 
 
 def resolve_kernels(kernels: str) -> str:
@@ -227,10 +231,19 @@ def _xla_viscosity(p, v, take, mask, co: _pallas.Coefficients):
   return jnp.stack([jnp.sum(w * (take(v[:, a]) - v[:, a][:, None]), 1) for a in range(3)], -1)
 
 
+def _slot_fraction(num: int) -> np.ndarray:
+  """(num,) frac(0.618 (i + 1)) of each particle slot i, float64: distinct per slot, in [0, 1)."""
+  return np.mod(np.arange(1, num + 1, dtype=np.float64) * 0.6180339887498949, 1.0)
+
+
 def domain_inset(num: int, dtype=jnp.float32) -> jax.Array:
   """(num, 1) each particle slot's inset of the domain clamp, DOMAIN_INSET frac(0.618 (i + 1)): distinct per slot."""
-  i = np.arange(1, num + 1, dtype=np.float64)
-  return jnp.asarray(DOMAIN_INSET * np.mod(i * 0.6180339887498949, 1.0), dtype)[:, None]
+  return jnp.asarray(DOMAIN_INSET * _slot_fraction(num), dtype)[:, None]
+
+
+def wall_inset(num: int, dtype=jnp.float32) -> jax.Array:
+  """(num,) each particle slot's addition to the collision radius, WALL_INSET frac(0.618 (i + 1))."""
+  return jnp.asarray(WALL_INSET * _slot_fraction(num), dtype)
 
 
 def substep(fluid: Fluid, walls0: Walls, walls1: Walls, dt: float, params: PBFParams) -> Fluid:
@@ -244,13 +257,14 @@ def substep(fluid: Fluid, walls0: Walls, walls1: Walls, dt: float, params: PBFPa
   inset = domain_inset(x.shape[0], x.dtype)
   lo = jnp.asarray(params.domain_lo, x.dtype) + inset
   hi = jnp.asarray(params.domain_hi, x.dtype) - inset
+  offset = wall_inset(x.shape[0], x.dtype)
   if params.pallas_walls and kernels != "xla":
     def wall_pass(q):
       return _pallas_walls.collide_pallas(x, q, walls0, walls1, params.margin, valid, params.unroll_walls,
-                                          interpret=kernels == "interpret")
+                                          offset=offset, interpret=kernels == "interpret")
   else:
     def wall_pass(q):
-      return collide(x, q, walls0, walls1, params.margin, valid, params.unroll_walls)
+      return collide(x, q, walls0, walls1, params.margin, valid, params.unroll_walls, offset)
 
   p = wall_pass(p)
   p = jnp.where(valid[:, None], jnp.clip(p, lo, hi), x)

@@ -100,7 +100,7 @@ def _to_world(q, c, r):
 
 
 def collide(x: jax.Array, p: jax.Array, walls0: Walls, walls1: Walls, margin: float,
-            active: jax.Array, unroll: bool = True) -> jax.Array:
+            active: jax.Array, unroll: bool = True, offset: jax.Array | None = None) -> jax.Array:
   """Project predicted positions out of every wall, one wall after the other.
 
   Args:
@@ -109,7 +109,8 @@ def collide(x: jax.Array, p: jax.Array, walls0: Walls, walls1: Walls, margin: fl
     walls0, walls1: wall poses at the start / end of the substep (same sizes, owner, valid).
     margin: particle collision radius (m); boxes are inflated by it.
     active: (P,) bool; inactive particles are returned unchanged.
-
+    offset: optional (P,) per-particle addition to the collision radius (m): particle i sees every box
+      inflated by margin + offset_i (sim.pbf's per-slot wall inset; None = 0).
     unroll: True: the loop over the W walls is unrolled (W is static and small: 11 in PourWater) and
       every wall is elementwise, so a whole pass can be one fused kernel on a GPU (the first version, a
       ``fori_loop`` of batched 3x3 matmuls, cost a dozen kernels per wall); False: a ``fori_loop`` over
@@ -123,17 +124,19 @@ def collide(x: jax.Array, p: jax.Array, walls0: Walls, walls1: Walls, margin: fl
   num = walls1.center.shape[0]
   if not unroll:
     def body(w, ps):
-      return tuple(_collide_one(xs, list(ps), walls0, walls1, w, margin, active))
+      return tuple(_collide_one(xs, list(ps), walls0, walls1, w, margin, active, offset))
     return jnp.stack(jax.lax.fori_loop(0, num, body, tuple(ps)), axis=-1)
   for w in range(num):
-    ps = _collide_one(xs, ps, walls0, walls1, w, margin, active)
+    ps = _collide_one(xs, ps, walls0, walls1, w, margin, active, offset)
   return jnp.stack(ps, axis=-1)
 
 
-def _collide_one(xs, ps, walls0: Walls, walls1: Walls, w, margin: float, active):
+def _collide_one(xs, ps, walls0: Walls, walls1: Walls, w, margin: float, active, offset=None):
   """One wall ``w`` (a Python int or a traced index) of ``collide``; xs, ps: triples of (P,) arrays."""
   c0, r0, c1, r1 = walls0.center[w], walls0.rot[w], walls1.center[w], walls1.rot[w]
   e = [walls1.half_size[w, k] + margin for k in range(3)]
+  if offset is not None:  # (half size + margin) + offset_i: the Pallas kernel's order of the float32 sums
+    e = [ek + offset for ek in e]
   x_loc = _to_local(xs, c0, r0)
   p_loc = _to_local(ps, c1, r1)
   q_loc = _project(x_loc, p_loc, e)
