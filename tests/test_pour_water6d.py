@@ -148,17 +148,19 @@ def test_sampled_start_poses_pass_the_move_rules():
   assert ok.mean() >= 0.99, ok.mean()
 
 
-# The upright start (dof=3), recorded at commit 75f3710 (before the tilted start existed): the same key must give
-# the same configuration and the same settled water.
+# The upright start (dof=3): the same key must give the same configuration and the same settled water. The
+# configuration is as recorded at commit 75f3710 (before the tilted start existed); the water as recorded at
+# 842cf2e, whose wall inset (sim.pbf.WALL_INSET) moves every wall contact by up to 1 mm (75f3710's water held
+# until then).
 _UPRIGHT_PARAMS_KEY0 = dict(
     water_dims=[5, 9, 20], num_water=900, box_size=[0.19075000286102295, 0.2633500099182129, 0.1944642812013626],
     box_wall=0.019999999552965164, target_size=[0.16075000166893005, 0.23335000872612, 0.20982971787452698],
     target_wall=0.009476120583713055, target_x=0.5072122812271118, init_pos=[0.0, 0.0, 0.02914999984204769],
     init_rotvec=[0.0, 0.0, 0.0])
 _UPRIGHT_RESET_KEY0 = dict(
-    pos_sum=[-0.04623137752059847, -0.36669156327843666, 5.378836136311293],
-    pos0=[-0.06814900040626526, -0.0569310300052166, 0.048225998878479004],
-    pos50=[-0.007802980020642281, 0.06814900040626526, 0.048225998878479004])
+    pos_sum=[-0.11585416970774531, -0.3863945275079459, 5.476968869566917],
+    pos0=[-0.06753097474575043, -0.06126205623149872, 0.04884403198957443],
+    pos50=[-0.00480056693777442, 0.06762927025556564, 0.04874681308865547])
 
 
 def test_upright_start_matches_recorded_values():
