@@ -337,12 +337,13 @@ def breakdown(env, states, repeats: int = 3, calls: int = 10) -> list[dict]:
     return _pallas.neighbour_lists(f.pos, f.valid, config=pbf.kernel_config, interpret=kernels == "interpret",
                                    **kw)
 
-  def wall_pass(f, w):
+  def wall_pass(f, w):  # as the substep runs it, with the slots' wall insets
     return sim.collide(f.pos, f.pos + jnp.array([0.0, 0.0, -1e-3]), w, w, pbf.margin, f.valid,
-                       pbf.unroll_walls)
+                       pbf.unroll_walls, sim.pbf.wall_inset(f.pos.shape[0], f.pos.dtype))
 
   def ref_wall_pass(f, w):  # the wall pass as first written (fori_loop, per-wall matmuls)
-    return _reference.collide(f.pos, f.pos + jnp.array([0.0, 0.0, -1e-3]), w, w, pbf.margin, f.valid)
+    return _reference.collide(f.pos, f.pos + jnp.array([0.0, 0.0, -1e-3]), w, w, pbf.margin, f.valid,
+                              sim.pbf.wall_inset(f.pos.shape[0], f.pos.dtype))
 
   def substep(f, w):
     return sim.substep(f, w, w, dt, pbf)

@@ -165,12 +165,13 @@ def wall_pass(params, fluid, walls, dt, repeats):
   interpret = params.kernels == "interpret"
   p = fluid.pos + dt * (fluid.vel + jnp.asarray([0.0, 0.0, params.gravity]) * dt)
   args = (fluid.pos, p, walls, fluid.valid)
-  xla = jax.vmap(lambda x, q, w, a: sim.collide(x, q, w, w, params.margin, a, params.unroll_walls))
+  off = sim.pbf.wall_inset(p.shape[-2], p.dtype)  # the slots' wall insets, as the substep passes them
+  xla = jax.vmap(lambda x, q, w, a: sim.collide(x, q, w, w, params.margin, a, params.unroll_walls, off))
   _, xla_s, want = _timed(xla, *args, repeats=repeats, calls=_PART_CALLS)
   rows, worst, ok = [("xla", xla_s, 0.0)], 0.0, True
   for block, warps in itertools.product(map(int, _WALL_BLOCKS.value), map(int, _WALL_WARPS.value)):
     fn = jax.vmap(lambda x, q, w, a, block=block, warps=warps: _pallas_walls.collide_pallas(
-        x, q, w, w, params.margin, a, params.unroll_walls, block=block, warps=warps, interpret=interpret))
+        x, q, w, w, params.margin, a, params.unroll_walls, off, block=block, warps=warps, interpret=interpret))
     got = _guard(f"wall pass block={block} warps={warps}", _timed, fn, *args, repeats=repeats,
                  calls=_PART_CALLS)
     ok &= got is not None
