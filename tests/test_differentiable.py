@@ -400,8 +400,9 @@ def test_replica_metrics_are_the_mean_over_separately_jittered_pours(tiny):
   for k, a in enumerate(res["actions"][:, 0]):
     values = [float(diff.pour_objective(env, diff.jitter_water(state, key, 2e-3), jnp.asarray(a),
                                         temperature=cfg.temperature)[0]) for key in keys]
-    # The two copies' pours differ by 10-30 % and differ from the unjittered one's by 1-5 %; the recomputation
-    # is another program, whose round-off over 3 steps moves the surrogate by ~1e-3 relative.
-    assert abs(values[0] - values[1]) > 0.1 * np.mean(values)
+    # The two copies' pours differ by a few percent (4 % and 13 % for iterates 0 and 1 at 842cf2e), well beyond the
+    # recomputation's round-off (another program: ~1e-3 relative over 3 steps), so a mean over the wrong copies
+    # would fail the comparison below.
+    assert abs(values[0] - values[1]) > 4 * 5e-3 * np.mean(values)
     np.testing.assert_allclose(res["history"]["objective_replicas"][k, 0], np.mean(values), rtol=5e-3)
     assert abs(res["history"]["objective"][k, 0] - np.mean(values)) > 0.01 * np.mean(values)
