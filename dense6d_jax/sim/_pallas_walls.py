@@ -100,9 +100,9 @@ def collide_pallas(x: jax.Array, p: jax.Array, walls0: walls_lib.Walls, walls1: 
     walls0, walls1: wall poses at the start / end of the substep (W walls each).
     margin: particle collision radius (m).
     active: (P,) bool; inactive particles are returned unchanged.
-    offset: optional (P,) per-particle addition to the collision radius (m), as walls.collide's.
     unroll: the loop over the W walls unrolled in the kernel (True) or a ``fori_loop`` in it (False:
       shorter compiles, notably the interpreter's; bit-identical results).
+    offset: optional (P,) per-particle addition to the collision radius (m), as walls.collide's.
     block: particles per program (a power of two); warps: Triton num_warps.
     interpret: run the Pallas interpreter (CPU) instead of Triton.
   """

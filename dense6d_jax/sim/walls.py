@@ -109,13 +109,13 @@ def collide(x: jax.Array, p: jax.Array, walls0: Walls, walls1: Walls, margin: fl
     walls0, walls1: wall poses at the start / end of the substep (same sizes, owner, valid).
     margin: particle collision radius (m); boxes are inflated by it.
     active: (P,) bool; inactive particles are returned unchanged.
-    offset: optional (P,) per-particle addition to the collision radius (m): particle i sees every box
-      inflated by margin + offset_i (sim.pbf's per-slot wall inset; None = 0).
     unroll: True: the loop over the W walls is unrolled (W is static and small: 11 in PourWater) and
       every wall is elementwise, so a whole pass can be one fused kernel on a GPU (the first version, a
       ``fori_loop`` of batched 3x3 matmuls, cost a dozen kernels per wall); False: a ``fori_loop`` over
       the walls with the same elementwise body (one kernel per wall; on the CPU a 2-3x shorter
       compile, BUILD_NOTES). Both give bit-identical results.
+    offset: optional (P,) per-particle addition to the collision radius (m): particle i sees every box
+      inflated by margin + offset_i (sim.pbf's per-slot wall inset; None = 0).
 
   Returns: (P, 3) projected positions.
   """
