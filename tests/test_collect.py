@@ -371,9 +371,10 @@ def test_cli_config():
   cfg = collect_demos.build_config("paper", 7, "batch_size=5,keep_failed=True,env.pbf.cohesion=0.5",
                                    "water_dim_range=(4, 6),num_particles=2000,unroll_walls=False")
   assert (cfg.num_demos, cfg.batch_size, cfg.keep_failed) == (7, 5, True)
-  assert cfg.env == envs.pour_water.Config(water_dim_range=(4, 6), num_particles=2000).replace(
+  assert cfg.observation == "camera"  # the collection preset "paper" is the paper's data: PourWater6D, camera
+  assert cfg.env == envs.pour_water.Config(dof=6, water_dim_range=(4, 6), num_particles=2000).replace(
       cohesion=0.5, unroll_walls=False)  # --set reaches the nested configs, --env merges over them
-  assert cfg.env.overrides() == {"num_particles": 2000, "water_dim_range": [4, 6], "cohesion": 0.5,
+  assert cfg.env.overrides() == {"dof": 6, "num_particles": 2000, "water_dim_range": [4, 6], "cohesion": 0.5,
                                  "unroll_walls": False}
   with pytest.raises(ValueError, match="unknown config field 'bogus'"):
     collect_demos.build_config("paper", None, "bogus=1", "")

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dense6d_jax.data import dataset
+from dense6d_jax.data import collect as collect_lib, dataset
 from dense6d_jax.train import _inputs, checkpoint as ckpt_lib, config as config_lib, fingerprint, loop, metrics_log
 from dense6d_jax.train import step as step_lib
 from dense6d_jax.train._model import build_model
@@ -56,15 +56,21 @@ def _synthetic_split(rng, episodes: int, seeds, poison: bool = False) -> dict:
 
 
 def synthetic_dataset(path, seed: int = 0, poison: bool = False, overwrite: bool = False,
-                      test_episodes: int = 2, configs=None, env_config=None) -> Path:
+                      test_episodes: int = 2, configs=None, env_config=None, data=None) -> Path:
   """A 4-episode train / `test_episodes`-episode test dataset of N=64 points; no eval configurations, or
   `configs` (batched TaskParams of the env `envs.make("pour_water", **env_config)`) as both the held-out and
-  the validation ones."""
+  the validation ones. Its meta describes the data of `data` (a CollectConfig; default `synthetic_config`'s,
+  with the env of `env_config`), so that a config with those data settings accepts it."""
   rng = np.random.default_rng(seed)
   train = _synthetic_split(rng, 4, range(4), poison)
   test = _synthetic_split(rng, test_episodes, range(100, 100 + test_episodes))
   num_configs = 0 if configs is None else len(jax.tree.leaves(configs)[0])
-  meta = {"num_points": N, "num_steps": STEPS, "env_name": "pour_water", "env_config": env_config or {},
+  if data is None:
+    data = synthetic_config(path).data
+    if env_config:
+      data = dataclasses.replace(data, env=data.env.replace(**env_config))
+  meta = {**collect_lib.data_description(data),
+          "num_points": N, "num_steps": STEPS, "env_name": "pour_water", "env_config": env_config or {},
           "seeds": {"train": list(range(4)), "test": list(range(100, 100 + test_episodes)),
                     "eval": list(range(200, 200 + num_configs))}}
   if configs is None:
@@ -213,7 +219,7 @@ def test_head_options_reach_the_head_and_survive_the_stored_config(tmp_path):
 
 @pytest.mark.parametrize("overrides, message", [
     (["head=rp_dense", "head_options.mode=decoupled"],
-     "head 'rp_dense': unknown option(s) ['mode']; valid options: ['dense_points', 'rot_scale', 'trans_scale']"),
+     "head 'rp_dense': unknown option(s) ['mode']; valid options: ['dense_points', 'loss_units', 'rot_scale', 'trans_scale']"),
     (["head=lwp_dense", "head_options.mode=sideways"], "lwp_dense: mode must be one of"),
     (["head_options=3"], "'head_options' expects a mapping"),
 ])
@@ -341,10 +347,11 @@ def test_training_evaluation_equals_the_rollouts_run_by_hand(tmp_path):
           "iterations": 1, "neighbour_search": "all_pairs"}
   env = envs.make("pour_water", **tiny)
   configs = jax.vmap(env.sample_params)(jax.random.split(jax.random.key(7), 2))
-  ds_path = synthetic_dataset(tmp_path / "ds", configs=configs, env_config=env.config.overrides())
+  ds_path = tmp_path / "ds"
   cfg = dataclasses.replace(synthetic_config(ds_path, epochs=1),
                             data=dataclasses.replace(synthetic_config(ds_path).data, num_eval=2, num_steps=2,
                                                      env=env.config))
+  synthetic_dataset(ds_path, configs=configs, env_config=env.config.overrides(), data=cfg.data)
   summary = loop.train_and_evaluate(cfg, tmp_path / "run", log=quiet)
   policy = ckpt_lib.load_policy(tmp_path / "run")
   policy_fn = eval_lib.make_policy_fn(env, policy.model, N, dataset.load(ds_path).meta.get("points_per_wall"))
@@ -394,7 +401,7 @@ def test_malformed_dataset_names_the_field(tmp_path, capsys):
 
 def test_dataset_of_another_point_count_names_the_field(tmp_path):
   ds = dataset.load(synthetic_dataset(tmp_path / "ds"))
-  with pytest.raises(_inputs.DataError, match="'num_points' is 64, the config has data.num_points=32"):
+  with pytest.raises(_inputs.DataError, match="'data_config.num_points' is 64, the config has data.num_points=32"):
     _inputs.check_dataset(ds, config_lib.apply_overrides(synthetic_config(tmp_path / "ds"), ["data.num_points=32"]))
   bad = dict(ds.train, mask=ds.train["mask"][:, :10])
   with pytest.raises(_inputs.DataError, match=r"'train.mask' has shape \(24, 10\)"):

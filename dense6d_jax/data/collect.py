@@ -8,7 +8,8 @@ the count is reached, so the result does not depend on the batch size.
 Seeds: episode ``s`` uses ``key = jax.random.key(s)``; ``k_params, k_obs = jax.random.split(key)``,
 ``params = env.sample_params(k_params)``, and step ``t`` observes with ``jax.random.fold_in(k_obs, t)``.
 Training, test, held-out evaluation and validation seeds come from disjoint ranges ``[start, start +
-seed_range)`` (by default [0, 1e6), [1e6, 2e6), [2e6, 3e6) and [3e6, 4e6)). The held-out and validation
+seed_range)`` (by default [0, 1e6), [1e6, 2e6), [4e6, 5e6) and [3e6, 4e6); [2e6, 3e6) held the held-out
+configurations of the tables up to 7fd3ec9, which chose settings, and is used by nothing). The held-out and validation
 configurations are ``env.sample_params`` of the first ``num_eval`` / ``num_val`` seeds of their ranges, every
 one kept (no success filter); the validation ones are for choosing settings and for the evaluations during
 training, the held-out ones for a finished run's final readout only (``dataset``). Adding the validation
@@ -49,6 +50,11 @@ from dense6d_jax.data import camera as camera_lib
 from dense6d_jax.data import dataset, observation
 from dense6d_jax.envs.pour_water import demonstrator as demo_lib
 
+# What a demo holds, as the simulator and the demonstrator make it: bumped with every change to either that
+# changes a recorded episode (physics, reset, demonstrator, observation). It is part of the dataset's cache key
+# (`train.TrainConfig.dataset_path`) and of its meta; the trainer refuses a dataset of another revision.
+# 1: the simulator with the per-slot wall and domain insets (842cf2e) and SoftGym's demonstrator as of 7fd3ec9.
+DATA_REVISION = 1
 NOISE_STREAM = 0x4E01  # fold_in data of the action-noise key (not 0 or 1: `split`'s streams)
 LIFT_STREAM = 0x11F7  # fold_in data of the start-lift key
 # split name (meta "seed_ranges") -> the CollectConfig field where its seed range starts
@@ -73,7 +79,7 @@ class CollectConfig:
   batch_size: int = 0  # episodes per jitted rollout call; 0 = max(num_demos, num_test_demos), 100 above 100 demos
   train_seed_start: int = 0
   test_seed_start: int = 1_000_000
-  eval_seed_start: int = 2_000_000
+  eval_seed_start: int = 4_000_000  # [2e6, 3e6) is retired (module docstring)
   val_seed_start: int = 3_000_000
   seed_range: int = 1_000_000  # seeds per split; the four ranges must not overlap
   max_attempts: int = 0  # per split; 0 = 20 x the number wanted (+ one batch)
@@ -132,14 +138,34 @@ class CollectConfig:
 
 
 PRESETS: dict[str, CollectConfig] = {
-    # The seed paper: 100 training demos, N = 2000, 25 held-out configs; 10 test demos.
-    "paper": CollectConfig(),
+    # The seed paper's data, the demos the `paper` training preset trains on: PourWater6D, SoftGym's
+    # demonstrator, ToolFlowNet's depth camera, 100 training demos, N = 2000, 25 held-out configs; 10 test demos.
+    "paper": CollectConfig(observation="camera", env=envs.pour_water.Config(dof=6)),
+    # The `quick` training preset's data: the same task and observation at a CPU size.
+    "quick": CollectConfig(num_demos=16, num_test_demos=2, num_points=256, num_eval=25, num_steps=100,
+                           batch_size=6, eval_demonstrator=False, observation="camera",
+                           env=envs.pour_water.Config(dof=6, water_dim_range=(4, 4), num_particles=256)),
     # CPU smoke run (~1 min on 2 cores): the smallest water block, few points. The demonstrator does not
     # succeed on it, so failed episodes are kept: for checking the pipeline, not for training.
     "tiny": CollectConfig(num_demos=2, num_test_demos=1, num_eval=2, num_points=256, points_per_wall=32,
                           batch_size=2, keep_failed=True,
                           env=envs.pour_water.Config(water_dim_range=(4, 4), num_particles=256)),
 }
+
+
+# CollectConfig fields that do not change what a dataset holds: how it was collected (batching, the attempt
+# cap, the demonstrator's score on the held-out configurations) or how much of it a run reads (the numbers of
+# held-out and validation configurations: a run checks that the dataset holds as many as it asks for).
+NOT_DATA_FIELDS = ("batch_size", "max_attempts", "eval_demonstrator", "num_eval", "num_val")
+
+
+def data_description(cfg: CollectConfig) -> dict[str, Any]:
+  """The meta entries that define what a dataset of `cfg` holds, as JSON values: the data revision, the env's
+  name and full config, and every CollectConfig field but `NOT_DATA_FIELDS`. `collect` writes them into the
+  meta; the trainer compares them with its config's, field by field (`train._inputs.check_dataset`)."""
+  collect_config = {k: v for k, v in dataclasses.asdict(cfg).items() if k != "env" and k not in NOT_DATA_FIELDS}
+  return _jsonable({"data_revision": DATA_REVISION, "env_name": cfg.env_name,
+                    "data_config": collect_config, "env_config_full": dataclasses.asdict(cfg.env)})
 
 
 def _noise_std(cfg: CollectConfig) -> np.ndarray | None:
@@ -342,6 +368,7 @@ def collect(cfg: CollectConfig, out: str | Path, *, overwrite: bool = False,
   env_config = env.config
   full_env = dataclasses.asdict(env_config) if dataclasses.is_dataclass(env_config) else str(env_config)
   meta = {
+      **data_description(cfg),
       "num_points": cfg.num_points, "num_steps": cfg.num_steps, "points_per_wall": cfg.points_per_wall,
       "observation": cfg.observation, "camera_width": cfg.camera_width, "camera_height": cfg.camera_height,
       "env_name": cfg.env_name, "env_config": cfg.env.overrides(), "env_config_full": full_env,

@@ -8,7 +8,11 @@ by point i is ``dense_to_action(T_i, p_i, o)``. All quantities in network units:
 tau / trans_scale (see `_common.Normalizer`).
 
 Per-point error (paper Eq. 1-3): ``e_i = || z_i - encode(T*_i) ||_2`` (Euclidean norm of the
-6-vector in network units, not squared).
+6-vector in network units, not squared), `loss_units="network"`, the default. Eqs. 1-3 write the raw
+||T^ - T*||; in network units a radian weighs 1 / rot_scale = 20 and a metre 1 / trans_scale = 50, so a
+millimetre and a milliradian of error count 2.5 : 1 instead of 1 : 1 (BUILD_NOTES, Deviations). With
+`loss_units="raw"` the error is ``|| decode(z_i) - T*_i ||_2`` in metres and radians, the equations as
+written; the network still outputs network units.
 
 Which points the dense loss covers *and* the test-time rule chooses among (`dense_points`):
   * ``"all"`` (default, the paper's reading): every valid point, tool, target and water. Eq. 2 and
@@ -38,6 +42,7 @@ _TRAIN_ON = ("pivot", "dense")
 _SELECT = ("pivot", "random")
 _LWP_MODES = ("paper", "decoupled")
 _LWP_WEIGHTINGS = ("literal", "softmax")
+LOSS_UNITS = ("network", "raw")
 
 
 def point_set(dense_points: str, classes: jax.Array, mask: jax.Array) -> jax.Array:
@@ -46,9 +51,12 @@ def point_set(dense_points: str, classes: jax.Array, mask: jax.Array) -> jax.Arr
 
 
 def _errors(head, out6, points, action, pivot):
-  """(N,) per-point errors e_i in network units, one instance."""
-  labels = head.normalizer.encode_dense(geometry.dense_labels(action, points, pivot))
-  return _common.safe_norm(out6 - labels)
+  """(N,) per-point errors e_i of one instance, in network units or, with `head.loss_units="raw"`, in
+  metres and radians (module docstring)."""
+  labels = geometry.dense_labels(action, points, pivot)
+  if head.loss_units == "raw":
+    return _common.safe_norm(head.normalizer.decode_dense(out6) - labels)
+  return _common.safe_norm(out6 - head.normalizer.encode_dense(labels))
 
 
 def _actions_at(head, out6, points, pivot):
@@ -64,6 +72,11 @@ def _check_dense_points(name, value):
     raise ValueError(f"{name}: dense_points must be one of {DENSE_POINTS}, got {value!r}")
 
 
+def _check_loss_units(name, value):
+  if value not in LOSS_UNITS:
+    raise ValueError(f"{name}: loss_units must be one of {LOSS_UNITS}, got {value!r}")
+
+
 @dataclasses.dataclass(frozen=True)
 class DenseHead:
   """SFP-Single, RP-Dense and SFP-Dense: one 6D transform per point, no weights.
@@ -74,6 +87,8 @@ class DenseHead:
     select: test-time point, "pivot" (point 0) or "random" (a uniformly random point of the
       `dense_points` set, drawn from the key).
     dense_points: "all" or "tool" (module docstring).
+    loss_units: "network" (the default: errors in network units) or "raw" (metres and radians, Eqs. 1-2
+      as written; module docstring).
     trans_scale: metres per network unit. rot_scale: radians per network unit.
   """
 
@@ -81,6 +96,7 @@ class DenseHead:
   train_on: str = "dense"
   select: str = "random"
   dense_points: str = "all"
+  loss_units: str = "network"
   trans_scale: float = 0.02
   rot_scale: float = 0.05
   out_dim: int = dataclasses.field(default=6, init=False)
@@ -90,6 +106,7 @@ class DenseHead:
       if getattr(self, field) not in allowed:
         raise ValueError(f"{self.name}: {field} must be one of {allowed}, got {getattr(self, field)!r}")
     _check_dense_points(self.name, self.dense_points)
+    _check_loss_units(self.name, self.loss_units)
     self.normalizer  # validates the scales
 
   @property
@@ -182,8 +199,8 @@ class LWPHead:
     mode: "paper" or "decoupled". weighting: "literal" or "softmax"; None (the default) picks the
       mode's own, "literal" for "paper" and "softmax" for "decoupled". temperature: error scale
       (network units) of the target q. weight_coef: weight of the KL term (decoupled).
-    dense_points: "all" or "tool", the set S (module docstring). trans_scale, rot_scale: as
-      `DenseHead`.
+    dense_points: "all" or "tool", the set S (module docstring). loss_units, trans_scale, rot_scale:
+      as `DenseHead` (the errors e_i; temperature is in the same units).
   """
 
   mode: str = "paper"
@@ -191,6 +208,7 @@ class LWPHead:
   temperature: float = 0.1
   weight_coef: float = 0.1
   dense_points: str = "all"
+  loss_units: str = "network"
   trans_scale: float = 0.02
   rot_scale: float = 0.05
   name: str = dataclasses.field(default="lwp_dense", init=False)
@@ -207,6 +225,7 @@ class LWPHead:
       raise ValueError("lwp_dense: mode='decoupled' needs weighting='softmax' (its KL target is a distribution), "
                        f"got weighting={self.weighting!r}")
     _check_dense_points("lwp_dense", self.dense_points)
+    _check_loss_units("lwp_dense", self.loss_units)
     if not self.temperature > 0:
       raise ValueError(f"lwp_dense: temperature must be > 0, got {self.temperature!r}")
     if not self.weight_coef >= 0:

@@ -218,6 +218,16 @@ PRESETS: dict[str, PointNet2Config] = {
         fp1_mlp=(32, 32, 32),
         head_mlp=(32, 32),
     ),
+    # Twice "small"'s channels (the width axis of the CPU-scale sweep, experiments.scale_sweep).
+    "medium": PointNet2Config(
+        sa1=SetAbstractionConfig(0.5, 0.2, 16, (32, 32, 64)),
+        sa2=SetAbstractionConfig(0.25, 0.4, 16, (64, 64, 128)),
+        global_mlp=(128, 256, 512),
+        fp3_mlp=(128, 128),
+        fp2_mlp=(128, 64),
+        fp1_mlp=(64, 64, 64),
+        head_mlp=(64, 64),
+    ),
 }
 
 

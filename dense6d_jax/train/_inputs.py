@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import json
 from collections.abc import Mapping
 from typing import Any
 
@@ -10,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dense6d_jax.data import collect as collect_lib
 from dense6d_jax.models import pointnet2
 from dense6d_jax.train._model import Model
 from dense6d_jax.train.config import TrainConfig
@@ -49,17 +51,25 @@ def check_split(name: str, split: Mapping[str, Any], num_points: int) -> None:
 
 
 def check_dataset(ds, config: TrainConfig) -> None:
-  """Checks a loaded `dataset.Dataset` against `config`; DataError naming the field otherwise."""
+  """Checks a loaded `dataset.Dataset` against `config`: the dataset's data revision, and every field that
+  defines its data (`collect.data_description`: the collection settings, the env's name and full config),
+  compared in both directions (a field only one side has is a mismatch too), then the arrays. DataError
+  naming the field and both values otherwise."""
   meta = getattr(ds, "meta", {}) or {}
-  if "num_points" in meta and int(meta["num_points"]) != config.data.num_points:
-    raise DataError(f"dataset {getattr(ds, 'path', '')}: meta field 'num_points' is {meta['num_points']}, "
-                    f"the config has data.num_points={config.data.num_points}")
-  env_meta = meta.get("env_config")
-  if isinstance(env_meta, Mapping):
-    for k, v in config.data.env.overrides().items():  # the env settings the config changes
-      if k in env_meta and _norm(env_meta[k]) != _norm(v):
-        raise DataError(f"dataset {getattr(ds, 'path', '')}: meta field 'env_config.{k}' is {env_meta[k]!r}, "
-                        f"the config's data.env has {k}={v!r}")
+  where = f"dataset {getattr(ds, 'path', '')}"
+  rev = meta.get("data_revision")
+  if rev != collect_lib.DATA_REVISION:
+    was = "no data revision (collected before revisions were recorded)" if rev is None else f"data revision {rev!r}"
+    raise DataError(f"{where} holds {was}; this version of dense6d_jax collects data revision "
+                    f"{collect_lib.DATA_REVISION} (the simulator or the demonstrator changed what a demo holds): "
+                    f"collect it again (remove the directory, or leave `dataset` unset to collect into a new one)")
+  want = collect_lib.data_description(config.data)
+  for key in ("env_name", "data_config", "env_config_full"):
+    if key not in meta:
+      raise DataError(f"{where}: meta lacks field {key!r} (the config's is {want[key]!r})")
+  for name, have_v, want_v in _differences(meta, want, ("env_name", "data_config", "env_config_full")):
+    field = name.replace("data_config.", "data.").replace("env_config_full.", "data.env.")
+    raise DataError(f"{where}: meta field {name!r} is {_show(have_v)}, the config has {field}={_show(want_v)}")
   for name in ("train", "test"):
     check_split(name, getattr(ds, name), config.data.num_points)
   if len(ds.train["action"]) < config.batch_size:
@@ -67,12 +77,26 @@ def check_dataset(ds, config: TrainConfig) -> None:
                     f"batch_size={config.batch_size}")
 
 
-def _norm(v):
-  if isinstance(v, (list, tuple)):
-    return tuple(_norm(x) for x in v)
-  if isinstance(v, (np.generic,)):
-    return v.item()
-  return v
+_MISSING = object()
+
+
+def _differences(have: Mapping, want: Mapping, keys, prefix: str = ""):
+  """(dotted name, have's value, want's value) of every leaf under `keys` that differs or that only one side
+  has (then its value there is `_MISSING`), in sorted order; JSON values compared (tuples as lists)."""
+  for k in sorted(keys, key=str):
+    a, b = have.get(k, _MISSING), want.get(k, _MISSING)
+    if isinstance(a, Mapping) and isinstance(b, Mapping):
+      yield from _differences(a, b, set(a) | set(b), f"{prefix}{k}.")
+    elif _json(a) != _json(b):
+      yield f"{prefix}{k}", a, b
+
+
+def _json(v):
+  return v if v is _MISSING else json.loads(json.dumps(v, default=str))
+
+
+def _show(v) -> str:
+  return "absent" if v is _MISSING else repr(v)
 
 
 def check_eval_params(eval_params, num_eval: int):

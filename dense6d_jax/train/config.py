@@ -34,6 +34,7 @@ from typing import Any
 from dense6d_jax import envs
 from dense6d_jax import heads
 from dense6d_jax import overrides as overrides_lib
+from dense6d_jax.data import collect as collect_lib
 from dense6d_jax.data.collect import CollectConfig
 
 LR_SCHEDULES = ("constant", "cosine")
@@ -41,7 +42,7 @@ LR_SCHEDULES = ("constant", "cosine")
 # Fields that may differ when a run is resumed on an existing work directory: they change how long or how
 # often things happen, not what one training step computes.
 RESUMABLE_FIELDS = frozenset({"epochs", "eval_every", "ckpt_every", "max_to_keep", "log_every", "preset",
-                              "max_train_seconds", "eval_twins"})
+                              "max_train_seconds", "eval_twins", "final_heldout"})
 # The collection fields that name the dataset on their own in `dataset_path` (the others by their changes).
 _DATA_KEY_FIELDS = ("num_demos", "num_test_demos", "num_points", "num_steps", "num_eval")
 
@@ -84,6 +85,9 @@ class TrainConfig:
       on the same configurations with the same noise; results under "twins" in metrics.jsonl and
       summary.json. No training step changes (resumable). On in the paper preset: Table I's SFP-Dense row
       then comes from the RP-Dense networks (`experiments.table1 --assemble`), paired by construction.
+    final_heldout: the final evaluation also rolls out the held-out configurations (the run's report). False:
+      validation only, for runs that choose settings (their held-out readout, if any, comes later from
+      `experiments.evaluate --heldout` on the chosen checkpoint). No training step changes (resumable).
     ckpt_every: save a checkpoint every this many epochs (and at the end).
     max_to_keep: checkpoints kept in the work directory.
     log_every: print a progress line every this many epochs.
@@ -117,6 +121,7 @@ class TrainConfig:
   eval_every: int = 25
   eval_batch_size: int = 64
   eval_twins: bool = False
+  final_heldout: bool = True
   # Checkpoints and logging.
   ckpt_every: int = 25
   max_to_keep: int = 2
@@ -150,7 +155,8 @@ class TrainConfig:
     for k in (*_DATA_KEY_FIELDS, "env"):
       collect.pop(k, None)
     key = json.dumps({**{k: getattr(self.data, k) for k in _DATA_KEY_FIELDS},
-                      "env": self.data.env.overrides(), "collect": collect}, sort_keys=True, default=str)
+                      "env": self.data.env.overrides(), "collect": collect,
+                      "data_revision": collect_lib.DATA_REVISION}, sort_keys=True, default=str)
     return f"data/demos_{hashlib.sha1(key.encode()).hexdigest()[:10]}"
 
 
@@ -212,8 +218,9 @@ def validate(c: TrainConfig) -> None:
   v = c.max_train_seconds
   if not isinstance(v, (int, float)) or isinstance(v, bool) or not v >= 0:
     raise ValueError(f"config field 'max_train_seconds' must be a non-negative number (0 = no limit), got {v!r}")
-  if not isinstance(c.eval_twins, bool):
-    raise ValueError(f"config field 'eval_twins' must be true or false, got {c.eval_twins!r}")
+  for name in ("eval_twins", "final_heldout"):
+    if not isinstance(getattr(c, name), bool):
+      raise ValueError(f"config field {name!r} must be true or false, got {getattr(c, name)!r}")
   if c.lr_schedule not in LR_SCHEDULES:
     raise ValueError(f"config field 'lr_schedule' must be one of {', '.join(LR_SCHEDULES)}, got {c.lr_schedule!r}")
   for name in ("backbone_overrides", "head_options"):
@@ -243,16 +250,13 @@ def _paper() -> TrainConfig:
   # observation "camera": ToolFlowNet's segmented depth camera (its pose, 45 degree field of view, 128 x 128),
   # chosen over surface sampling on the validation configurations (quick Table I, BUILD_NOTES, Data).
   return TrainConfig(preset="paper", backbone_overrides={"fused": True, "fps_start": "random", "fps_impl": "auto"},
-                     eval_twins=True,
-                     data=CollectConfig(env=envs.pour_water.Config(dof=6), observation="camera"))
+                     eval_twins=True, data=collect_lib.PRESETS["paper"])
 
 
 def _quick() -> TrainConfig:
   return TrainConfig(
       preset="quick", lr=1e-3, lr_schedule="cosine", batch_size=16, epochs=40,
-      data=CollectConfig(num_demos=16, num_test_demos=2, num_points=256, num_eval=25, num_steps=100,
-                         batch_size=6, eval_demonstrator=False, observation="camera",
-                         env=envs.pour_water.Config(dof=6, water_dim_range=(4, 4), num_particles=256)),
+      data=collect_lib.PRESETS["quick"],
       backbone="small", backbone_overrides={"dropout": 0.1, "fps_start": "random"}, eval_twins=True,
       eval_every=0, ckpt_every=5, log_every=1)
 

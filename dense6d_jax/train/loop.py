@@ -167,7 +167,7 @@ def train_and_evaluate(config: TrainConfig, workdir: str | os.PathLike,
       last_good = epoch
     if is_eval_epoch(epoch):
       # validation during training; the held-out configurations only at the final evaluation
-      ev = evaluator(state, None if epoch == config.epochs else PERIODIC_SETS)
+      ev = evaluator(state, None if epoch == config.epochs and config.final_heldout else PERIODIC_SETS)
       metrics.append({"kind": "eval", "epoch": epoch, **ev})
       eval_times.append(float(ev["eval_s"]) * evaluator.rollout_sets / ev["rollout_sets"])  # as a final one
       log(eval_line(epoch, ev))
@@ -200,7 +200,7 @@ def train_and_evaluate(config: TrainConfig, workdir: str | os.PathLike,
     return summary
   final_epoch = max(start, config.epochs)
   if result is None:  # nothing left to train: the run had finished; evaluate the final checkpoint again
-    result = evaluator(state)
+    result = evaluator(state, None if config.final_heldout else PERIODIC_SETS)
   summary = {"head": config.head, "preset": config.preset, "epoch": final_epoch, "epochs": config.epochs,
              "complete": True, "seeds": list(config.seeds), **result, **common}
   atomic.write_text(workdir / SUMMARY_FILE, json.dumps(summary, indent=2, default=jsonable) + "\n")

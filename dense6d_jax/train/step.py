@@ -75,6 +75,11 @@ def _optimizer(lr: float, schedule: str, decay_steps: int) -> optax.GradientTran
   return optax.adam(optax.cosine_decay_schedule(lr, decay_steps, alpha=0.01))
 
 
+# fold_in data of a training seed's key (network init, then shuffling, dropout and FPS starts from its split):
+# apart from the demo episodes' keys `jax.random.key(s)` (`data.collect`), which start at seed 0 too.
+TRAIN_STREAM = 0x7EA1
+
+
 def init_state(model: Model, tx: optax.GradientTransformation, seeds, num_points: int,
                ema: bool = False) -> TrainState:
   """Stacked initial states, one per seed in `seeds` (leading axis len(seeds)). `ema`: keep a moving
@@ -86,7 +91,7 @@ def init_state(model: Model, tx: optax.GradientTransformation, seeds, num_points
 def _jitted_init(model: Model, tx: optax.GradientTransformation, num_points: int, ema: bool = False):
 
   def init_one(seed):
-    key = jax.random.PRNGKey(seed)
+    key = jax.random.fold_in(jax.random.PRNGKey(seed), TRAIN_STREAM)
     k_init, k_rng = jax.random.split(key)
     variables = model.init(k_init, num_points)
     params = variables.pop("params")
