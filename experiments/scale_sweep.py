@@ -85,7 +85,7 @@ def point_config(name: str, updates: int, head: str, seeds: int, extra=()):
     raise ValueError(f"unknown variant {name!r}; valid: {', '.join(VARIANTS)}")
   cfg = train.apply_overrides(train.get_preset("quick"), [*BASE, *VARIANTS[name], f"head={head}",
                                                           f"num_seeds={seeds}", *extra])
-  per_epoch = cfg.data.num_demos * cfg.data.num_steps // cfg.batch_size
+  per_epoch = max(1, cfg.data.num_demos * cfg.data.num_steps // cfg.batch_size)
   epochs = max(1, math.ceil(updates / per_epoch))
   return train.apply_overrides(cfg, {"epochs": epochs, "eval_every": 0, "ckpt_every": max(1, epochs // 4)})
 
