@@ -35,7 +35,8 @@ from absl import flags
 
 from experiments.cli import run_main
 
-# The base of every variant: the quick preset (task, observation, readings, FPS start, optimiser) with 32 demos
+# The base of every variant: the quick preset (task, observation, readings, FPS start, optimiser: Adam 1e-3
+# cosine-decayed, dropout 0.1) with 32 demos
 # and 50 validation configurations, no held-out rollouts.
 BASE = ("data.num_demos=32", "data.num_val=50", "final_heldout=False")
 # name -> overrides on BASE: one axis each.
@@ -45,10 +46,12 @@ VARIANTS = {
     "demos64": ("data.num_demos=64",),
     "n512": ("data.num_points=512",),
     "medium": ("backbone=medium",),
+    # The paper's optimiser values (ToolFlowNet's: Adam 1e-4 constant, dropout 0.5) against the preset's.
+    "paper_optim": ("lr=1e-4", "lr_schedule=constant", "backbone_overrides.dropout=0.5"),
 }
 # The default points, most informative first (a sweep cut short has the ones that matter).
 POINTS = ("base@16000", "demos64@16000", "base@32000", "n512@16000", "medium@16000", "demos16@16000",
-          "base@8000", "demos64@32000")
+          "base@8000", "paper_optim@16000", "demos64@32000")
 
 
 def parse_point(text: str) -> tuple[str, int]:
