@@ -1,11 +1,11 @@
 """Which reading of the paper a run is: "paper-literal", or ours with every difference named.
 
 The reading is what the paper fixes beyond scale: the head's rule (its options against the registered
-defaults, which are the paper's readings), the FPS start, the task variant and its start pose, the
-demonstrator and the perturbations of its demos, the observation (ToolFlowNet's depth camera), and the
-optimiser's parameter average. Scale (demos, N,
-epochs, backbone sizes, learning rate, dropout) is the table's config line, not a reading: a quick-scale row
-can be paper-literal in its reading while its scale is not the paper's.
+defaults, which are the paper's readings), the FPS start and when it is drawn, the task variant and its start
+pose, the demonstrator and the perturbations of its demos, the observation (ToolFlowNet's depth camera), and
+the optimiser's parameter average. Scale (demos, N, epochs, backbone sizes, learning rate, dropout) is the
+table's config line, not a reading: a quick-scale row can be paper-literal in its reading while its scale is
+not the paper's.
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ from __future__ import annotations
 import dataclasses
 
 from dense6d_jax import heads
-from dense6d_jax.models import pointnet2
 from dense6d_jax.train import config as config_lib
+from dense6d_jax.train._model import build_model
 
 # CollectConfig fields that change what the demos show (the paper: SoftGym's scripted demonstrator, clean, seen
 # through the depth camera).
@@ -31,10 +31,13 @@ def differences(config: config_lib.TrainConfig) -> list[str]:
   for f in dataclasses.fields(head):
     if getattr(head, f.name) != getattr(ref, f.name):
       out.append(f"{f.name}={getattr(head, f.name)}")
-  default_start = pointnet2.PointNet2Config().fps_start
-  fps = lambda c: dict(c.backbone_overrides).get("fps_start", default_start)
-  if fps(config) != fps(paper):
-    out.append(f"fps_start={fps(config)}")
+  # torch_geometric's random start is drawn in every forward pass: with a random start, training on starts
+  # drawn once per stored sample (fps_redraw "sample") is another reading; a fixed start has nothing to redraw.
+  bb, ref_bb = build_model(config).backbone_config, build_model(paper).backbone_config
+  if bb.fps_start != ref_bb.fps_start:
+    out.append(f"fps_start={bb.fps_start}")
+  elif bb.fps_start == "random" and bb.fps_redraw != ref_bb.fps_redraw:
+    out.append(f"fps_redraw={bb.fps_redraw}")
   for name in _TASK_FIELDS:
     if getattr(config.data.env, name) != getattr(paper.data.env, name):
       out.append(f"{name}={getattr(config.data.env, name)}")
