@@ -3,7 +3,6 @@
 import json
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from experiments import failure_kinds
@@ -11,22 +10,51 @@ from experiments import failure_kinds
 RECORD = Path(__file__).parents[1] / "results" / "runs" / "default_demos" / "rp_dense"
 
 
+def _record_evaluations():
+  """The record's evaluations with per-configuration outcomes, read straight from metrics.jsonl: epoch -> the
+  held-out outcomes of its one seed, {field: list of 25}."""
+  out = {}
+  for line in (RECORD / "metrics.jsonl").read_text().splitlines():
+    r = json.loads(line)
+    if r.get("kind") == "eval" and "per_config" in r:
+      out[r["epoch"]] = {k: v[0] for k, v in r["per_config"].items()}
+  return out
+
+
+def _kinds_by_hand(pc):
+  """Each failed episode's kind by the definitions of experiments.failure_kinds' docstring, one at a time:
+  stuck (its last move was refused), else spilled (over a quarter of the water outside both boxes, i.e. in
+  neither the target (performance) nor the pouring box (in_tool)), else under-poured."""
+  counts = {"stuck": 0, "spilled": 0, "under-poured": 0}
+  for i in range(len(pc["success"])):
+    # every particle counted once (the record keeps 6 decimals)
+    assert abs(pc["spilled"][i] - (1.0 - pc["performance"][i] - pc["in_tool"][i])) < 1e-5
+    if pc["success"][i] >= 0.5:
+      continue
+    if pc["rejected"][i] > 0.5:
+      counts["stuck"] += 1
+    elif 1.0 - pc["performance"][i] - pc["in_tool"][i] > 0.25:
+      counts["spilled"] += 1
+    else:
+      counts["under-poured"] += 1
+  return counts
+
+
 def test_the_record_s_failures_by_kind():
-  # Epoch 500 of RP-Dense seed 0: 7 of 25 failed, 5 with the last move refused, 2 with water left in the box.
-  (line,) = failure_kinds.per_seed_lines(RECORD, split="heldout")
-  assert "epoch 500, success 0.72; failures: 5 stuck, 0 spilled, 2 under-poured of 25 episodes" in line
-  (line,) = failure_kinds.per_seed_lines(RECORD, epoch=400, split="heldout")
-  assert "epoch 400, success 0.92; failures: 2 stuck, 0 spilled, 0 under-poured of 25 episodes" in line
-
-
-def test_counts_agree_with_the_per_configuration_outcomes():
-  ev = failure_kinds.last_evaluation(RECORD, split="heldout")
-  pc = {k: np.asarray(v, np.float64).ravel() for k, v in ev["per_config"].items()}
-  fail = pc["success"] < 0.5
-  stuck = fail & (pc["rejected"] > 0.5)
-  assert (int(fail.sum()), int(stuck.sum())) == (7, 5)
+  evals = _record_evaluations()
   summary = json.loads((RECORD / "summary.json").read_text())
-  assert np.isclose(pc["success"].mean(), summary["success"])
+  for epoch, want_total in ((500, 7), (400, 2)):
+    pc = evals[epoch]
+    n = len(pc["success"])
+    success = sum(s >= 0.5 for s in pc["success"]) / n
+    k = _kinds_by_hand(pc)
+    assert sum(k.values()) == want_total and n == 25  # 7 of 25 failed at epoch 500 (5 stuck), 2 at 400
+    kw = dict(split="heldout") if epoch == 500 else dict(epoch=epoch, split="heldout")
+    (line,) = failure_kinds.per_seed_lines(RECORD, **kw)
+    assert line == (f"{RECORD} (heldout) seed index 0, epoch {epoch}, success {success:.2f}; failures: "
+                    f"{k['stuck']} stuck, {k['spilled']} spilled, {k['under-poured']} under-poured of {n} episodes")
+  assert _kinds_by_hand(evals[500]) == {"stuck": 5, "spilled": 0, "under-poured": 2}
+  assert max(evals) == 500 and summary["success"] == [pytest.approx(sum(evals[500]["success"]) / 25)]
 
 
 def test_errors_name_the_directory(tmp_path):
