@@ -50,8 +50,8 @@ VARIANTS = {
     "paper_optim": ("lr=1e-4", "lr_schedule=constant", "backbone_overrides.dropout=0.5"),
 }
 # The default points, most informative first (a sweep cut short has the ones that matter).
-POINTS = ("base@16000", "demos64@16000", "base@32000", "n512@16000", "medium@16000", "demos16@16000",
-          "base@8000", "paper_optim@16000", "demos64@32000")
+POINTS = ("base@16000", "demos64@16000", "base@32000", "n512@16000", "demos16@16000", "base@8000",
+          "paper_optim@16000", "medium@16000", "demos64@32000")
 
 
 def parse_point(text: str) -> tuple[str, int]:
