@@ -1,5 +1,6 @@
 """The 6-DoF variant's start (SoftGym's PourWater6D, envs/pour_water/_start.py): ranges, reproducibility, the
-motion in reset, and the upright start of the 3-DoF variant against recorded values."""
+motion in reset; the upright start's configurations against SoftGym's PourWater variation transcribed in
+float64 NumPy, and the water it lays before settling."""
 
 import functools
 
@@ -148,31 +149,105 @@ def test_sampled_start_poses_pass_the_move_rules():
   assert ok.mean() >= 0.99, ok.mean()
 
 
-# The upright start (dof=3): the same key must give the same configuration and the same settled water. The
-# configuration is as recorded at commit 75f3710 (before the tilted start existed); the water as recorded at
-# 842cf2e, whose wall inset (sim.pbf.WALL_INSET) moves every wall contact by up to 1 mm (75f3710's water held
-# until then).
-_UPRIGHT_PARAMS_KEY0 = dict(
-    water_dims=[5, 9, 20], num_water=900, box_size=[0.19075000286102295, 0.2633500099182129, 0.1944642812013626],
-    box_wall=0.019999999552965164, target_size=[0.16075000166893005, 0.23335000872612, 0.20982971787452698],
-    target_wall=0.009476120583713055, target_x=0.5072122812271118, init_pos=[0.0, 0.0, 0.02914999984204769],
-    init_rotvec=[0.0, 0.0, 0.0])
-_UPRIGHT_RESET_KEY0 = dict(
-    pos_sum=[-0.11585416970774531, -0.3863945275079459, 5.476968869566917],
-    pos0=[-0.06753097474575043, -0.06126205623149872, 0.04884403198957443],
-    pos50=[-0.00480056693777442, 0.06762927025556564, 0.04874681308865547])
+# The upright start (dof=3): SoftGym's PourWater variation (softgym/envs/pour_water.py,
+# generate_env_variation and set_pouring_glass_params / set_poured_glass_params) in SoftGym's frame, y up:
+# dim_x (our x), dim_z (our y) uniform, m = min of the two, a fair coin for the medium (dim_y = int(3.5 m)) or
+# the large (4 m) volume, from which the glass height; then the target's height, distance and wall. The water
+# radius is the fluid radius 0.033 times rest_dis_coef 0.55.
+SOFTGYM_WATER_RADIUS = 0.033 * 0.55
 
 
-def test_upright_start_matches_recorded_values():
-  p = envs.make("pour_water").sample_params(jax.random.PRNGKey(0))
-  for name, want in _UPRIGHT_PARAMS_KEY0.items():
-    np.testing.assert_array_equal(np.asarray(getattr(p, name)), np.asarray(want, np.asarray(getattr(p, name)).dtype),
-                                  err_msg=name)
-  env = envs.make("pour_water", **TINY)
-  st = jax.jit(env.reset)(jax.random.PRNGKey(0))
-  pos = np.asarray(st.fluid.pos, np.float64)
-  np.testing.assert_allclose(pos[np.asarray(st.fluid.valid)].sum(0), _UPRIGHT_RESET_KEY0["pos_sum"], atol=1e-5)
-  np.testing.assert_allclose(pos[0], _UPRIGHT_RESET_KEY0["pos0"], atol=1e-6)
-  np.testing.assert_allclose(pos[50], _UPRIGHT_RESET_KEY0["pos50"], atol=1e-6)
-  np.testing.assert_array_equal(np.asarray(st.data.mocap_quat[0]), [1.0, 0.0, 0.0, 0.0])
-  assert float(st.metrics["in_tool"]) == 1.0 and float(st.metrics["rejected"]) == 0.0
+def _softgym_variation(dim_x, dim_z, p, u_height, u_poured, u_distance, u_border):
+  """One configuration in float64 from SoftGym's draws (each uniform in [0, 1), rand_float(a, b) = a + (b - a) u)."""
+  r = SOFTGYM_WATER_RADIUS
+  m = min(dim_x, dim_z)
+  if p < 0.5:  # medium volume
+    dim_y = int(3.5 * m)
+    v = dim_x * dim_y * dim_z
+    glass_height = v / ((dim_x + 1) * (dim_z + 1)) * r / 2 + (u_height - 0.5) * 0.001
+  else:  # large volume
+    dim_y = 4 * m
+    v = dim_x * dim_y * dim_z
+    glass_height = v / ((dim_x + 1) * (dim_z + 1)) * r / 3 + (m + u_height) * 0.001
+  return dict(dim_y=dim_y, num=dim_x * dim_y * dim_z, glass_height=glass_height, border=0.02,
+              glass_dis=(dim_x * r + 0.1, dim_z * r + 0.1), poured_dis=(dim_x * r + 0.07, dim_z * r + 0.07),
+              poured_extra=u_poured * 0.1, glass_distance=0.05 * m + (0.09 * m - 0.05 * m) * u_distance
+              + (dim_x + 4) * r / 2, poured_border=0.008 + (0.01 - 0.008) * u_border)
+
+
+def _settled_fill_height(lx, ly, num, s, margin):
+  """Deviation 3 (BUILD_NOTES): the water as our lattice lays it, `num` particles at spacing s on the floor
+  inside a gap of 1.2 collision radii from the walls, is layers x s + a collision radius deep."""
+  per_layer = (np.floor((lx - 2.4 * margin) / s) + 1) * (np.floor((ly - 2.4 * margin) / s) + 1)
+  return np.ceil(num / per_layer) * s + margin
+
+
+def test_upright_start_follows_softgym_s_variation():
+  env = envs.make("pour_water")
+  c = env.config
+  s, margin = c.pbf.rest_distance, c.pbf.margin
+  assert s == pytest.approx(SOFTGYM_WATER_RADIUS, rel=1e-7)
+  keys = jax.random.split(jax.random.PRNGKey(7), 400)
+  got = jax.device_get(jax.vmap(env.sample_params)(keys))
+  # the draws, stream by stream: the key split in 8, k[0] dim_x, k[1] dim_z, k[2] the volume's coin, k[3] the
+  # glass height's jitter, k[4] the target's extra height, k[5] its wall, k[6] its distance (k[7]: the tilt)
+  lo, hi = c.water_dim_range
+  ks = jax.vmap(lambda k: jax.random.split(k, 8))(keys)
+  dims = [np.asarray(jax.vmap(lambda k: jax.random.randint(k, (), lo, hi + 1))(ks[:, i])) for i in (0, 1)]
+  u = {i: np.asarray(jax.vmap(jax.random.uniform)(ks[:, i]), np.float64) for i in (2, 3, 4, 5, 6)}
+  raised = 0
+  for b in range(len(keys)):
+    want = _softgym_variation(int(dims[0][b]), int(dims[1][b]), u[2][b], u[3][b], u[4][b], u[6][b], u[5][b])
+    np.testing.assert_array_equal(got.water_dims[b], [dims[0][b], dims[1][b], want["dim_y"]])
+    assert int(got.num_water[b]) == want["num"]
+    lx, ly = want["glass_dis"]
+    # deviation 3: the box is at least tall enough for the settled water to fill max_fill of it
+    height = max(want["glass_height"], _settled_fill_height(lx, ly, want["num"], s, margin) / c.max_fill)
+    raised += height > want["glass_height"]
+    close = dict(rtol=2e-6, atol=1e-7)  # float32 sampling
+    np.testing.assert_allclose(got.box_size[b], [lx, ly, height], **close)
+    np.testing.assert_allclose(got.box_wall[b], want["border"], **close)
+    # the target's height over the (raised) box height, as SoftGym's over its glass height
+    np.testing.assert_allclose(got.target_size[b], [*want["poured_dis"], height + want["poured_extra"]], **close)
+    np.testing.assert_allclose(got.target_wall[b], want["poured_border"], **close)
+    np.testing.assert_allclose(got.target_x[b], want["glass_distance"], **close)
+    np.testing.assert_array_equal(got.init_pos[b], np.asarray([0.0, 0.0, 0.02 / 2 + env._clearance()], np.float32))
+    np.testing.assert_array_equal(got.init_rotvec[b], 0.0)
+  # At the defaults (max_fill 0.7) deviation 3 sets every box's height: SoftGym's glass height, about the
+  # depth of our rest-density water, is below depth / max_fill for every draw.
+  assert raised == len(keys), raised
+  # the ranges of SoftGym's fork (REFERENCE §1): dims 4..10, both volumes, 224 to 4000 particles
+  assert (lo, hi) == (4, 10) and set(np.unique(dims[0])) == set(range(4, 11))
+  assert 224 <= got.num_water.min() and got.num_water.max() <= 4000
+  assert 0.3 < np.mean(u[2] >= 0.5) < 0.7
+
+
+def test_upright_reset_lays_the_water_as_a_lattice_on_the_floor():
+  # No settling: the reset's water is the lattice itself, inside the box, as deep as deviation 3 assumes.
+  env = envs.make("pour_water", water_dim_range=(3, 4), num_particles=256, settle_steps=0, unroll_walls=False)
+  c = env.config
+  s, margin = c.pbf.rest_distance, c.pbf.margin
+  st = jax.device_get(jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(3), 2)))
+  for b in range(2):
+    p = jax.tree.map(lambda x: np.asarray(x[b], np.float64), st.params)
+    valid = np.asarray(st.fluid.valid[b])
+    assert valid.sum() == int(p.num_water)
+    local = np.asarray(st.fluid.pos[b], np.float64)[valid] - p.init_pos  # upright: the box frame
+    lx, ly, height = p.box_size
+    # a cubic lattice at the rest spacing: every coordinate a whole number of spacings from the lowest
+    steps = (local - local.min(0)) / s
+    np.testing.assert_allclose(steps, np.round(steps), atol=1e-3)
+    layers = np.unique(np.round(steps[:, 2]))
+    per_layer = [(np.round(steps[:, 2]) == k).sum() for k in layers]
+    assert len(set(per_layer[:-1])) <= 1 and per_layer[-1] <= per_layer[0]  # full layers, then the rest
+    # inside the walls and above the floor by at least a collision radius, filling the floor's width
+    assert np.all(np.abs(local[:, 0]) <= lx / 2 - margin) and np.all(np.abs(local[:, 1]) <= ly / 2 - margin)
+    assert local[:, 2].min() >= p.box_wall / 2 + margin - 1e-6
+    assert local[:, 0].max() - local[:, 0].min() > lx - 2 * margin - s
+    # as deep as deviation 3's settled water, which fills at most max_fill of the box
+    depth = len(layers) * s + margin
+    assert depth == pytest.approx(_settled_fill_height(lx, ly, int(p.num_water), s, margin), rel=1e-6)
+    assert depth <= c.max_fill * height + 1e-6
+  np.testing.assert_array_equal(np.asarray(st.metrics["in_tool"]), 1.0)
+  np.testing.assert_array_equal(np.asarray(st.metrics["rejected"]), 0.0)
+  np.testing.assert_array_equal(np.asarray(st.data.mocap_quat[:, 0]), [[1.0, 0.0, 0.0, 0.0]] * 2)
