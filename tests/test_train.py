@@ -93,33 +93,60 @@ def quiet(_):
 
 # ------------------------------------------------------------------------------------------------ config
 
+def _adam64(grads, lr, b1=0.9, b2=0.999, eps=1e-8):
+  """Adam (Kingma & Ba 2015, Algorithm 1; torch.optim.Adam's defaults, ToolFlowNet's optimiser) in float64:
+  the update added to the parameters at each step of the sequence `grads`."""
+  m = v = np.zeros_like(grads[0], np.float64)
+  out = []
+  for t, g in enumerate(grads, start=1):
+    g = np.asarray(g, np.float64)
+    m, v = b1 * m + (1 - b1) * g, b2 * v + (1 - b2) * g * g
+    out.append(-lr * (m / (1 - b1 ** t)) / (np.sqrt(v / (1 - b2 ** t)) + eps))
+  return out
+
+
 def test_paper_preset_trains_and_collects_as_the_paper_protocol():
-  """What the trainer builds from the paper preset, against independent references: optax's own Adam at
-  1e-4 (ToolFlowNet's optimiser, no schedule), ToolFlowNet's PointNet++ sizes (the backbone preset
-  "default") with torch_geometric's random FPS start, the full pour-water env in its 6-DoF variant
-  (PourWater6D's tilted start), SoftGym's demonstrator, the heads' paper readings and 100 demos of 100 steps
-  at N = 2000 (REFERENCE.md §2-3)."""
-  import optax
+  """What the trainer builds from the paper preset, against the paper's protocol (REFERENCE.md §1-3): Adam at
+  1e-4 with no schedule (float64 transcription), ToolFlowNet's PointNet++ sizes with torch_geometric's random
+  FPS start drawn in every update, the pour-water env of SoftGym's numbers in its 6-DoF variant (PourWater6D's
+  tilted start), SoftGym's demonstrator, the heads' paper readings and 100 demos of 100 steps at N = 2000."""
   from dense6d_jax import envs
-  from dense6d_jax.models import pointnet2
   c = config_lib.get_preset("paper")
-  tx, ref = step_lib.make_optimizer(c.lr, c.lr_schedule, 10), optax.adam(1e-4)
+  tx = step_lib.make_optimizer(c.lr, c.lr_schedule, 10)
   params = {"w": jnp.zeros(4)}
-  s_tx, s_ref = tx.init(params), ref.init(params)
+  state = tx.init(params)
   rng = np.random.default_rng(0)
-  for _ in range(5):
-    g = {"w": jnp.asarray(rng.normal(size=4), jnp.float32)}
-    u_tx, s_tx = tx.update(g, s_tx, params)
-    u_ref, s_ref = ref.update(g, s_ref, params)
-    np.testing.assert_allclose(np.asarray(u_tx["w"]), np.asarray(u_ref["w"]), rtol=1e-6)
-  assert build_model(c).backbone_config == pointnet2.PRESETS["default"].replace(
-      fused=True, fps_start="random", fps_redraw="step", fps_impl="auto")
+  grads = [rng.normal(size=4).astype(np.float32) * 10.0 ** rng.uniform(-3, 1) for _ in range(8)]
+  for g, want in zip(grads, _adam64(grads, lr=1e-4)):
+    u, state = tx.update({"w": jnp.asarray(g)}, state, params)
+    # float32's bias correction 1 - 0.999^t is ~1.3e-5 off in relative terms (0.999 rounds by 1.3e-8): ~1e-5
+    np.testing.assert_allclose(np.asarray(u["w"], np.float64), want, rtol=2e-5, atol=1e-12)
+  bb = build_model(c).backbone_config
+  # REFERENCE §2's backbone: SA1 (0.5, r 0.2, 64, [64, 64, 128]), SA2 (0.25, r 0.4, 64, [128, 128, 256]), the
+  # global SA [256, 512, 1024], FP3 k=1 [256, 256], FP2 k=3 [256, 128], FP1 k=3 [128, 128, 128], head [128, 128]
+  # with dropout 0.5, positions in metres; torch_geometric's fps(random_start=True) in every forward pass.
+  assert (bb.sa1.ratio, bb.sa1.radius, bb.sa1.max_neighbors, bb.sa1.mlp) == (0.5, 0.2, 64, (64, 64, 128))
+  assert (bb.sa2.ratio, bb.sa2.radius, bb.sa2.max_neighbors, bb.sa2.mlp) == (0.25, 0.4, 64, (128, 128, 256))
+  assert (bb.global_mlp, bb.fp3_mlp, bb.fp2_mlp, bb.fp2_k, bb.fp1_mlp, bb.fp1_k) == (
+      (256, 512, 1024), (256, 256), (256, 128), 3, (128, 128, 128), 3)
+  assert (bb.head_mlp, bb.dropout, bb.position_scale, bb.dtype) == ((128, 128), 0.5, 1.0, "float32")
+  assert (bb.fps_start, bb.fps_redraw) == ("random", "step") and step_lib.redraws_fps(build_model(c))
   env = envs.make(c.data.env_name, c.data.env)
-  assert env.config == envs.pour_water.default_config().replace(dof=6) and env.config.start_tilted()
+  e = env.config
+  # REFERENCE §1: dt 1/100 s in 2 substeps, 4 solver iterations, gravity -9.8, rest distance 0.55 x 0.033;
+  # dims 4..10 (SoftGym's fork); 100 policy steps of 8 simulator steps; bounds 0.01 m and 0.015 rad per
+  # simulator step; success above 0.75; PourWater6D's tilted start.
+  assert (e.dt, e.substeps, e.pbf.iterations, e.pbf.gravity) == (0.01, 2, 4, -9.8)
+  assert e.pbf.rest_distance == pytest.approx(0.55 * 0.033, rel=1e-7)
+  assert (e.water_dim_range, e.episode_length, e.action_repeat) == ((4, 10), 100, 8)
+  assert (e.translation_bound, e.rotation_bound, e.success_threshold) == (0.01, 0.015, 0.75)
+  assert e.dof == 6 and e.start_tilted()
+  assert env.config == envs.pour_water.default_config().replace(dof=6)  # the rest as the library's defaults
   assert c.data.env.overrides() == {"dof": 6} and c.data.demo_style == "default"
   assert (c.data.action_noise, c.data.rotation_noise, c.data.init_lift_max, c.ema_decay) == (0.0, 0.0, 0.0, 0.0)
   # 100 demos x 100 steps in batches of 16: 625 updates per epoch, 500 epochs, 25 held-out configurations
   assert c.data.num_demos * c.data.num_steps // c.batch_size * c.epochs == 625 * 500
+  assert (c.data.num_demos, c.data.num_steps, c.batch_size, c.epochs) == (100, 100, 16, 500)
   assert (c.data.num_points, c.data.num_eval, c.eval_every, c.head_options) == (2000, 25, 25, {})
 
 
