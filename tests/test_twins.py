@@ -30,28 +30,76 @@ def _batch(key, b=3, n=32):
   return dict(points=points, classes=classes, mask=mask, action=action, pivot=points[:, 0]), k3
 
 
+def _rodrigues64(r):
+  th = np.linalg.norm(r)
+  if th < 1e-15:
+    return np.eye(3)
+  k = np.asarray(r, np.float64) / th
+  kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+  return np.eye(3) + np.sin(th) * kx + (1 - np.cos(th)) * kx @ kx
+
+
+TRANS, ROT = 0.02, 0.05  # metres and radians per network unit (the heads' defaults)
+
+
+def _dense_loss64(outputs, batch):
+  """Eq. 2 as the heads read it, in float64: per cloud the mean over valid points of ||z_i - T*_i / scale||
+  with T*_i = (r, t + (R - I)(p_i - o)), then the mean over clouds; and its gradient in the outputs."""
+  z = np.asarray(outputs, np.float64)
+  loss, grad = 0.0, np.zeros_like(z)
+  b = len(z)
+  for j in range(b):
+    pts, mask = np.asarray(batch["points"][j], np.float64), np.asarray(batch["mask"][j])
+    a, o = np.asarray(batch["action"][j], np.float64), np.asarray(batch["pivot"][j], np.float64)
+    r_mat = _rodrigues64(a[3:])
+    labels = np.concatenate([np.broadcast_to(a[3:], pts.shape), a[:3] + (pts - o) @ (r_mat - np.eye(3)).T], 1)
+    diff = z[j] - labels / np.array([ROT] * 3 + [TRANS] * 3)
+    err = np.linalg.norm(diff, axis=1)
+    loss += err[mask].mean() / b
+    grad[j][mask] = diff[mask] / err[mask, None] / mask.sum() / b
+  return loss, grad
+
+
+def _action_at64(z, p_i, o):
+  """The action about o implied by network output z (6,) at p_i: r = r_i, t = tau_i - (R - I)(p_i - o)."""
+  r, tau = np.asarray(z[:3], np.float64) * ROT, np.asarray(z[3:], np.float64) * TRANS
+  return np.concatenate([tau - (_rodrigues64(r) - np.eye(3)) @ (np.asarray(p_i, np.float64) - o), r])
+
+
 def test_readout_twins_pair_rp_dense_and_sfp_dense_and_share_the_loss():
   assert {n: sorted(heads.readout_twins(n)) for n in heads.names()} == {
       "flow": [], "sfp_single": [], "rp_dense": ["sfp_dense"], "sfp_dense": ["rp_dense"], "lwp_dense": []}
   twin = heads.readout_twins("rp_dense", dense_points="all", trans_scale=0.01)["sfp_dense"]
-  assert twin == heads.get("sfp_dense", dense_points="all", trans_scale=0.01)
+  assert (twin.name, twin.select, twin.train_on, twin.dense_points, twin.trans_scale) == (
+      "sfp_dense", "pivot", "dense", "all", 0.01)
   # Options one head does not take make no twin; differing training fields make none either.
   assert heads.readout_twins("flow", consistency_weight=0.2) == {}
 
   rp, sfp = heads.get("rp_dense"), heads.get("sfp_dense")
+  assert (rp.trans_scale, rp.rot_scale) == (sfp.trans_scale, sfp.rot_scale) == (TRANS, ROT)
   batch, key = _batch(jax.random.PRNGKey(0))
   outputs = jax.random.normal(key, batch["points"].shape[:2] + (6,))
   loss_grad = lambda h: jax.jit(jax.value_and_grad(lambda o: h.loss(o, batch)[0]))(outputs)
   (l_rp, g_rp), (l_sfp, g_sfp) = loss_grad(rp), loss_grad(sfp)
-  assert float(l_rp) > 0 and float(l_rp) == float(l_sfp)
+  want_loss, want_grad = _dense_loss64(outputs, jax.device_get(batch))
+  assert float(l_rp) == float(l_sfp)  # one function: bit for bit
   np.testing.assert_array_equal(np.asarray(g_rp), np.asarray(g_sfp))
-  # ... and only the readout differs: SFP-Dense reads point 0, RP-Dense a random tool point.
-  args = (outputs[0], batch["points"][0], batch["classes"][0], batch["mask"][0], jax.random.PRNGKey(3))
-  from dense6d_jax import geometry
-  at0 = geometry.dense_to_action(sfp.normalizer.decode_dense(outputs[0, 0]), batch["points"][0, 0],
-                                 batch["points"][0, 0])
-  np.testing.assert_allclose(np.asarray(sfp.action(*args)), np.asarray(at0), rtol=1e-6, atol=1e-7)
-  assert not np.allclose(np.asarray(rp.action(*args)), np.asarray(at0))
+  np.testing.assert_allclose(float(l_rp), want_loss, rtol=1e-5)
+  np.testing.assert_allclose(np.asarray(g_rp), want_grad, rtol=1e-4, atol=1e-7)  # zero at the masked points
+  # ... and only the readout differs: SFP-Dense reads point 0 (the pivot), RP-Dense a uniformly random valid point.
+  pts, mask = np.asarray(batch["points"][0], np.float64), np.asarray(batch["mask"][0])
+  z = np.asarray(outputs[0], np.float64)
+  at = np.stack([_action_at64(z[i], pts[i], pts[0]) for i in range(len(pts))])
+  args = (outputs[0], batch["points"][0], batch["classes"][0], batch["mask"][0])
+  sfp_act, rp_act = jax.jit(sfp.action), jax.jit(rp.action)
+  np.testing.assert_allclose(np.asarray(sfp_act(*args, jax.random.PRNGKey(3)), np.float64), at[0], rtol=1e-5, atol=1e-7)
+  chosen = []
+  for k in range(24):
+    a = np.asarray(rp_act(*args, jax.random.PRNGKey(k)), np.float64)
+    match = np.flatnonzero(np.all(np.abs(at - a) <= 1e-5 * np.abs(at) + 1e-7, axis=1))
+    assert len(match) == 1 and mask[match[0]], (k, match)
+    chosen.append(int(match[0]))
+  assert len(set(chosen)) > 12 and set(chosen) != {0}  # 24 draws of 29 points: many distinct points
 
 
 @pytest.mark.slow
