@@ -23,7 +23,7 @@ import os
 import re
 import time
 
-from absl import app, flags
+from absl import flags
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -31,6 +31,7 @@ import optax
 
 from dense6d_jax import atomic, hardware
 from dense6d_jax.models import pointnet2
+from experiments import cli
 
 _BATCH = flags.DEFINE_integer("batch", 16, "clouds per update")
 _N = flags.DEFINE_integer("num_points", 2000, "points per cloud")
@@ -311,4 +312,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.app_run(main)

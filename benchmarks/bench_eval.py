@@ -50,7 +50,6 @@ device time per policy step, offline:
 from __future__ import annotations
 
 import dataclasses
-import functools
 import glob
 import gzip
 import json
@@ -61,11 +60,12 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from absl import app, flags
+from absl import flags
 
 from dense6d_jax import atomic, envs
 from dense6d_jax.data import observation
 from dense6d_jax.models import pointnet2
+from dense6d_jax.train import _inputs
 from dense6d_jax.train import config as config_lib
 from dense6d_jax.train import evaluate as eval_lib
 from dense6d_jax.train import evaluator
@@ -220,10 +220,11 @@ def synthetic_split(setup: Setup, num: int, options=()) -> dict:
   data = jax.tree.map(jnp.asarray, {
       "points": points, "classes": np.eye(3, dtype=np.float32)[class_id], "mask": np.ones((num, n), bool),
       "action": rng.normal(0.0, 0.01, (num, 6)).astype(np.float32), "pivot": points[:, 0]})
-  batched = jax.jit(functools.partial(pointnet2.precompute_indices_batched, config=setup.model.backbone_config,
-                                      chunk_size=64))  # ~1 GB of distance matrices at N = 2000
-  indices, _, _ = _compile(batched, (data["points"], data["mask"]), options)
-  return dict(data, indices=indices(data["points"], data["mask"]))
+  bb = setup.model.backbone_config  # chunks of 64: ~1 GB of distance matrices at N = 2000
+  batched = jax.jit(lambda p, m, k: pointnet2.precompute_indices_batched(p, m, bb, 64, k))
+  key = jax.random.PRNGKey(_inputs.INDEX_KEY_SEED)  # the FPS starts' key with fps_start="random", as the trainer's
+  indices, _, _ = _compile(batched, (data["points"], data["mask"], key), options)
+  return dict(data, indices=indices(data["points"], data["mask"], key))
 
 
 def _timed(compiled, args, repeats: int) -> tuple[float, float]:
@@ -541,4 +542,4 @@ if __name__ == "__main__":
       print(f"error: {e}", file=sys.stderr)
       sys.exit(1)
 
-  app.run(_main)
+  cli.app_run(_main)

@@ -35,12 +35,12 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from absl import app, flags
+from absl import flags
 
 from dense6d_jax import atomic, envs, hardware, overrides, sim
 from dense6d_jax.envs.pour_water import demonstrator
 from dense6d_jax.sim import _pallas, _reference
-from experiments.cli import command_line, compiler_options
+from experiments.cli import app_run, command_line, compiler_options
 
 
 @dataclasses.dataclass(frozen=True)
@@ -566,4 +566,4 @@ def main(argv, fl) -> None:
 
 if __name__ == "__main__":
   _FL = define_flags()
-  app.run(lambda argv: main(argv, _FL))
+  app_run(lambda argv: main(argv, _FL))

@@ -31,12 +31,13 @@ from absl import app, flags
 import jax
 import jax.numpy as jnp
 import numpy as np
-from mujoco import mjx
 
 from dense6d_jax import envs
 from dense6d_jax.data import camera as camera_lib
 from dense6d_jax import hardware
 from dense6d_jax.data import observation
+from experiments import cli
+from mujoco import mjx  # after dense6d_jax, whose import keeps MJX's "Failed to import warp" off the console
 
 _ENVS = flags.DEFINE_list("envs", ["1", "25"], "batch sizes E (environments, vmapped)")
 _RES = flags.DEFINE_list("resolutions", ["64", "128"], "square image sizes (pixels a side)")
@@ -173,4 +174,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.app_run(main)

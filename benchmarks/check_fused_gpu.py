@@ -34,13 +34,14 @@ import tempfile
 import time
 import traceback
 
-from absl import app, flags
+from absl import flags
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from dense6d_jax.models import _fused_mlp as fm
 from benchmarks import gpu_check
+from experiments import cli
 
 _REPEATS = flags.DEFINE_integer("repeats", 20, "timed calls per measurement (best is reported)")
 _SWEEP = flags.DEFINE_bool("sweep", True, "sweep the candidate kernel configs")
@@ -405,4 +406,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.app_run(main)

@@ -57,6 +57,7 @@ import numpy as np
 from dense6d_jax import envs, sim
 from dense6d_jax.sim import _pallas, _pallas_walls, pbf
 from benchmarks.bench_sim import full_params, device_name
+from experiments import cli
 
 _IMPL = flags.DEFINE_enum("impl", "pallas", ["pallas", "interpret"], "kernels under test")
 _BATCHES = flags.DEFINE_list("batches", ["256", "1024"], "batch sizes B")
@@ -307,4 +308,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.app_run(main)

@@ -34,6 +34,7 @@ import numpy as np
 
 from dense6d_jax import diff, envs, hardware, train
 from dense6d_jax.data import collect, dataset
+from experiments import cli
 
 _PRESET = flags.DEFINE_string("preset", "quick", "training preset whose env and validation seeds to use")
 _CONFIG = flags.DEFINE_integer("config", 0, "which validation configuration (index from val_seed_start)")
@@ -151,4 +152,4 @@ def main(_):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.app_run(main)

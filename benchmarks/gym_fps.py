@@ -20,18 +20,21 @@ repeat is reported (the machine may be shared), compile time apart. Columns: fra
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
+import sys
 import time
+import types
 
 import gymnasium
 import jax
 import jax.numpy as jnp
+from absl import flags
 
 from dense6d_jax import hardware
 from dense6d_jax.data import observation
 from dense6d_jax.envs import gym as pour_gym
+from experiments import cli
 
 
 def _gym_row(vec, steps, repeats, seed):
@@ -88,19 +91,24 @@ def _rollout_row(vec, steps, repeats, seed, observe: bool):
   return (compile_s, *best)
 
 
-def main():
-  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--num_envs", type=int, default=8)
-  p.add_argument("--num_particles", type=int, default=256)
-  p.add_argument("--water_dim", type=int, default=4, help="water_dim_range = (d, d)")
-  p.add_argument("--num_points", type=int, default=256, help="N, observation points")
-  p.add_argument("--steps", type=int, default=100, help="policy steps per timed episode")
-  p.add_argument("--repeats", type=int, default=3)
-  p.add_argument("--seed", type=int, default=0)
-  p.add_argument("--rows", default="numpy,jax,torch,rollout_obs,rollout",
-                 help="comma-separated subset of numpy, jax, torch, rollout_obs, rollout")
-  args = p.parse_args()
-  rows = args.rows.split(",")
+def define_flags(fv: flags.FlagValues) -> dict:
+  return {
+      "num_envs": flags.DEFINE_integer("num_envs", 8, "environments, vmapped", flag_values=fv),
+      "num_particles": flags.DEFINE_integer("num_particles", 256, "particle slots per env", flag_values=fv),
+      "water_dim": flags.DEFINE_integer("water_dim", 4, "water_dim_range = (d, d)", flag_values=fv),
+      "num_points": flags.DEFINE_integer("num_points", 256, "N, observation points", flag_values=fv),
+      "steps": flags.DEFINE_integer("steps", 100, "policy steps per timed episode", flag_values=fv),
+      "repeats": flags.DEFINE_integer("repeats", 3, "timed episodes per row (the best is reported)",
+                                      flag_values=fv),
+      "seed": flags.DEFINE_integer("seed", 0, "reset seed (and the jax rows' action key)", flag_values=fv),
+      "rows": flags.DEFINE_list("rows", ["numpy", "jax", "torch", "rollout_obs", "rollout"],
+                                "subset of numpy, jax, torch, rollout_obs, rollout", flag_values=fv),
+  }
+
+
+def run(fl: dict) -> int:
+  args = types.SimpleNamespace(**{name: holder.value for name, holder in fl.items()})
+  rows = args.rows
   env_kw = dict(num_points=args.num_points, num_particles=args.num_particles,
                 water_dim_range=(args.water_dim, args.water_dim), episode_length=args.steps)
   base = pour_gym.PourWaterVectorEnv(args.num_envs, **env_kw)
@@ -144,7 +152,12 @@ def main():
     else:
       raise SystemExit(f"unknown row {row!r}; valid: numpy, jax, torch, rollout_obs, rollout")
   print(json.dumps({"hardware": hw, "sizes": sizes, "results": results}))
+  return 0
+
+
+def main(argv=None) -> int:
+  return cli.run_main(define_flags, "benchmarks.gym_fps", run, argv)
 
 
 if __name__ == "__main__":
-  main()
+  sys.exit(main())

@@ -29,7 +29,7 @@ import json
 import platform
 import time
 
-from absl import app, flags
+from absl import flags
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -37,6 +37,7 @@ import numpy as np
 from dense6d_jax import envs
 from dense6d_jax import overrides
 from dense6d_jax.sim import pbf as pbf_lib
+from experiments import cli
 
 FAULTS = ("nan", "outside", "below", "overflow")
 # m: a particle this close to a face of the fluid domain is held there by the solver's clamp (whose per-particle
@@ -198,4 +199,4 @@ def main(fl: dict):
 
 if __name__ == "__main__":
   _FLAGS = define_flags()
-  app.run(lambda argv: main(_FLAGS))
+  cli.app_run(lambda argv: main(_FLAGS))

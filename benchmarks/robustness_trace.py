@@ -19,6 +19,7 @@ import numpy as np
 
 from dense6d_jax import envs, overrides
 from benchmarks import robustness
+from experiments import cli
 
 _IDS = flags.DEFINE_list("episode_ids", None, "episodes to trace (indices as benchmarks.robustness names them)")
 _SEED = flags.DEFINE_integer("seed", 0, "benchmarks.robustness's --seed")
@@ -72,4 +73,4 @@ def main(_):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.app_run(main)

@@ -16,7 +16,11 @@ The public surface is a handful of subpackages, imported lazily so that, e.g., r
 
 import importlib
 
+from dense6d_jax import _warp_probe
+
 __version__ = "0.1.0"
+
+_warp_probe.install()  # before anything imports mujoco.mjx: its "Failed to import warp" stays off the console
 
 _SUBMODULES = ("envs", "sim", "ops", "models", "geometry", "heads", "data", "train", "viz")
 __all__ = list(_SUBMODULES) + ["__version__"]

@@ -17,6 +17,7 @@ from absl import app, flags
 
 from dense6d_jax import overrides
 from dense6d_jax.data import collect
+from experiments import cli
 
 
 def define_flags(flag_values=None) -> dict:
@@ -56,4 +57,4 @@ def main(argv, fl: dict) -> None:
 
 if __name__ == "__main__":
   _FLAGS = define_flags()
-  app.run(lambda argv: main(argv, _FLAGS))
+  cli.app_run(lambda argv: main(argv, _FLAGS))

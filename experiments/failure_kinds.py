@@ -21,6 +21,7 @@ from absl import app, flags
 import numpy as np
 
 from dense6d_jax.report import failure_kinds
+from experiments import cli
 
 _WORKDIRS = flags.DEFINE_list("workdirs", [], "work directories or records holding metrics.jsonl")
 _EPOCH = flags.DEFINE_integer("epoch", None, "the evaluation's epoch (default: the last with per-configuration outcomes)")
@@ -79,4 +80,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.app_run(main)

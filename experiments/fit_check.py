@@ -19,6 +19,7 @@ import numpy as np
 
 from dense6d_jax.data import dataset as dataset_lib
 from dense6d_jax.train import load_policy
+from experiments import cli
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "the run's work directory", required=True)
 _DATASET = flags.DEFINE_string("dataset", None, "demo directory (default: the run's own dataset)")
@@ -52,4 +53,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.app_run(main)

@@ -13,7 +13,7 @@ import dataclasses
 import json
 import time
 
-from absl import app, flags
+from absl import flags
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -21,6 +21,7 @@ import numpy as np
 from dense6d_jax import envs
 from dense6d_jax.envs.pour_water import demonstrator
 from dense6d_jax import overrides
+from experiments import cli
 
 _NUM = flags.DEFINE_integer("num_configs", 25, "configs to pour")
 _SEED = flags.DEFINE_integer("seed", 0, "seed of the config sampling")
@@ -76,4 +77,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  cli.app_run(main)
