@@ -28,10 +28,11 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from absl import app, flags
+from absl import flags
 
 from dense6d_jax import envs, viz
 from dense6d_jax import overrides as overrides_lib
+from experiments import cli
 
 # particle presets: env overrides (P = particle slots)
 PARTICLES = {
@@ -191,4 +192,4 @@ def main(argv, fl) -> None:
 
 if __name__ == "__main__":
   _FL = define_flags()
-  app.run(lambda argv: main(argv, _FL))
+  cli.app_run(lambda argv: main(argv, _FL))
