@@ -154,20 +154,51 @@ def test_indices_semantics_few_valid_points():
   assert v1[np.asarray(idx.fp1_neighbors)].all()
 
 
-def test_gradients_finite_and_mask_free(model):
+def test_gradients_match_float64_and_masked_points_get_none(model):
+  """The gradient of a random linear functional of the outputs: equal to central differences of the float64
+  reference along random directions (parameters, valid points' features), unchanged when the masked points
+  are moved and re-featured, and exactly zero at the masked points' features (positions are data: none)."""
   net, variables, apply = model
-  pts, feats, mask = _batch(6)
-  idx = _precompute(pts, mask)
+  pts, feats, mask = _batch(6)  # cloud 0 full, cloud 1 with 40 of 64 points valid
+  rng = np.random.default_rng(7)
+  w = rng.normal(size=(B, N, 6))
 
-  def loss(params):
-    out = net.apply({"params": params}, pts, feats, mask, indices=idx, train=True,
-                    rngs={"dropout": jax.random.key(0)})
-    return jnp.sum(out ** 2)
+  def loss(params, p, f, idx):
+    return jnp.sum(jnp.asarray(w, jnp.float32) * net.apply({"params": params}, p, f, mask, indices=idx))
 
-  grads = jax.jit(jax.grad(loss))(variables["params"])
-  leaves = jax.tree.leaves(grads)
-  assert all(np.isfinite(np.asarray(g)).all() for g in leaves)
-  assert sum(float(jnp.abs(g).sum()) for g in leaves) > 0.0
+  grad = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))
+  g_params, g_pts, g_feats = grad(variables["params"], pts, feats, _precompute(pts, mask))
+  # masked points moved and re-featured: the same gradients, none at them
+  pts2 = np.where(mask[..., None], pts, rng.uniform(-0.3, 0.3, size=pts.shape)).astype(np.float32)
+  feats2 = np.where(mask[..., None], feats, rng.normal(size=feats.shape)).astype(np.float32)
+  g2_params, g2_pts, g2_feats = grad(variables["params"], pts2, feats2, _precompute(pts2, mask))
+  jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), g_params, g2_params)
+  np.testing.assert_array_equal(np.asarray(g2_pts)[mask], np.asarray(g_pts)[mask])
+  np.testing.assert_array_equal(np.asarray(g2_feats)[mask], np.asarray(g_feats)[mask])
+  for g in (g_pts, g_feats, g2_pts, g2_feats):
+    np.testing.assert_array_equal(np.asarray(g)[~mask], 0.0)
+
+  # central differences of the float64 reference (its ReLUs and max-pools: a step of 1e-6 crosses no kink here)
+  params64 = jax.tree.map(lambda x: np.asarray(x, np.float64), variables["params"])
+
+  def loss64(params, p, f=feats):
+    return sum(float(np.sum(w[b] * _reference_forward(params, p[b], f[b], mask[b], CFG))) for b in range(B))
+
+  h = 1e-6
+  for seed in range(2):
+    d = jax.tree.map(lambda x: np.random.default_rng(seed).normal(size=x.shape), params64)
+    fd = (loss64(jax.tree.map(lambda x, y: x + h * y, params64, d), pts)
+          - loss64(jax.tree.map(lambda x, y: x - h * y, params64, d), pts)) / (2 * h)
+    got = sum(float(np.sum(np.asarray(g, np.float64) * y)) for g, y in zip(jax.tree.leaves(g_params),
+                                                                            jax.tree.leaves(d)))
+    assert abs(fd) > 1.0
+    np.testing.assert_allclose(got, fd, rtol=1e-4)
+    df = np.where(mask[..., None], np.random.default_rng(10 + seed).normal(size=feats.shape), 0.0)
+    f64 = np.asarray(feats, np.float64)
+    fd = (loss64(params64, pts, f64 + h * df) - loss64(params64, pts, f64 - h * df)) / (2 * h)
+    assert abs(fd) > 0.1
+    np.testing.assert_allclose(float(np.sum(np.asarray(g_feats, np.float64) * df)), fd, rtol=1e-4)
+  np.testing.assert_array_equal(np.asarray(g_pts), 0.0)  # positions are data (stop_gradient): no gradient
 
 
 def test_neighbor_max_gradient_equals_jax_max_on_duplicate_rows():
