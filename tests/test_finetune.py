@@ -1,10 +1,17 @@
 """diff.finetune: the parameters' gradient through a closed-loop rollout equals the chain rule through the
-open-loop replay of the actions the policy took (the observation held fixed), and the fine-tuning loop."""
+open-loop replay of the actions the policy took (the observation held fixed), and the fine-tuning loop: it ascends
+the objective (a problem with a known optimum) and runs on the pour."""
+
+import dataclasses
+import importlib
+import types
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+
+from flax import struct
 
 from dense6d_jax import diff, envs, train
 from dense6d_jax.train import evaluate
@@ -56,6 +63,55 @@ def test_gradient_is_the_chain_rule_through_the_open_loop_replay(setup):
   assert np.linalg.norm(g - w) <= 1e-3 * np.linalg.norm(w)
   np.testing.assert_allclose(float(aux["final"]["performance"]), float(st.metrics["performance"]), atol=1e-6)
   assert float(st.metrics["rejected"]) == 0.0
+
+
+@struct.dataclass
+class _PointState:
+  pos: jax.Array       # (3,) m
+  metrics: dict
+
+
+class _PointEnv:
+  """A point moved by its actions (pos += action[:3] per step): the known-answer problem of the fine-tuning loop.
+  Its config names the XLA solver, which is all `diff.finetune`'s differentiability check reads."""
+  config = types.SimpleNamespace(pbf=types.SimpleNamespace(kernels="xla", pallas_walls=False, gradient="all"))
+
+  def step(self, st, action):
+    return _point_state(st.pos + action[:3])
+
+
+def _point_state(pos):
+  return _PointState(pos=pos, metrics={k: pos[..., i] for i, k in enumerate(("performance", "spilled", "success"))})
+
+
+def test_finetune_ascends_the_objective_toward_its_known_optimum(monkeypatch):
+  """The loop on a problem with a known answer: a policy that outputs its parameter w (3,) as the action, T = 4
+  steps of a point from x0, the objective -|x0 + T w - goal|^2 in place of the pour's surrogate, mean over a batch
+  of two starts: its optimum is w* = (goal - mean x0) / T. From 0.1 off w* on every component, Adam's first step
+  is lr sign(w* - w0) (ascent: a sign-flipped update steps away from w*), and over 8 steps of lr = 0.01 (too few
+  to overshoot) the batch's objective rises at every step and every component closes on w* by over half of 8 lr
+  (float64 NumPy)."""
+  goal = np.array([0.3, -0.2, 0.1])
+  fake = types.SimpleNamespace(smooth_metrics=lambda env, st, tau: {
+      "performance": -jnp.sum(jnp.square(st.pos - jnp.asarray(goal, jnp.float32))), "spilled": jnp.float32(0.0)})
+  monkeypatch.setattr(importlib.import_module("dense6d_jax.diff.finetune"), "surrogate", fake)
+  x0 = np.array([[0.0, 0.0, 0.0], [0.1, 0.1, -0.1]])
+  steps, lr, iterations = 4, 0.01, 8
+  w_star = (goal - x0.mean(0)) / steps
+  w0 = w_star + 0.1 * np.array([1.0, -1.0, 1.0])
+  states = _point_state(jnp.asarray(x0, jnp.float32))
+  policy_fn = lambda variables, st, key: jnp.concatenate([variables["params"]["w"], jnp.zeros(3)])
+  cfg = diff.FinetuneConfig(iterations=1, batch=2, learning_rate=lr, max_cotangent=0.0, max_grad_norm=0.0)
+  run = lambda k: diff.finetune(_PointEnv(), policy_fn, {"params": {"w": jnp.asarray(w0, jnp.float32)}}, states,
+                                steps, dataclasses.replace(cfg, iterations=k), jax.random.key(0), log=None)
+  w1 = np.asarray(run(1)["variables"]["params"]["w"], np.float64)
+  np.testing.assert_allclose(w1 - w0, lr * np.sign(w_star - w0), rtol=1e-3)
+  res = run(iterations)
+  mean_objective = res["history"]["objective"].mean(1)  # (iterations,) each before its step
+  assert mean_objective[0] == pytest.approx(-np.mean(np.sum((x0 + steps * w0 - goal) ** 2, 1)), rel=1e-5)
+  assert np.all(np.diff(mean_objective) > 0), mean_objective
+  w = np.asarray(res["variables"]["params"]["w"], np.float64)
+  assert np.all(np.abs(w - w_star) < np.abs(w0 - w_star) - 0.5 * iterations * lr), (w, w_star)
 
 
 @pytest.mark.slow
