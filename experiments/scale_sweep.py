@@ -159,10 +159,11 @@ def report(root: Path, out: Path, cpu_ups: dict) -> None:
     r["success_mean"], r["success_se"] = _mean_se(r["success"])
     ups = cpu_ups.get((r["backbone"], r["num_points"]))
     r["cpu_train_min"] = None if ups is None else r["updates"] / ups / 60
-  lines = ["# Scale sweep: validation success against the scale (paper protocol, constant lr)", "",
-           f"Runs under `{root}`; each row is one evaluation of one run on its validation configurations "
-           "(mean ± SE over seeds); losses are the mean over seeds. CPU minutes: updates / the 2-core CPU "
-           "updates/s of that backbone and N (training alone).", "",
+  lines = ["# Scale sweep: validation success against the scale (paper protocol, the quick preset's optimiser)", "",
+           f"Runs under `{root}`; each row is the final evaluation of one run (its own cosine schedule) on its "
+           "validation configurations (mean ± SE over seeds); losses are the mean over seeds. CPU minutes: "
+           "updates / the 2-core CPU updates/s of that backbone and N (training alone; blank where not "
+           "measured).", "",
            "| variant | head | demos | N | backbone | lr | updates | CPU train min | val success | train loss | "
            "test loss |", "|---|---|---|---|---|---|---|---|---|---|---|"]
   for r in sorted(rows, key=lambda r: (list(VARIANTS).index(r["variant"]) if r["variant"] in VARIANTS else 99,

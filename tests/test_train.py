@@ -165,9 +165,9 @@ def test_overrides_set_fields_and_nested_fields():
   # everything not named keeps the preset's value, at every level
   assert c.data.env.num_particles == quick.data.env.num_particles
   assert dataclasses.replace(c.data.env.pbf, cohesion=quick.data.env.pbf.cohesion) == quick.data.env.pbf
-  assert dataclasses.replace(c.data, num_demos=16, env=quick.data.env) == quick.data
+  assert dataclasses.replace(c.data, num_demos=quick.data.num_demos, env=quick.data.env) == quick.data
   assert config_lib.diff(quick, c) == {"head": ("rp_dense", "flow"), "lr": (1e-3, 3e-4), "batch_size": (16, 8),
-                                       "data.num_demos": (16, 8), "data.env.water_dim_range": ([4, 4], [3, 4]),
+                                       "data.num_demos": (quick.data.num_demos, 8), "data.env.water_dim_range": ([4, 4], [3, 4]),
                                        "data.env.pbf.cohesion": (0.6, 0.5)}
   assert quick == config_lib.get_preset("quick")  # the preset itself is unchanged
 

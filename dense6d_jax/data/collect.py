@@ -142,7 +142,7 @@ PRESETS: dict[str, CollectConfig] = {
     # demonstrator, ToolFlowNet's depth camera, 100 training demos, N = 2000, 25 held-out configs; 10 test demos.
     "paper": CollectConfig(observation="camera", env=envs.pour_water.Config(dof=6)),
     # The `quick` training preset's data: the same task and observation at a CPU size.
-    "quick": CollectConfig(num_demos=16, num_test_demos=2, num_points=256, num_eval=25, num_steps=100,
+    "quick": CollectConfig(num_demos=32, num_test_demos=2, num_points=256, num_eval=25, num_steps=100,
                            batch_size=6, eval_demonstrator=False, observation="camera",
                            env=envs.pour_water.Config(dof=6, water_dim_range=(4, 4), num_particles=256)),
     # CPU smoke run (~1 min on 2 cores): the smallest water block, few points. The demonstrator does not

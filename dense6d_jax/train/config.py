@@ -16,10 +16,14 @@ Presets:
     are the paper's readings. Evaluations every 25 epochs roll out the 25 validation configurations; the 25
     held-out ones are rolled out only by a finished run's final evaluation (a report, never a choice).
   * ``quick``: the same task variant, readings and FPS start at a CPU-sized scale: 256 particles, 256 points,
-    16 demos, 40 epochs, cosine-decayed Adam 1e-3, the small backbone with dropout 0.1. These were first chosen
-    on held-out configurations; checked on the validation ones against the paper's values (lr 1e-4 constant,
-    dropout 0.5; RP-Dense, 3 seeds, 2026-12-23): 6 / 75 successes against 3 / 75, so by the rule fixed before
-    the check they stay (BUILD_NOTES, Reproduction; the difference is within noise, McNemar p = 0.38).
+    32 demos, 80 epochs (16,000 updates), cosine-decayed Adam 1e-3, the small backbone with dropout 0.1. The
+    demos and updates are the scale sweep's pick on the validation configurations (`experiments.scale_sweep`,
+    results/scale_sweep/: the largest min(ToolFlowNet, RP-Dense) validation success among the points that fit
+    30 minutes on 2 CPU cores): validation success ToolFlowNet 0.39 +- 0.02, RP-Dense 0.08 +- 0.01 (3 seeds x 50
+    configurations, H200, 2026-12-24); neither head reaches 0.5 at any point swept (BUILD_NOTES, Reproduction).
+    The optimiser values were first chosen on held-out configurations and checked on validation ones against
+    the paper's (lr 1e-4 constant, dropout 0.5; RP-Dense, 3 seeds x 25, 2026-12-23): 6 / 75 successes against
+    3 / 75, kept by the rule fixed before the check (a check too small to separate them: McNemar p = 0.38).
   * ``test``: tiny everything, for unit tests (seconds).
 """
 
@@ -255,7 +259,7 @@ def _paper() -> TrainConfig:
 
 def _quick() -> TrainConfig:
   return TrainConfig(
-      preset="quick", lr=1e-3, lr_schedule="cosine", batch_size=16, epochs=40,
+      preset="quick", lr=1e-3, lr_schedule="cosine", batch_size=16, epochs=80,
       data=collect_lib.PRESETS["quick"],
       backbone="small", backbone_overrides={"dropout": 0.1, "fps_start": "random"}, eval_twins=True,
       eval_every=0, ckpt_every=5, log_every=1)
