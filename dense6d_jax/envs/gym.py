@@ -12,7 +12,13 @@ One `step` is one jitted program for all environments (``jax.vmap`` of `PourWate
 
 * observation: `observation.observe`'s segmented cloud as a ``Dict`` space: ``points`` (N, 3) float32 world frame
   (metres, z up; point 0 the pivot; bounded by the fluid domain), ``classes`` (N, 3) float32 one-hot
-  ``[tool, target, water]``, ``mask`` (N,) bool. A fresh subsample every step, from a key fixed per episode.
+  ``[tool, target, water]``, ``mask`` (N,) bool. A fresh subsample every step: step t of env i observes with
+  ``fold_in(obs_keys[i], t)``, the keys fixed per episode. ``observation="surface"`` (the default: points fixed
+  on every wall) or ``"camera"`` (ToolFlowNet's depth camera, ``camera_width`` x ``camera_height`` pixels).
+* task: any `pour_water.Config` field as an override, e.g. ``dof=6`` for SoftGym's PourWater6D (its tilted start).
+  `PourWaterVectorEnv.paper` is the seed paper's task and observation, the ``paper`` collection preset's
+  (`collect.PRESETS["paper"]`: PourWater6D, the 128 x 128 depth camera, N = 2000, 100-step episodes), registered
+  as ``"dense6d_jax/PourWaterPaper-v0"``.
 * action: per policy step, SoftGym's bounds (``translation_bound``, ``rotation_bound`` x ``action_repeat``).
   ``dof=3``: the 3-vector ``(dx, dz, dtheta)`` of SoftGym's PourWater (its ``(dx, dy, dtheta)`` with our z up;
   dtheta about +y, positive tilts the box toward the target); ``dof=6``: the env's full 6-vector ``(t, r)``.
@@ -30,15 +36,19 @@ One `step` is one jitted program for all environments (``jax.vmap`` of `PourWate
   ``rejection_rules=True``.
 * arrays: NumPy by default (read-only views of the device arrays on the CPU, a device-to-host copy on a GPU);
   ``array_backend="jax"`` gives the JAX arrays; ``array_backend="torch"`` hands observations, rewards and infos
-  to PyTorch through DLPack (``torch.from_dlpack``: zero-copy, on the JAX arrays' device) and takes torch
-  actions the same way.
+  to PyTorch through DLPack (``torch.from_dlpack``, on the JAX arrays' device) and takes torch actions the same
+  way. Nothing done to a returned array changes the env: observations and rewards are the step's own buffers,
+  which the env never reads again (NumPy's read-only views, torch's zero-copy tensors), and infos are copies of
+  the env state's metrics in every backend (writing a torch info, or deleting a JAX one, leaves the state as it was).
+* spaces print one line per key: shape, dtype and the bounds (a scalar when uniform, the last axis' vector when
+  every point shares it).
 * render: ``render_mode="rgb_array"``: one (H, W, 3) uint8 image per environment (`viz.draw_frame`: side view and
   3/4 view; needs matplotlib, the ``viz`` extra), with the view fixed over an episode.
 
 `PourWaterEnv` is the single-environment `gymnasium.Env` view (one environment, no autoreset, NumPy), for
 libraries that take a `gymnasium.Env` and for `gymnasium.utils.env_checker.check_env`. Both are registered as
-``"dense6d_jax/PourWater-v0"`` (`gymnasium.make` / `gymnasium.make_vec(..., vectorization_mode=
-"vector_entry_point")`).
+``"dense6d_jax/PourWater-v0"`` and, with the paper's settings, ``"dense6d_jax/PourWaterPaper-v0"``
+(`gymnasium.make` / `gymnasium.make_vec(..., vectorization_mode="vector_entry_point")`).
 """
 
 from __future__ import annotations
@@ -58,9 +68,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from dense6d_jax import envs as envs_lib
-from dense6d_jax.data import observation
+from dense6d_jax.data import camera as camera_lib
+from dense6d_jax.data import collect
+from dense6d_jax.data import observation as obs_lib
 
 ENV_ID = "dense6d_jax/PourWater-v0"
+PAPER_ENV_ID = "dense6d_jax/PourWaterPaper-v0"  # `PourWaterVectorEnv.paper`'s settings
 ARRAY_BACKENDS = ("numpy", "jax", "torch")
 # The components of the env's 6-vector (t_x, t_y, t_z, r_x, r_y, r_z) a 3-DoF action sets: (dx, dz, dtheta).
 DOF3_COMPONENTS = (0, 2, 4)
@@ -78,27 +91,81 @@ def from_full_action(action) -> jax.Array:
   return jnp.asarray(action, jnp.float32)[..., DOF3_COMPONENTS]
 
 
+def paper_settings() -> dict[str, Any]:
+  """`PourWaterVectorEnv`'s arguments for the seed paper's task and observation: those of the ``paper`` demo
+  collection preset (`collect.PRESETS["paper"]`, the data the ``paper`` training preset trains on): its env config
+  (PourWater6D), episode length, N, points per wall, observation ("camera") and camera size."""
+  data = collect.PRESETS["paper"]
+  return dict(config=data.env, episode_length=data.num_steps, num_points=data.num_points,
+              points_per_wall=data.points_per_wall, observation=data.observation, camera_width=data.camera_width,
+              camera_height=data.camera_height)
+
+
+# ---------------------------------------------------------------------- spaces that print in short
+def _bound_repr(bound: np.ndarray) -> str:
+  """A Box bound in short: the scalar when uniform, the last axis' vector when every leading index shares it
+  (it broadcasts to the shape), else its range ``min..max``."""
+  def num(x):
+    return str(bool(x)) if bound.dtype == np.bool_ else f"{x:.6g}"
+  flat = bound.reshape(-1, bound.shape[-1]) if bound.ndim else bound.reshape(1, 1)
+  if (flat == flat.flat[0]).all():
+    return num(flat.flat[0])
+  if (flat == flat[0]).all():
+    return "[" + ", ".join(num(x) for x in flat[0]) + "]"
+  return f"{num(flat.min())}..{num(flat.max())}"
+
+
+class _Box(spaces.Box):
+  """A `spaces.Box` whose repr is one short line (Box's own prints every element of a non-uniform bound)."""
+
+  def __repr__(self) -> str:
+    return f"Box({_bound_repr(self.low)}, {_bound_repr(self.high)}, {self.shape}, {self.dtype})"
+
+
+class _Dict(spaces.Dict):
+  """A `spaces.Dict` printed one line per key."""
+
+  def __repr__(self) -> str:
+    return "Dict(\n" + "".join(f"  {k!r}: {s!r},\n" for k, s in self.spaces.items()) + ")"
+
+
+def _short(space):
+  """``space`` (a Box or a Dict of Boxes) as the short-printing classes, with the same bounds."""
+  if isinstance(space, spaces.Dict):
+    return _Dict({k: _short(s) for k, s in space.spaces.items()})
+  return _Box(space.low, space.high, dtype=space.dtype)
+
+
 class PourWaterVectorEnv(VectorEnv):
   """``num_envs`` pour-water environments stepped together (see the module docstring for the conventions).
 
   Args:
     num_envs: environments (>= 1).
     config: a `pour_water.Config` (default: its defaults); ``overrides`` replace its fields as
-      ``envs.make("pour_water", config, **overrides)`` does (e.g. ``num_particles=256, water_dim_range=(4, 4)``).
+      ``envs.make("pour_water", config, **overrides)`` does (e.g. ``num_particles=256, water_dim_range=(4, 4)``;
+      ``dof=6``: SoftGym's PourWater6D, 6-vector actions and its tilted start).
     num_points: N, observation points per environment, the pivot included (>= 1).
-    points_per_wall: surface candidates per wall (`observation.observe`).
+    points_per_wall: surface candidates per wall ("surface" only).
+    observation: `observation.OBSERVATIONS`: "surface" (the default) or "camera" (the depth camera).
+    camera_width, camera_height: the camera's image size in pixels ("camera" only).
     array_backend: "numpy" (default), "jax" or "torch" (DLPack; needs torch installed).
     render_mode: None or "rgb_array".
 
+  `PourWaterVectorEnv.paper(num_envs, **kwargs)` builds one with the ``paper`` collection preset's task and
+  observation (`paper_settings`).
+
   Attributes: ``env`` (the `PourWater`), ``state`` (the batched env state after the last call; read it, e.g. for
-  the scripted demonstrator, but do not replace it), ``params`` (the batched `TaskParams` of the episodes).
+  the scripted demonstrator, but do not replace it), ``params`` (the batched `TaskParams` of the episodes),
+  ``obs_keys`` (the episodes' observation keys), ``observe_kwargs`` (`observation.observe`'s mode arguments).
   """
 
   # render_fps: one policy step of the default config (dt * action_repeat = 0.08 s); each instance sets its own.
   metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": ["rgb_array"], "render_fps": 12.5}
 
-  def __init__(self, num_envs: int = 1, config=None, *, num_points: int = observation.DEFAULT_NUM_POINTS,
-               points_per_wall: int = observation.DEFAULT_POINTS_PER_WALL, array_backend: str = "numpy",
+  def __init__(self, num_envs: int = 1, config=None, *, num_points: int = obs_lib.DEFAULT_NUM_POINTS,
+               points_per_wall: int = obs_lib.DEFAULT_POINTS_PER_WALL,
+               observation: str = obs_lib.DEFAULT_OBSERVATION, camera_width: int = camera_lib.DEFAULT_WIDTH,
+               camera_height: int = camera_lib.DEFAULT_HEIGHT, array_backend: str = "numpy",
                render_mode: str | None = None, **overrides):
     super().__init__()
     if not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
@@ -110,6 +177,7 @@ class PourWaterVectorEnv(VectorEnv):
       raise ValueError(f"PourWaterVectorEnv: unknown array_backend {array_backend!r}; valid: {ARRAY_BACKENDS}")
     if render_mode not in (None, "rgb_array"):
       raise ValueError(f"PourWaterVectorEnv: render_mode must be None or 'rgb_array', got {render_mode!r}")
+    self.observe_kwargs = obs_lib.observe_kwargs(observation, camera_width, camera_height)
     self._torch = None
     if array_backend == "torch":
       try:
@@ -130,19 +198,22 @@ class PourWaterVectorEnv(VectorEnv):
     n = self.num_points
     lo = np.broadcast_to(np.asarray(c.pbf.domain_lo, np.float32), (n, 3))
     hi = np.broadcast_to(np.asarray(c.pbf.domain_hi, np.float32), (n, 3))
-    self.single_observation_space = spaces.Dict({
-        "points": spaces.Box(lo, hi, dtype=np.float32),
-        "classes": spaces.Box(0.0, 1.0, (n, observation.NUM_CLASSES), dtype=np.float32),
-        "mask": spaces.Box(0, 1, (n,), dtype=np.bool_),
+    self.single_observation_space = _Dict({
+        "points": _Box(lo, hi, dtype=np.float32),
+        "classes": _Box(0.0, 1.0, (n, obs_lib.NUM_CLASSES), dtype=np.float32),
+        "mask": _Box(0, 1, (n,), dtype=np.bool_),
     })
     bound = np.array([c.translation_bound] * 3 + [c.rotation_bound] * 3, np.float32) * c.action_repeat
     if c.dof == 3:
       bound = bound[list(DOF3_COMPONENTS)]
-    self.single_action_space = spaces.Box(-bound, bound, dtype=np.float32)
-    self.observation_space = batch_space(self.single_observation_space, self.num_envs)
-    self.action_space = batch_space(self.single_action_space, self.num_envs)
+    self.single_action_space = _Box(-bound, bound, dtype=np.float32)
+    self.observation_space = _short(batch_space(self.single_observation_space, self.num_envs))
+    self.action_space = _short(batch_space(self.single_action_space, self.num_envs))
 
     self._build()
+    # Every array entering the jitted programs is committed to this device: a torch action through DLPack
+    # arrives committed, and a program called with committed and uncommitted inputs in turn compiles twice.
+    self._device = next(iter(jnp.zeros(()).devices()))  # JAX's default device
     self._key = None
     self.state = None
     self.params = None
@@ -151,14 +222,28 @@ class PourWaterVectorEnv(VectorEnv):
     self._autoreset = np.zeros(self.num_envs, bool)
     self._views = {}  # env -> (lo, hi) of its rendered view, for the current episode
 
+  @classmethod
+  def paper(cls, num_envs: int = 1, **kwargs) -> "PourWaterVectorEnv":
+    """The ``paper`` collection preset's task and observation (`paper_settings`: PourWater6D, ToolFlowNet's
+    128 x 128 depth camera, N = 2000, 100-step episodes); ``kwargs`` replace any of them or add env overrides,
+    e.g. ``num_points=256, num_particles=256, water_dim_range=(4, 4)`` (a ``config`` replaces PourWater6D's
+    whole config)."""
+    return cls(num_envs, **{**paper_settings(), **kwargs})
+
+  @property
+  def obs_keys(self) -> jax.Array | None:
+    """(num_envs,) keys of this episode's observation subsamples: step t of env i observes
+    ``observation.observe(env, state_i, jax.random.fold_in(obs_keys[i], t), ...)``."""
+    return self._obs_keys
+
   # ------------------------------------------------------------------ the jitted programs
   def _build(self):
     env, c = self.env, self.env.config
-    n, ppw = self.num_points, self.points_per_wall
+    n, ppw, mode = self.num_points, self.points_per_wall, self.observe_kwargs
 
     def observe(states, keys):  # per env: fold the policy step into the episode's key
       step_keys = jax.vmap(jax.random.fold_in)(keys, states.step)
-      obs = jax.vmap(lambda st, k: observation.observe(env, st, k, n, ppw))(states, step_keys)
+      obs = jax.vmap(lambda st, k: obs_lib.observe(env, st, k, n, ppw, **mode))(states, step_keys)
       return {"points": obs.points, "classes": obs.classes, "mask": obs.mask}
 
     def reset(params, obs_keys):
@@ -187,12 +272,16 @@ class PourWaterVectorEnv(VectorEnv):
     self._snapshot_fn = jax.jit(snapshot)
 
   # ------------------------------------------------------------------ array hand-over
-  def _out(self, tree):
+  def _out(self, tree, env_owned: bool = False):
+    """``tree``'s arrays in the array backend. ``env_owned``: buffers the env reads again (its state's metrics),
+    handed out as copies: a torch tensor through DLPack aliases its JAX buffer and is writable, a JAX array can
+    be deleted or donated, and NumPy's array may be the JAX array's own cached host copy."""
     if self.array_backend == "numpy":
-      return jax.tree.map(np.asarray, tree)
+      return jax.tree.map(np.array if env_owned else np.asarray, tree)
     if self.array_backend == "torch":
-      return jax.tree.map(self._torch.from_dlpack, tree)
-    return tree
+      to_torch = self._torch.from_dlpack
+      return jax.tree.map((lambda x: to_torch(x).clone()) if env_owned else to_torch, tree)
+    return jax.tree.map(jnp.copy, tree) if env_owned else tree
 
   def _flags(self, flags: np.ndarray):
     if self.array_backend == "torch":
@@ -211,7 +300,7 @@ class PourWaterVectorEnv(VectorEnv):
                        f"got {actions.shape}")
     if not jnp.issubdtype(actions.dtype, jnp.floating):
       raise ValueError(f"PourWaterVectorEnv.step: actions must be floats, got dtype {dtype}")
-    return actions.astype(jnp.float32)
+    return jax.device_put(actions.astype(jnp.float32), self._device)
 
   # ------------------------------------------------------------------ reset / step
   def _fresh(self, params=None):
@@ -220,6 +309,7 @@ class PourWaterVectorEnv(VectorEnv):
     self._key, k_params, k_obs = jax.random.split(self._key, 3)
     if params is None:
       params = self._sample_fn(jax.random.split(k_params, self.num_envs))
+    params = jax.device_put(params, self._device)
     obs_keys = jax.random.split(k_obs, self.num_envs)
     states, obs = self._reset_fn(params, obs_keys)
     return states, obs, obs_keys
@@ -234,9 +324,9 @@ class PourWaterVectorEnv(VectorEnv):
     if options:
       raise ValueError(f"PourWaterVectorEnv.reset: unknown option(s) {sorted(options)}; valid: ['params']")
     if seed is not None:
-      self._key = jax.random.PRNGKey(seed)
+      self._key = jax.device_put(jax.random.PRNGKey(seed), self._device)
     elif self._key is None:
-      self._key = jax.random.PRNGKey(self.np_random.integers(0, 2**31 - 1))
+      self._key = jax.device_put(jax.random.PRNGKey(self.np_random.integers(0, 2**31 - 1)), self._device)
     if params is not None:
       lead = {np.shape(x)[0] if np.ndim(x) else None for x in jax.tree.leaves(params)}
       if lead != {self.num_envs}:
@@ -247,7 +337,7 @@ class PourWaterVectorEnv(VectorEnv):
     self._steps[:] = 0
     self._autoreset[:] = False
     self._views = {}
-    return self._out(obs), self._out(dict(self.state.metrics))
+    return self._out(obs), self._out(dict(self.state.metrics), env_owned=True)
 
   def _advance(self, actions, autoreset: bool):
     if self.state is None:
@@ -268,7 +358,7 @@ class PourWaterVectorEnv(VectorEnv):
     terminated = np.zeros(self.num_envs, bool)
     self._autoreset = truncated | terminated
     return (self._out(obs), self._out(reward), self._flags(terminated), self._flags(truncated),
-            self._out(dict(states.metrics)))
+            self._out(dict(states.metrics), env_owned=True))
 
   def step(self, actions):
     """One policy step of every environment: (obs, reward, terminated, truncated, info); NEXT_STEP autoreset."""
@@ -313,16 +403,23 @@ class PourWaterEnv(gymnasium.Env):
 
   metadata = {"render_modes": ["rgb_array"], "render_fps": 12.5}  # gymnasium.make reads the class's
 
-  def __init__(self, config=None, *, num_points: int = observation.DEFAULT_NUM_POINTS,
-               points_per_wall: int = observation.DEFAULT_POINTS_PER_WALL, render_mode: str | None = None,
-               **overrides):
+  def __init__(self, config=None, *, num_points: int = obs_lib.DEFAULT_NUM_POINTS,
+               points_per_wall: int = obs_lib.DEFAULT_POINTS_PER_WALL, observation: str = obs_lib.DEFAULT_OBSERVATION,
+               camera_width: int = camera_lib.DEFAULT_WIDTH, camera_height: int = camera_lib.DEFAULT_HEIGHT,
+               render_mode: str | None = None, **overrides):
     self.vector = PourWaterVectorEnv(1, config, num_points=num_points, points_per_wall=points_per_wall,
-                                     render_mode=render_mode, **overrides)
+                                     observation=observation, camera_width=camera_width,
+                                     camera_height=camera_height, render_mode=render_mode, **overrides)
     self.env = self.vector.env
     self.observation_space = self.vector.single_observation_space
     self.action_space = self.vector.single_action_space
     self.metadata = {k: v for k, v in self.vector.metadata.items() if k != "autoreset_mode"}
     self.render_mode = render_mode
+
+  @classmethod
+  def paper(cls, **kwargs) -> "PourWaterEnv":
+    """`PourWaterVectorEnv.paper`'s settings, one environment."""
+    return cls(**{**paper_settings(), **kwargs})
 
   @property
   def state(self):
@@ -361,6 +458,8 @@ class PourWaterEnv(gymnasium.Env):
 
 
 gymnasium.register(ENV_ID, entry_point=PourWaterEnv, vector_entry_point=PourWaterVectorEnv)
+gymnasium.register(PAPER_ENV_ID, entry_point=PourWaterEnv, vector_entry_point=PourWaterVectorEnv,
+                   kwargs=paper_settings())
 
-__all__ = ["ARRAY_BACKENDS", "DOF3_COMPONENTS", "ENV_ID", "PourWaterEnv", "PourWaterVectorEnv", "from_full_action",
-           "full_action"]
+__all__ = ["ARRAY_BACKENDS", "DOF3_COMPONENTS", "ENV_ID", "PAPER_ENV_ID", "PourWaterEnv", "PourWaterVectorEnv",
+           "from_full_action", "full_action", "paper_settings"]
