@@ -6,6 +6,8 @@ r"""Render a scripted-demonstrator pour headless on the CPU (matplotlib Agg; no 
   python -m experiments.render --out=/tmp/c.gif --still=/tmp/c.png --particles=small --camera  # + camera
   python -m experiments.render --optimized=results/optimize_pour/demonstrator --config=0 --iterate=-1 \
       --out=/tmp/opt.gif --still=/tmp/opt.png     # an iterate of experiments.optimize_pour, replayed
+  python -m experiments.render --observation_figure=docs/figures/observation.png --particles=medium \
+      --config=0 --step=61                      # the policy's input, validation configuration 0
 
 Each frame: side view (x-z, the pouring plane) and a 3/4 3D view; walls are the env's colliders
 (``env.walls``, oriented boxes), particles coloured in the pouring box / in the target / spilled (the
@@ -16,6 +18,11 @@ the first frame with < 70% of the water left in the pouring box).
 ``--optimized=DIR`` replays, open loop, the action sequence of one iterate (``--iterate``; 0 = the start, -1 =
 the last) of one sequence (``--config``, its row in the record: configuration x start x learning rate) that ``experiments.optimize_pour`` wrote
 into DIR, on that record's env and validation configuration, instead of running the demonstrator.
+
+``--observation_figure=PATH`` writes, instead of the animation, the policy's input (``observation_figure``):
+the paper preset's point cloud (PourWater6D, the camera observation) of validation configuration ``--config``
+at the reset state and mid-pour (``--step``), drawn in 3D by class beside the camera's depth and segmentation
+images.
 """
 
 from __future__ import annotations
@@ -148,6 +155,77 @@ def render(out: str, *, particles: str = "full", seed: int = 0, steps: int | Non
               spilled=float(rec["spilled"][-1]), in_tool=float(rec["in_tool"][-1]), record_s=t_rec,
               draw_s=t_draw, still_step=s, particles=n_valid, recording=rec)
 
+
+def validation_episode(env, config: int, data=None):
+  """``(params, k_obs, seed)`` of validation configuration ``config`` (0 <= config < ``data.num_val``) of the
+  collection config ``data`` (default the ``paper`` preset): seed ``val_seed_start + config``, split as
+  ``data.collect`` splits an episode's key (``k_params, k_obs = split(key(seed))``), so step ``t``'s
+  observation key is ``fold_in(k_obs, t)`` as in a recorded demo."""
+  from dense6d_jax.data import collect  # only the observation figure needs the data package
+  data = collect.PRESETS["paper"] if data is None else data
+  if not 0 <= config < data.num_val:
+    raise ValueError(f"--config must be a validation configuration in [0, {data.num_val}), got {config}")
+  seed = data.val_seed_start + int(config)
+  k_params, k_obs = jax.random.split(jax.random.key(seed))
+  return env.sample_params(k_params), k_obs, seed
+
+
+def observation_figure(path: str, *, particles: str = "full", config: int = 0, step: int | None = None,
+                       env_overrides: dict | None = None, dpi: int = 100, log=print) -> dict:
+  """The policy's input at the reset state and mid-pour, one PNG of 2 rows x 3 panels (``viz.observation``):
+  the observation of the ``paper`` collection preset (``data.collect.PRESETS``: PourWater6D, the depth camera,
+  N points) along the demonstrator's pour of validation configuration ``config``, the cloud in 3D by class
+  beside the camera's depth and segmentation images. ``particles`` / ``env_overrides`` replace the preset's
+  water (``PARTICLES``) to keep the simulation CPU-sized.
+
+  ``step``: the mid-pour policy step (default ``choose_still``: the first with < 70% of the water left in the
+  pouring box); only that many steps are simulated when given. Observation keys as a demo's
+  (``validation_episode``). Returns ``frames`` (the two steps), ``counts`` (``viz.observation.frame_summary``
+  of each row), ``observations`` (their arrays), ``seed``, ``particles``, ``image_shape`` and ``record_s`` /
+  ``draw_s``.
+  """
+  from dense6d_jax.data import collect
+  from dense6d_jax.viz import observation as obs_viz
+  if particles not in PARTICLES:
+    raise ValueError(f"unknown particle preset {particles!r}; choose from {sorted(PARTICLES)}")
+  if not path.lower().endswith(".png"):
+    raise ValueError(f"--observation_figure must end in .png, got {path!r}")
+  if step is not None and step < 1:
+    raise ValueError(f"--step must be >= 1 (step 0 is the first row), got {step}")
+  data = collect.PRESETS["paper"]
+  env = envs.make(data.env_name, data.env, **{**PARTICLES[particles], **(env_overrides or {})})
+  if step is not None and step > env.config.episode_length:
+    raise ValueError(f"--step must be <= the episode length {env.config.episode_length}, got {step}")
+  params, k_obs, seed = validation_episode(env, config, data)
+  t0 = time.perf_counter()
+  rec = viz.record_pour(env, params, step)
+  t_rec = time.perf_counter() - t0
+  s = choose_still(rec) if step is None else int(step)
+  kw = dict(num_points=data.num_points, points_per_wall=data.points_per_wall, **data.observe_kwargs())
+  cam = kw["camera"]
+  t0 = time.perf_counter()
+  frames = [0, s]
+  observations = [obs_viz.observe_frame(rec, t, jax.random.fold_in(k_obs, t), **kw) for t in frames]
+  images = viz.camera_images(rec, cam)
+  n_valid = int(rec["valid"].sum())
+  title = (f"The policy's input along the scripted demonstrator's pour: {data.env_name} {env.config.dof}-DoF, "
+           f"validation configuration {config} (seed {seed}), {n_valid} particles\nthe paper preset's observation: "
+           f"N = {data.num_points} points, point 0 the pivot, the others drawn uniformly without replacement from the "
+           f"{cam.width}x{cam.height} depth camera's box pixels (back-projected) and every particle")
+  image, counts = obs_viz.draw_observation_figure(rec, frames, observations, images, title=title, dpi=dpi)
+  viz.write_png(path, image)
+  t_draw = time.perf_counter() - t0
+  for c in counts:
+    log(f"step {c['step']}: tool {c['tool']} of {c['tool_pixels']} px, target {c['target']} of "
+        f"{c['target_pixels']} px, water {c['water']} of {c['particles']} particles ({c['water_hidden']} of "
+        f"those behind a box; of all particles {c['particles_hidden']}), pivot 1, masked {c['masked']}; "
+        f"performance {c['performance']:.3f}, in pouring box {c['in_tool']:.3f}")
+  log(f"wrote {path} ({image.shape[1]}x{image.shape[0]}): recorded {rec['pos'].shape[0] - 1} steps in {t_rec:.1f} s, "
+      f"observed and drew in {t_draw:.1f} s (incl. compile)")
+  return dict(frames=frames, counts=counts, observations=observations, seed=seed, particles=n_valid,
+              record_s=t_rec, draw_s=t_draw, image_shape=image.shape)
+
+
 def define_flags(flag_values=None):
   """The CLI's flags, defined on ``flag_values`` (default absl's global FLAGS) only when called: the
   script calls it, so importing this module (tests, other scripts) defines none."""
@@ -171,9 +249,17 @@ def define_flags(flag_values=None):
                                      "images (what observation='camera' sees).", **fv),
       "optimized": flags.DEFINE_string("optimized", None, "Replay an iterate of experiments.optimize_pour's "
                                        "record in this directory instead of the demonstrator.", **fv),
-      "config": flags.DEFINE_integer("config", 0, "With --optimized: the configuration (record row).", **fv),
+      "config": flags.DEFINE_integer("config", 0, "With --optimized: the configuration (record row); with "
+                                     "--observation_figure: the validation configuration (seed val_seed_start + "
+                                     "config).", **fv),
       "iterate": flags.DEFINE_integer("iterate", -1, "With --optimized: the iterate (0 = start, -1 = last).",
                                       **fv),
+      "observation_figure": flags.DEFINE_string(
+          "observation_figure", None, "Write only the observation figure to this .png: the paper preset's "
+          "point cloud of validation configuration --config at step 0 and --step, beside the camera's images "
+          "(viz.observation).", **fv),
+      "step": flags.DEFINE_integer("step", None, "With --observation_figure: the mid-pour policy step "
+                                   "(default: the first with < 70% of the water left in the pouring box).", **fv),
   }
 
 
@@ -183,6 +269,10 @@ def main(argv, fl) -> None:
   overrides = {}
   if fl["env"].value:
     overrides = overrides_lib.parse(fl["env"].value)
+  if fl["observation_figure"].value:
+    observation_figure(fl["observation_figure"].value, particles=fl["particles"].value, config=fl["config"].value,
+                       step=fl["step"].value, env_overrides=overrides)
+    return
   render(fl["out"].value, particles=fl["particles"].value, seed=fl["seed"].value, steps=fl["steps"].value,
          stride=fl["stride"].value, fps=fl["fps"].value, still=fl["still"].value,
          still_step=fl["still_step"].value, frames_dir=fl["frames_dir"].value, npz=fl["npz"].value,

@@ -167,3 +167,179 @@ def test_a_bad_optimized_record_or_index_is_named(tmp_path):
   assert "validation seed 2" in render.optimized_episode(str(two), config=1, iterate=0)[3]
   with pytest.raises(ValueError, match="--config"):
     render.optimized_episode(str(two), config=3, iterate=0)
+
+
+# --- the observation figure (viz.observation): the figure's data against observe() and float64 references ---
+
+
+def _open_box(size, wall):
+  """(center (5, 3), half (5, 3)) of an open-top box's floor and four walls, its floor centre at the origin:
+  the env's layout (``_geometry.box_layout``), float64."""
+  import jax.numpy as jnp
+  from dense6d_jax.envs.pour_water import _geometry
+  return tuple(np.asarray(a, np.float64) for a in _geometry.box_layout(jnp.asarray(size, jnp.float32),
+                                                                      jnp.float32(wall)))
+
+
+def _recording(tilt=0.0, num_water=60, seed=0):
+  """A one-frame recording in ``viz.record_pour``'s layout: ground, the target box at x = 0.45, the pouring
+  box at the origin tilted by ``tilt`` about y with ``num_water`` particles inside it (two invalid slots)."""
+  from dense6d_jax import sim
+  rng = np.random.default_rng(seed)
+  tc, th = _open_box([0.17, 0.17, 0.12], 0.02)
+  gc, gh = _open_box([0.14, 0.14, 0.16], 0.009)
+  c, s = np.cos(tilt), np.sin(tilt)
+  r = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+  pivot = np.array([0.0, 0.0, 0.03])
+  center = np.concatenate([[[0.75, 0.0, -0.1]], gc + [0.45, 0.0, 0.0045], tc @ r.T + pivot])
+  rot = np.stack([np.eye(3)] * 6 + [r] * 5)
+  half = np.concatenate([[[2.0, 1.2, 0.1]], gh, th])
+  owner = np.array([sim.OWNER_GROUND] + [sim.OWNER_TARGET] * 5 + [sim.OWNER_TOOL] * 5, np.int32)
+  local = rng.uniform([-0.06, -0.06, 0.025], [0.06, 0.06, 0.1], size=(num_water, 3))  # inside the pouring box
+  valid = np.ones(num_water, bool)
+  valid[-2:] = False
+  f = lambda a: np.asarray(a, np.float32)[None]  # noqa: E731 (one frame)
+  return dict(pos=f(local @ r.T + pivot), valid=valid, wall_center=f(center), wall_rot=f(rot), wall_half=f(half)[0],
+              wall_owner=owner, wall_valid=np.ones(len(owner), bool), pivot=f(pivot), tool_rot=f(r),
+              step=np.zeros(1, np.int32), performance=np.zeros(1, np.float32), in_tool=np.ones(1, np.float32),
+              spilled=np.zeros(1, np.float32))
+
+
+def _hidden_brute_force(points, origin, center, rot, half, samples=20_000):
+  """float64: does the open segment from ``origin`` to each point pass through a box? Sampled densely
+  (0.1 mm steps on these ~2 m segments; the walls are >= 9 mm thick)."""
+  t = (np.arange(1, samples) / samples)[:, None, None]  # (S, 1, 1)
+  out = []
+  for p in np.asarray(points, np.float64):
+    x = origin + t * (p - origin)  # (S, 1, 3)
+    local = np.einsum("bji,sbj->sbi", rot, x - center)  # R^T (x - c), (S, B, 3)
+    out.append(bool(np.any(np.all(np.abs(local) <= half, axis=-1))))
+  return np.array(out)
+
+
+@pytest.mark.parametrize("tilt", [0.0, 1.2])
+def test_water_behind_walls_matches_a_sampled_segment_test(tilt):
+  from dense6d_jax.data import camera as camera_lib
+  from dense6d_jax.viz import observation as obs_viz
+  rec = _recording(tilt, num_water=80)
+  cam = camera_lib.Camera(width=16, height=16)
+  walls = obs_viz.RecordedScene(rec).walls(0)
+  pts = rec["pos"][0]
+  got = obs_viz.water_behind_walls(pts, walls, cam)
+  want = _hidden_brute_force(pts, cam.position(), rec["wall_center"][0].astype(np.float64),
+                             rec["wall_rot"][0].astype(np.float64), rec["wall_half"].astype(np.float64))
+  np.testing.assert_array_equal(got, want)
+  assert 0 < want.sum() < len(want)  # both kinds occur: the test tells them apart
+
+
+def test_figure_counts_are_the_cameras_pixels_and_the_particles():
+  # N above the candidates: every box pixel and valid particle is in the cloud, the rest masked
+  import jax
+  from dense6d_jax.data import camera as camera_lib
+  from dense6d_jax.data import observation as obs_lib
+  from dense6d_jax.viz import observation as obs_viz
+  rec = _recording(0.3)
+  cam = camera_lib.Camera(width=64, height=64)
+  obs = obs_viz.observe_frame(rec, 0, jax.random.key(7), num_points=3000, observation="camera",
+                              camera=cam)
+  images = viz.camera_images(rec, cam)
+  summary, hidden = obs_viz.frame_summary(rec, 0, obs, images)
+  seg = images["segmentation"][0]
+  n_tool, n_target = int(np.sum(seg == camera_lib.PIXEL_TOOL)), int(np.sum(seg == camera_lib.PIXEL_TARGET))
+  assert n_tool > 50 and n_target > 20
+  assert (summary["tool"], summary["target"], summary["water"]) == (n_tool, n_target, 58)
+  assert (summary["tool_pixels"], summary["target_pixels"], summary["particles"]) == (n_tool, n_target, 58)
+  assert summary["masked"] == 2999 - n_tool - n_target - 58 and summary["pivot"] == 1
+  # the cloud's water is every valid particle; its tool points are the back-projected tool pixels
+  water = obs["points"][1:][obs["mask"][1:] & (obs["classes"][1:, obs_lib.WATER] > 0.5)]
+  np.testing.assert_allclose(np.sort(water, axis=0), np.sort(rec["pos"][0][rec["valid"]], axis=0), atol=0)
+  tool = obs["points"][1:][obs["mask"][1:] & (obs["classes"][1:, obs_lib.TOOL] > 0.5)]
+  pix = np.asarray(camera_lib.backproject(cam, images["depth"][0]))[seg == camera_lib.PIXEL_TOOL]
+  np.testing.assert_allclose(np.sort(tool, axis=0), np.sort(pix, axis=0), atol=1e-6)
+  np.testing.assert_array_equal(obs["points"][0], rec["pivot"][0])
+  every = _hidden_brute_force(rec["pos"][0][rec["valid"]], cam.position(), rec["wall_center"][0].astype(np.float64),
+                              rec["wall_rot"][0].astype(np.float64), rec["wall_half"].astype(np.float64))
+  assert summary["particles_hidden"] == every.sum() and summary["water_hidden"] == hidden.sum() == every.sum()
+
+
+def test_the_cloud_panel_plots_the_observations_points_by_class():
+  import jax
+  from matplotlib.figure import Figure
+  from dense6d_jax.data import camera as camera_lib
+  from dense6d_jax.data import observation as obs_lib
+  from dense6d_jax.viz import observation as obs_viz
+  rec = _recording(0.0)
+  cam = camera_lib.Camera(width=64, height=64)
+  obs = obs_viz.observe_frame(rec, 0, jax.random.key(3), num_points=150, observation="camera",
+                              camera=cam)  # fewer slots than candidates: a subsample
+  summary, hidden = obs_viz.frame_summary(rec, 0, obs, viz.camera_images(rec, cam))
+  assert summary["masked"] == 0 and 0 < summary["water_hidden"] < summary["water"]
+  ax = Figure().add_subplot(projection="3d")
+  lo, hi = obs_viz.cloud_limits([obs])
+  obs_viz._cloud_panel(ax, obs, hidden, lo, hi, summary, 2.0)
+  plotted = {c.get_label().split(" (")[0]: np.stack(c._offsets3d, axis=-1) for c in ax.collections}
+  pts, cls, mask = obs["points"], obs["classes"], obs["mask"]
+  is_water = mask & (cls[:, obs_lib.WATER] > 0.5)
+  is_water[0] = False
+  behind = np.zeros_like(is_water)
+  behind[np.flatnonzero(is_water)] = hidden
+  want = {"tool": mask & (cls[:, obs_lib.TOOL] > 0.5), "target": mask & (cls[:, obs_lib.TARGET] > 0.5),
+          "water, in the camera's view": is_water & ~behind, "water, behind a box wall": behind}
+  want["tool"][0] = False  # the pivot is drawn apart
+  for name, sel in want.items():
+    np.testing.assert_array_equal(plotted[name], pts[sel], err_msg=name)
+  np.testing.assert_array_equal(plotted["pivot"].reshape(3), pts[0])
+  assert sum(len(v) for v in plotted.values()) == 150
+  # the hidden flags are the brute force's of the plotted water points
+  want_hidden = _hidden_brute_force(pts[is_water], cam.position(), rec["wall_center"][0].astype(np.float64),
+                                    rec["wall_rot"][0].astype(np.float64), rec["wall_half"].astype(np.float64))
+  np.testing.assert_array_equal(hidden, want_hidden)
+
+
+def test_observation_figure_takes_validation_configurations_only(tmp_path):
+  from dense6d_jax import envs
+  from dense6d_jax.data import collect
+  env = envs.make("pour_water", collect.PRESETS["paper"].env, **_TINY)
+  with pytest.raises(ValueError, match=r"validation configuration in \[0, 25\)"):
+    render.validation_episode(env, 25)  # past the validation split's 25 (the held-out ones are elsewhere)
+  with pytest.raises(ValueError, match="must end in .png"):
+    render.observation_figure(str(tmp_path / "o.jpg"))
+  with pytest.raises(ValueError, match="--step must be >= 1"):
+    render.observation_figure(str(tmp_path / "o.png"), step=0)
+  with pytest.raises(ValueError, match="unknown particle preset"):
+    render.observation_figure(str(tmp_path / "o.png"), particles="huge")
+
+
+@pytest.mark.slow
+def test_observation_figure_shows_observe_of_the_validation_episode(tmp_path):
+  # the figure's clouds are observe() of the env states a demo of validation seed 3e6 passes through, with
+  # the demo's observation keys (data.collect: k_params, k_obs = split(key(seed)), step t: fold_in(k_obs, t))
+  import jax
+  from dense6d_jax import envs
+  from dense6d_jax.data import camera as camera_lib
+  from dense6d_jax.data import collect, dataset
+  from dense6d_jax.data import observation as obs_lib
+  from dense6d_jax.envs.pour_water import demonstrator
+  from dense6d_jax.viz import observation as obs_viz
+  out = render.observation_figure(str(tmp_path / "obs.png"), particles="small", config=0, step=1,
+                                  env_overrides=_TINY, dpi=30, log=lambda *_: None)
+  assert out["seed"] == 3_000_000 and out["frames"] == [0, 1]
+  image = imageio.imread(str(tmp_path / "obs.png"))
+  assert image.shape[:2] == out["image_shape"][:2] == (330, 480)
+  paper = collect.PRESETS["paper"]
+  env = envs.make("pour_water", paper.env, **{**render.PARTICLES["small"], **_TINY})
+  assert env.config.dof == 6
+  flat = collect.sample_configurations(env, np.asarray([3_000_000], np.int32))
+  # jitted as record_pour's scan is (op-by-op, the unsettled tiny water's first step differs by centimetres)
+  state = jax.jit(env.reset_from_params)(jax.tree.map(lambda x: x[0], dataset.unflatten_params(env, flat, "test")))
+  k_obs = jax.random.split(jax.random.key(3_000_000))[1]
+  states = [state, jax.jit(lambda s: env.step(s, demonstrator.act(s, demonstrator.init(s))[0]))(state)]
+  for t, (st, got) in enumerate(zip(states, out["observations"])):
+    want = obs_lib.observe(env, st, jax.random.fold_in(k_obs, t), 2000, observation="camera",
+                           camera=camera_lib.Camera())
+    np.testing.assert_array_equal(got["mask"], want.mask)
+    np.testing.assert_array_equal(got["classes"], want.classes)
+    np.testing.assert_allclose(got["points"], want.points, rtol=0, atol=1e-6)
+    counts = out["counts"][t]
+    assert {k: counts[k] for k in ("pivot", "tool", "target", "water", "masked")} == obs_viz.observation_counts(got)
+    assert counts["particles"] == int(np.asarray(env.water(st)[1]).sum()) and counts["step"] == t
