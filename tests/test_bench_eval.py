@@ -1,7 +1,10 @@
 """bench_eval at the test preset, shrunk further with --set: the CLI prints a consistent table and writes
-every stage to the JSON (no timing asserts beyond "positive"); bad flags are named."""
+every stage to the JSON, its clock replaced by one of known readings so that every figure it derives is checked
+against the durations that clock gives; its two timers against a scripted clock; bad flags are named."""
 
+import itertools
 import json
+import types
 
 import pytest
 from absl import flags
@@ -28,8 +31,38 @@ def _run_main(argv):
   bench_eval.main(["bench_eval"], fl)
 
 
+DT = 0.25  # seconds between two readings of the fixed-step clock (exact in binary, so are its sums)
+
+
+def _scripted_clock(readings):
+  it = iter(readings)
+  return types.SimpleNamespace(perf_counter=lambda: next(it))
+
+
+def test_timers_read_the_clock_as_documented(monkeypatch):
+  """_timed: (best, first) of the calls, each between two readings; _compile: (lower, lower + compile)."""
+  calls = []
+  monkeypatch.setattr(bench_eval, "time", _scripted_clock([0.0, 3.0, 10.0, 11.5, 20.0, 22.0]))
+  assert bench_eval._timed(lambda *a: calls.append(a), (1, 2), 3) == (1.5, 3.0)
+  assert calls == [(1, 2)] * 3
+
+  class _Fn:
+    def lower(self, *args):
+      calls.append(("lower", args))
+      return types.SimpleNamespace(compile=lambda compiler_options=None: ("compiled", compiler_options))
+
+  monkeypatch.setattr(bench_eval, "time", _scripted_clock([5.0, 5.5, 7.0]))
+  assert bench_eval._compile(_Fn(), (4,), (("xla_backend_optimization_level", 0),)) == (
+      ("compiled", {"xla_backend_optimization_level": 0}), 0.5, 2.0)
+  assert calls[-1] == ("lower", (4,))
+
+
 @pytest.mark.slow
-def test_main_prints_every_stage_and_writes_json(tmp_path, capsys):
+def test_main_prints_every_stage_and_writes_json(tmp_path, capsys, monkeypatch):
+  # every reading DT after the one before: each call timed between two readings lasts DT, a compile (lowering,
+  # then compiling, three readings) 2 DT; the Evaluator keeps its own clock
+  ticks = itertools.count()
+  monkeypatch.setattr(bench_eval, "time", types.SimpleNamespace(perf_counter=lambda: DT * next(ticks)))
   out = tmp_path / "sub" / "bench_eval.json"
   _run_main(_TINY + [f"--out={out}"])
   text = capsys.readouterr().out
@@ -65,23 +98,23 @@ def test_main_prints_every_stage_and_writes_json(tmp_path, capsys):
   assert ev["periodic_s"] == pytest.approx(sum(ev["parts_s"][k] for k in ("train_loss", "test_loss", "validation")))
   for r in data["rows"][:6]:
     assert "error" not in r
-    assert r["compile_s"] > 0 and r["run_s"] > 0 and r["first_s"] >= r["run_s"]
+    assert (r["lower_s"], r["compile_s"], r["run_s"], r["first_s"]) == (DT, 2 * DT, DT, DT), r["stage"]
   rollouts = data["rows"][:5]
-  prev = 0.0
-  for r in rollouts:
+  for i, r in enumerate(rollouts):  # equal stage times: the whole increment is the first stage's
     assert r["batch"] == 2 and r["episodes"] == 2 and r["steps"] == 2
-    assert r["ms_per_step"] == pytest.approx(1e3 * r["run_s"] / 2)
-    assert r["increment_ms_per_step"] == pytest.approx(r["ms_per_step"] - prev)
-    prev = r["ms_per_step"]
-  assert sum(r["increment_ms_per_step"] for r in rollouts) == pytest.approx(rollouts[-1]["ms_per_step"])
-  assert sum(r["share_of_policy"] for r in rollouts) == pytest.approx(1.0)
+    assert r["ms_per_step"] == 1e3 * DT / 2
+    assert r["increment_ms_per_step"] == (1e3 * DT / 2 if i == 0 else 0.0)
+    assert r["share_of_policy"] == (1.0 if i == 0 else 0.0)
   assert [r["increment_over"] for r in rollouts] == [None, *bench_eval.ROLLOUT_STAGES[:4]]
   split = data["rows"][5]
   assert split["samples"] == 6 and split["chunk"] == 4
-  assert split["ms_per_sample"] == pytest.approx(1e3 * split["run_s"] / 6)
-  # the printed increments are the JSON's (3 decimals)
+  assert split["indices_s"] == 4 * DT  # around the synthetic split's indices compile (three readings)
+  assert split["ms_per_sample"] == 1e3 * DT / 6
+  assert ev["splits_s"] == 7 * DT  # around the two splits' (three readings each)
+  # the printed table: the JSON's figures at its precision
   for r, cells in zip(rollouts, rows):
-    assert float(cells[6]) == pytest.approx(r["increment_ms_per_step"], abs=1e-3)
+    assert cells[3:7] == [f"{2 * DT:.1f}", f"{DT:.3f}", f"{1e3 * DT / 2:.3f}", f"{r['increment_ms_per_step']:+.3f}"]
+  assert table[7] == f"| 6 | 1 | {2 * DT:.1f} | {DT:.3f} | {1e3 * DT / 6:.4f} | {6 / DT:,.0f} |"
 
 
 def test_bad_head_set_and_stage_are_named():
