@@ -21,6 +21,8 @@ Presets:
     results/scale_sweep/: the largest min(ToolFlowNet, RP-Dense) validation success among the points that fit
     30 minutes on 2 CPU cores): validation success ToolFlowNet 0.39 +- 0.02, RP-Dense 0.08 +- 0.01 (3 seeds x 50
     configurations, H200, 2026-12-24); neither head reaches 0.5 at any point swept (BUILD_NOTES, Reproduction).
+    One head's whole run on 2 idle CPU cores: ~18 minutes estimated from its parts' measured rates (demos,
+    ~40 updates/s, the final evaluation), not yet timed end to end (BUILD_NOTES, Training).
     The optimiser values were first chosen on held-out configurations and checked on validation ones against
     the paper's (lr 1e-4 constant, dropout 0.5; RP-Dense, 3 seeds x 25, 2026-12-23): 6 / 75 successes against
     3 / 75, kept by the rule fixed before the check (a check too small to separate them: McNemar p = 0.38).
