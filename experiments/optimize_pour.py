@@ -1,16 +1,25 @@
-r"""Trajectory optimisation of the pour on validation configurations: Adam on the smooth surrogate of
-`performance`, gradients through the simulator (`dense6d_jax.diff`), from two starts per configuration.
+r"""Trajectory optimisation of the pour on validation configurations: Adam on the action sequence from two
+starts per configuration, by default along randomised smoothing of the real performance (forward rollouts
+only), the direction that measured best; ``--direction=gradient`` takes the gradient of the smooth surrogate
+through the simulator (`dense6d_jax.diff`) instead.
 
   python -m experiments.optimize_pour --num_configs=8                       # the quick preset's env (6-DoF)
   python -m experiments.optimize_pour --num_configs=2 --iterations=2 --preset=test --out=/tmp/op   # seconds
+
+Directions (`DEFAULTS` holds the default settings; the run prints which direction runs and what it is good for):
+"smoothed" with J = the real performance, 8 antithetic pairs, sigma 0.05 of the bound, 10 knots, lr 0.001 (the
+settings of results/optimize_pour/gpu_demonstrator_smoothed: 0.880 -> 0.949 from the demonstrator's pours);
+"gradient" (``--gradient=walls``: bounded but biased, it lowered the same pours; ``all``: exact over a few policy
+steps, it overflows over 100); "random" (the same steps in random directions: the baseline).
 
 Starts: "demonstrator" (the scripted demonstrator's actions on that configuration, replayed open loop: the same
 pour, bit for bit) and "tilt" (a naive "tilt in place": rotate about +y at the demonstrator's tilt rate to its
 final angle where the box starts, then hold; no translation). The configurations are the VALIDATION ones of the
 preset's data (seeds `val_seed_start`, ...; never the held-out evaluation configurations). Prints per
 configuration and start the real performance before and after (the last iterate, and the best iterate by real
-performance), iterations and time; writes `record.json` and `record.md` (command, hardware, date, commit) and the
-actions of every iterate (`actions.npz`) into ``--out``.
+performance) beside the demonstrator's two references (its closed-loop pour, and its actions replayed open loop in
+this program: the pour amplifies round-off, so the two differ), iterations and time; writes `record.json` and
+`record.md` (command, hardware, date, commit) and the actions of every iterate (`actions.npz`) into ``--out``.
 """
 
 from __future__ import annotations
@@ -31,10 +40,14 @@ from dense6d_jax.data import collect, dataset
 from experiments import cli
 
 STARTS = ("demonstrator", "tilt")
+# The defaults: randomised smoothing of the real performance with the settings that measured best
+# (results/optimize_pour/gpu_demonstrator_smoothed; BUILD_NOTES "Differentiable pouring").
+DEFAULTS = diff.TrajectoryConfig(direction="smoothed", num_samples=8, sigma=0.05, knots=10,
+                                 smoothed_objective="performance")
 
 
 def define_flags(fv: flags.FlagValues) -> dict:
-  d = diff.TrajectoryConfig()
+  d = DEFAULTS
   return {
       "preset": flags.DEFINE_string("preset", "quick", "training preset whose data.env and validation seeds to use",
                                     flag_values=fv),
@@ -48,12 +61,13 @@ def define_flags(fv: flags.FlagValues) -> dict:
       "spill_weight": flags.DEFINE_float("spill_weight", d.spill_weight, "surrogate spill weight", flag_values=fv),
       "max_cotangent": flags.DEFINE_float("max_cotangent", d.max_cotangent, "cotangent clip per policy step (0: none)",
                                           flag_values=fv),
-      "gradient": flags.DEFINE_enum("gradient", "walls", ["all", "walls"], "PBFParams.gradient of the optimised env",
-                                    flag_values=fv),
+      "gradient": flags.DEFINE_enum("gradient", "walls", ["all", "walls"], "PBFParams.gradient of the optimised env "
+                                    "(what --direction=gradient differentiates)", flag_values=fv),
       "direction": flags.DEFINE_enum("direction", d.direction, list(diff.DIRECTIONS),
-                                     "gradient: Adam on the surrogate's gradient; random: the same steps in random "
-                                     "directions (the baseline); smoothed: randomised smoothing (antithetic "
-                                     "zeroth-order estimate from forward rollouts)", flag_values=fv),
+                                     "smoothed: randomised smoothing (antithetic zeroth-order estimate from forward "
+                                     "rollouts; the best measured); gradient: Adam on the surrogate's gradient "
+                                     "through the simulator (--gradient); random: the same steps in random "
+                                     "directions (the baseline)", flag_values=fv),
       "num_samples": flags.DEFINE_integer("num_samples", d.num_samples, "smoothed: antithetic pairs per iteration",
                                           flag_values=fv),
       "sigma": flags.DEFINE_float("sigma", d.sigma, "smoothed: perturbation std (units of the action bound)",
@@ -116,6 +130,7 @@ def run(fl) -> int:
   env_cfg = cfg.data.env.replace(unroll_walls=False, **overrides.parse(list(fl["set"].value)))
   env = diff.with_gradient(envs.pour_water.PourWater(env_cfg), fl["gradient"].value)  # the XLA solver on a GPU
   env_cfg = env.config
+  print(f"direction: {tc.direction}: {describe_direction(tc, fl['gradient'].value, fl['starts'].value)}", flush=True)
   steps = cfg.data.num_steps
   num = fl["num_configs"].value
   seeds = np.arange(cfg.data.val_seed_start, cfg.data.val_seed_start + num, dtype=np.int32)
@@ -169,38 +184,17 @@ def run(fl) -> int:
         pr = h["performance_replicas"]
         rows[-1].update({"demonstrator_replicas": float(reference_r[i]), "replicas_before": float(pr[0, b]),
                          "replicas_after": float(pr[-1, b]), "replicas_best": float(pr[best[b], b])})
-  print(f"{'cfg':>3} {'seed':>8} {'start':>12} {'lr':>6} {'before':>7} {'after':>7} {'best':>7} {'@it':>4} "
-        f"{'surr0':>7} {'surrK':>7}")
-  for r in rows:
-    print(f"{r['config']:3d} {r['seed']:8d} {r['start']:>12} {r['learning_rate']:6g} {r['before']:7.3f} "
-          f"{r['after']:7.3f} {r['best']:7.3f} {r['best_iteration']:4d} {r['surrogate_before']:7.3f} "
-          f"{r['surrogate_after']:7.3f}")
+  replayed = "demonstrator" in starts  # rows' "demonstrator": its replay here, else its closed loop
+  for line in table_lines(rows, replayed):
+    print(line)
   k = res["iterations"]
   summary = {}
   for start, lr in groups:
     rs = [r for r in rows if r["start"] == start and r["learning_rate"] == lr]
     name = f"{start}, lr {lr:g}"
-    summary[name] = {
-        "start": start, "learning_rate": lr,
-        "mean_before": float(np.mean([r["before"] for r in rs])), "mean_after": float(np.mean([r["after"] for r in rs])),
-        "mean_best": float(np.mean([r["best"] for r in rs])),
-        "above_demonstrator_after": int(sum(r["after"] > r["demonstrator"] for r in rs)),
-        "above_demonstrator_best": int(sum(r["best"] > r["demonstrator"] for r in rs)),
-        "success_before": int(sum(r["before"] > env_cfg.success_threshold for r in rs)),
-        "success_after": int(sum(r["success_after"] for r in rs)), "success_best": int(sum(r["success_best"] for r in rs))}
-    s = summary[name]
-    print(f"[{name}] mean performance {s['mean_before']:.3f} -> {s['mean_after']:.3f} (best iterate {s['mean_best']:.3f});"
-          f" above the demonstrator on {s['above_demonstrator_after']}/{num} (best: {s['above_demonstrator_best']}/{num});"
-          f" success {s['success_before']} -> {s['success_after']} (best: {s['success_best']})")
-    if robust:
-      s.update({f"mean_replicas_{k}": float(np.mean([r[f"replicas_{k}"] for r in rs])) for k in ("before", "after", "best")})
-      s.update({f"above_demonstrator_replicas_{k}": int(sum(r[f"replicas_{k}"] > r["demonstrator_replicas"] for r in rs))
-                for k in ("after", "best")})
-      s["mean_demonstrator_replicas"] = float(np.mean([r["demonstrator_replicas"] for r in rs]))
-      print(f"[{name}] over {tc.replicas} replicas: mean {s['mean_replicas_before']:.3f} -> {s['mean_replicas_after']:.3f} "
-            f"(best {s['mean_replicas_best']:.3f}; demonstrator {s['mean_demonstrator_replicas']:.3f}); above the "
-            f"demonstrator on {s['above_demonstrator_replicas_after']}/{num} (best: "
-            f"{s['above_demonstrator_replicas_best']}/{num})")
+    summary[name] = summarise(rs, env_cfg.success_threshold, robust)
+    for line in summary_lines(name, summary[name], len(rs), replayed, tc.replicas if robust else 0):
+      print(line)
   print(f"{k} iterations, compile {res['compile_s']:.0f} s, run {res['run_s']:.0f} s "
         f"({res['run_s'] / max(k, 1):.0f} s per iteration for {len(rows)} sequences)")
   record = {
@@ -219,6 +213,99 @@ def run(fl) -> int:
   (out / "record.md").write_text(_markdown(record))
   print(f"wrote {out}/record.json, record.md, actions.npz")
   return 0
+
+
+def describe_direction(tc: diff.TrajectoryConfig, gradient: str, starts) -> str:
+  """What the direction ``tc.direction`` is and what it is good for, by the records of results/optimize_pour/
+  (``gradient``: the env's PBFParams.gradient; ``starts``: the starts that run)."""
+  if tc.direction == "smoothed":
+    j = "the real performance" if tc.smoothed_objective == "performance" else "the surrogate"
+    knots = f"{tc.knots} knots" if tc.knots else "drawn at every step"
+    text = (f"randomised smoothing of {j}, {tc.num_samples} antithetic pairs of forward rollouts per iteration "
+            f"(sigma {tc.sigma:g} of the bound, {knots}); no backward pass. The best "
+            "measured: from the demonstrator's actions 0.880 -> 0.949 (over 4 jittered replicas in another program "
+            "0.893 -> 0.946, the demonstrator 0.901; results/optimize_pour/gpu_demonstrator_smoothed)")
+    if tc.smoothed_objective == "performance" and "tilt" in starts:
+      text += ("; the real performance is flat where no water reaches the target, as from the tilt start: there "
+               "--smoothed_objective=surrogate --sigma=0.1 --learning_rate=0.03 --schedule=cosine --replicas=4 "
+               "--num_samples=4 --iterations=14 raised it 0 -> 0.515 "
+               "(results/optimize_pour/cpu_tilt_smoothed_replicas)")
+    return text
+  if tc.direction == "random":
+    return ("the same Adam steps along random normal directions: the baseline of what a direction contributes "
+            "(from the demonstrator's actions 0.897 -> 0.880; results/optimize_pour/demonstrator_random)")
+  if gradient == "walls":
+    return ("Adam on the surrogate's gradient through the simulator, the solver's corrections held fixed "
+            "(--gradient=walls): bounded but biased, with the wrong sign on some components; it lowered the "
+            "demonstrator's pours 0.909 -> 0.848 (results/optimize_pour/demonstrator). --direction=smoothed "
+            "raised them")
+  return ("Adam on the exact gradient of the surrogate through the simulator (--gradient=all): right over a few "
+          "policy steps, it explodes beyond ~25 and overflows over 100, where its non-finite components move "
+          "nothing (results/optimize_pour/lr_sweep_all)")
+
+
+def table_lines(rows: list[dict], replayed: bool) -> list[str]:
+  """The console's table of ``rows`` (`run`'s), its columns explained first. ``replayed``: the rows'
+  "demonstrator" is its actions replayed in this program (else its closed loop: the demonstrator start did not
+  run)."""
+  lines = ["columns: before / after / best = real final performance of iterate 0 (the start), of the last iterate "
+           "and of the best iterate (found at iteration @it); surr0 / surrK = the surrogate objective "
+           "of iterate 0 and of the last iterate K; demo_cl = the demonstrator's closed-loop pour; "
+           + ("demo_rp = its actions replayed open loop in this program (the demonstrator start's iterate 0)"
+              if replayed else "demo_rp = its closed loop again (no replay: the demonstrator start did not run)"),
+           f"{'cfg':>3} {'seed':>8} {'start':>12} {'lr':>6} {'demo_cl':>7} {'demo_rp':>7} {'before':>7} {'after':>7} "
+           f"{'best':>7} {'@it':>4} {'surr0':>7} {'surrK':>7}"]
+  for r in rows:
+    lines.append(f"{r['config']:3d} {r['seed']:8d} {r['start']:>12} {r['learning_rate']:6g} "
+                 f"{r['demonstrator_closed_loop']:7.3f} {r['demonstrator']:7.3f} {r['before']:7.3f} "
+                 f"{r['after']:7.3f} {r['best']:7.3f} {r['best_iteration']:4d} {r['surrogate_before']:7.3f} "
+                 f"{r['surrogate_after']:7.3f}")
+  return lines
+
+
+def summarise(rs: list[dict], success_threshold: float, robust: bool) -> dict:
+  """The summary of one group's rows (one start and step size): means, and counts above each of the
+  demonstrator's references (its replay in this program, its closed-loop pour, and over the replicas)."""
+  mean = lambda key: float(np.mean([r[key] for r in rs]))
+  above = lambda key, ref: int(sum(r[key] > r[ref] for r in rs))
+  s = {"start": rs[0]["start"], "learning_rate": rs[0]["learning_rate"],
+       "mean_before": mean("before"), "mean_after": mean("after"), "mean_best": mean("best"),
+       "mean_demonstrator": mean("demonstrator"), "mean_demonstrator_closed_loop": mean("demonstrator_closed_loop"),
+       "above_demonstrator_after": above("after", "demonstrator"),
+       "above_demonstrator_best": above("best", "demonstrator"),
+       "above_demonstrator_closed_loop_after": above("after", "demonstrator_closed_loop"),
+       "above_demonstrator_closed_loop_best": above("best", "demonstrator_closed_loop"),
+       "success_before": int(sum(r["before"] > success_threshold for r in rs)),
+       "success_after": int(sum(r["success_after"] for r in rs)),
+       "success_best": int(sum(r["success_best"] for r in rs))}
+  if robust:
+    s.update({f"mean_replicas_{k}": mean(f"replicas_{k}") for k in ("before", "after", "best")})
+    s.update({f"above_demonstrator_replicas_{k}": above(f"replicas_{k}", "demonstrator_replicas")
+              for k in ("after", "best")})
+    s["mean_demonstrator_replicas"] = mean("demonstrator_replicas")
+  return s
+
+
+def summary_lines(name: str, s: dict, num: int, replayed: bool, replicas: int) -> list[str]:
+  """The console's lines of one group's summary ``s`` (`summarise`'s) over ``num`` configurations."""
+  if replayed:
+    against = (f"the demonstrator's actions replayed here (mean {s['mean_demonstrator']:.3f}): above on "
+               f"{s['above_demonstrator_after']}/{num} (best: {s['above_demonstrator_best']}/{num}); ")
+  else:
+    against = ""
+  against += (f"its closed-loop pour (mean {s['mean_demonstrator_closed_loop']:.3f}): above on "
+              f"{s['above_demonstrator_closed_loop_after']}/{num} (best: {s['above_demonstrator_closed_loop_best']}"
+              f"/{num})")
+  lines = [f"[{name}] mean performance {s['mean_before']:.3f} -> {s['mean_after']:.3f} (best iterate "
+           f"{s['mean_best']:.3f}); against {against}; success {s['success_before']} -> {s['success_after']} "
+           f"(best: {s['success_best']})"]
+  if replicas:
+    lines.append(f"[{name}] over {replicas} replicas: mean {s['mean_replicas_before']:.3f} -> "
+                 f"{s['mean_replicas_after']:.3f} (best {s['mean_replicas_best']:.3f}); against the demonstrator's "
+                 f"actions over the same replicas (mean {s['mean_demonstrator_replicas']:.3f}): above on "
+                 f"{s['above_demonstrator_replicas_after']}/{num} (best: "
+                 f"{s['above_demonstrator_replicas_best']}/{num})")
+  return lines
 
 
 def recheck(folder: Path, replicas: int | None = None, jitter: float | None = None) -> int:
@@ -305,7 +392,7 @@ def recheck(folder: Path, replicas: int | None = None, jitter: float | None = No
     above = lambda k: sum(r[k] > r["here_demonstrator"] for r in rs)
     summary = (f"{rs[0]['start']}, lr {rs[0]['learning_rate']:g}: record {m('before'):.3f} -> {m('after'):.3f} "
                f"(best {m('best'):.3f}); here {m('here_before'):.3f} -> {m('here_after'):.3f} (best "
-               f"{m('here_best'):.3f}), demonstrator {m('here_demonstrator'):.3f}; above the demonstrator here: "
+               f"{m('here_best'):.3f}), the demonstrator's closed loop {m('here_demonstrator'):.3f}; above it here: "
                f"last {above('here_after')}/{num}, best {above('here_best')}/{num}")
     if reps["replicas"]:
       above_r = lambda k: sum(r[k] > r["here_demonstrator_replicas"] for r in rs)
@@ -355,10 +442,12 @@ def _markdown(rec: dict) -> str:
                     f"{r['replicas_best']:.3f} |" if robust else ""))
   lines.append("")
   for start, s in rec["summary"].items():
+    closed = (f"; above its closed loop on {s['above_demonstrator_closed_loop_after']} (best "
+              f"{s['above_demonstrator_closed_loop_best']})" if "above_demonstrator_closed_loop_after" in s else "")
     lines.append(f"- {start}: mean performance {s['mean_before']:.3f} -> {s['mean_after']:.3f} (best iterate "
                  f"{s['mean_best']:.3f}); above the demonstrator on {s['above_demonstrator_after']} (best "
-                 f"{s['above_demonstrator_best']}); success {s['success_before']} -> {s['success_after']} (best "
-                 f"{s['success_best']})")
+                 f"{s['above_demonstrator_best']}){closed}; success {s['success_before']} -> {s['success_after']} "
+                 f"(best {s['success_best']})")
     if robust:
       lines.append(f"- {start}, over the replicas: mean {s['mean_replicas_before']:.3f} -> {s['mean_replicas_after']:.3f} "
                    f"(best iterate {s['mean_replicas_best']:.3f}; demonstrator {s['mean_demonstrator_replicas']:.3f});"

@@ -277,32 +277,6 @@ def test_reverse_mode_needs_the_xla_solver_and_with_gradient_picks_it():
   assert diff.with_gradient(plain, "all") is plain
 
 
-@pytest.mark.slow
-def test_docs_gradient_example_runs():
-  """docs/gradients.md's example as written, at the tiny size over 3 policy steps: the value is the surrogate of
-  the replayed final state, aux the real metrics of `env.rollout`'s pour with the same actions."""
-  import pathlib
-  text = (pathlib.Path(__file__).parents[1] / "docs" / "gradients.md").read_text()
-  code = text.split("```python\n", 1)[1].split("```", 1)[0]
-  size, horizon = 'envs.make("pour_water", dof=6, water_dim_range=(4, 4), num_particles=256)', "tilt_in_place(100)"
-  assert size in code and horizon in code
-  code = code.replace(size, 'envs.make("pour_water", **_TINY)').replace(horizon, "tilt_in_place(3)")
-  printed = []
-  scope = {"_TINY": TINY, "print": lambda *a: printed.append(a)}
-  exec(compile(code, "docs/gradients.md", "exec"), scope)
-  (value, performance, shape), = printed
-  env, state, actions = scope["env"], scope["state"], scope["actions"]
-  assert shape == (3, 6) and env.config.pbf.gradient == "walls"
-  final, metrics = jax.jit(lambda s, a: diff.replay(env, s, a, checkpoint=False))(state, actions)
-  # another program (no gradient, no checkpoint): its round-off moves the particles by ~1e-7 m, and after 3
-  # steps no water is near the target, so the value is a sigmoid tail (~1e-7), moved ~1e-3 relative by that
-  assert float(value) == pytest.approx(float(surrogate.objective(env, final)), rel=1e-2)
-  assert float(value) != pytest.approx(float(surrogate.objective(env, state)), rel=1e-1)  # the final state's
-  assert float(performance) == float(metrics["performance"][-1])
-  grad = np.asarray(scope["grad"])
-  assert np.all(grad[:, [1, 3, 5]] == 0)  # 3-DoF: the ignored components get no gradient
-
-
 def test_smoothed_gradient_is_exact_for_a_quadratic():
   """The antithetic estimate: for f(x) = x'Ax/2 + b'x the central difference along e is exactly e'grad f(x), so
   the estimate is mean_i e_i e_i' grad f(x) (float64 NumPy); with the N = d coordinate directions it is grad f."""

@@ -307,11 +307,14 @@ class PourWater:
     s = c.pbf.rest_distance
     model = self._model(params)
     data = mjx.make_data(model)
+    # The mocap pose and the water in the rigid scene's float type (float32; float64 when the env is built and
+    # reset under x64), so the carries of the simulator steps keep their dtype.
+    dtype = data.xpos.dtype
     tilted = c.start_tilted()
     ground = jnp.stack([0.0, 0.0, params.box_wall / 2 + self._clearance()]).astype(jnp.float32)
     start_pos = ground if tilted else params.init_pos
     start_quat = jnp.array([1.0, 0.0, 0.0, 0.0], jnp.float32) if tilted else _geometry.quat_from_rotvec(params.init_rotvec)
-    data = data.replace(mocap_pos=start_pos[None], mocap_quat=start_quat[None])
+    data = data.replace(mocap_pos=start_pos[None].astype(dtype), mocap_quat=start_quat[None].astype(dtype))
     data = mjx.kinematics(model, data)
     nxl, nyl, m = self._lattice_extent(params.box_size[0], params.box_size[1], params.box_wall)
     i = jnp.arange(c.num_particles, dtype=jnp.int32)
@@ -321,8 +324,7 @@ class PourWater:
     rot = data.xmat[self._tool_body].reshape(3, 3)
     valid = i < params.num_water
     pos = jnp.where(valid[:, None], local @ rot.T + data.xpos[self._tool_body], jnp.array([0.0, 0.0, -0.5]))
-    fluid = sim.Fluid(pos=pos.astype(jnp.float32), vel=jnp.zeros_like(pos, jnp.float32), valid=valid,
-                      overflow=jnp.int32(0))
+    fluid = sim.Fluid(pos=pos.astype(dtype), vel=jnp.zeros_like(pos, dtype), valid=valid, overflow=jnp.int32(0))
     walls = self._walls(data, params)
     state = State(data=data, fluid=fluid, walls=walls, params=params, step=jnp.int32(0), metrics={})
     zero = jnp.zeros(6, jnp.float32)
