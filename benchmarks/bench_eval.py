@@ -4,6 +4,7 @@ r"""Where an evaluation's time goes: the trainer's policy-in-the-loop rollouts, 
   python -m benchmarks.bench_eval --batches=64 --repeats=2 --out=results/bench_eval_gpu_64.json
   python -m benchmarks.bench_eval --stages=policy --profile_dir=/tmp/eval_trace   # + a trace of stage 4
   python -m benchmarks.bench_eval --stages=evaluator --repeats=2   # the trainer's whole evaluation, per part
+  python -m benchmarks.bench_eval --preset=quick --head=rp_dense --stages=evaluator --repeats=1 --evaluator_reference
   python -m benchmarks.bench_eval --set num_seeds=2 --head=flow --set backbone_overrides.fused=False  # variants
   python -m benchmarks.bench_eval --preset=test --batches=2 --steps=2 --split_samples=8   # CPU, ~1 min (compiles)
 
@@ -23,15 +24,20 @@ parameters (`train.step.init_state`, the preset's seeds), one jitted `lax.scan` 
                         eval_batch_size) over `--split_samples` synthetic samples of N points (0: skip)
   evaluator             apart: the trainer's whole final evaluation, `Evaluator` itself (split losses over
                         synthetic splits of the preset's sizes or `--evaluator_samples`, then the validation
-                        and held-out rollouts of the head and its eval_twins), per part (`eval_parts_s`)
+                        and held-out rollouts of the head and its eval_twins), per part (`eval_parts_s`),
+                        compiles apart (`eval_compile_s`); with `--evaluator_reference` also the same
+                        rollouts as one program per readout (jitted `evaluate_rollouts` with each head's
+                        `make_policy_fn`, the Evaluator's former way), timed side by side and checked
+                        episode for episode against the Evaluator's
 
 Per stage: compile seconds (`lower().compile()`), run seconds (best of `--repeats` calls, each ending in
 `block_until_ready`; no untimed warm-up, the first call's seconds are in the JSON), ms per policy step
 (run seconds / steps: the whole batch of episodes advancing one step, the reset amortised over the episode)
 and its increment over the stage before it in `--stages`. `policy`'s run seconds are one rollout set of the
 Evaluator (its eval_twins readouts are further sets of the same cost). The split-loss rows give ms per sample.
-The evaluator row jits as the trainer does (at its first call, so with default compiler options): its
-first call's seconds include those compiles, the best of the next `--repeats` calls is the warm figure.
+The evaluator row compiles as the trainer does (ahead of each program's first call, default compiler
+options): its first call's seconds include those compiles (given apart), the best of the next `--repeats`
+calls is the warm figure.
 The JSON (`--out`) is rewritten after every stage, so a run cut short keeps what it measured. Stages 0-3 hold
 the tool still (zero action); the simulator's shapes are static (fixed neighbour and stencil capacities), so
 its cost should not depend on the motion, and `policy` - `sim+observe+indices` is the network and the head.
@@ -95,6 +101,7 @@ class BenchConfig:
   stages: tuple[str, ...] = STAGES
   split_samples: int = 1000
   evaluator_samples: tuple[int, int] | None = None  # (train, test) split samples; None: the preset's
+  evaluator_reference: bool = False  # the evaluator stage also times one rollout program per readout
   profile_dir: str | None = None
   compiler_options: tuple[tuple[str, object], ...] = ()  # XLA options of every timed program's compile
 
@@ -378,7 +385,8 @@ def evaluator_row(setup: Setup, cfg: BenchConfig, c: int, log=print) -> dict:
     row["splits_s"] = time.perf_counter() - t0
     val = eval_params(setup, nv, cfg.compiler_options, start=config.data.val_seed_start) if nv else None
     ev = evaluator.Evaluator(setup.env, setup.model, config, eval_params(setup, c, cfg.compiler_options), splits,
-                             setup.points_per_wall, val_params=val, observe_kwargs=config.data.observe_kwargs())
+                             setup.points_per_wall, val_params=val, observe_kwargs=config.data.observe_kwargs(),
+                             log=log)
     calls = [ev(setup.state) for _ in range(cfg.repeats + 1)]
   except Exception as err:  # noqa: BLE001
     if not _is_oom(err):
@@ -388,11 +396,44 @@ def evaluator_row(setup: Setup, cfg: BenchConfig, c: int, log=print) -> dict:
     return row
   warm = min(calls[1:], key=lambda r: r["eval_s"])
   row.update(rollout_sets=warm["rollout_sets"], first_s=calls[0]["eval_s"], run_s=warm["eval_s"],
-             parts_s=warm["eval_parts_s"], first_parts_s=calls[0]["eval_parts_s"])
+             parts_s=warm["eval_parts_s"], first_parts_s=calls[0]["eval_parts_s"],
+             first_compile_s=calls[0]["eval_compile_s"], readouts=list(ev.readouts))
   row["periodic_s"] = sum(t for k, t in warm["eval_parts_s"].items() if not k.endswith("heldout"))
-  log(f"[C={c} evaluator] first call {row['first_s']:.1f} s (compiles included), warm {row['run_s']:.3f} s "
-      f"(validation only, as during training: ~{row['periodic_s']:.3f} s)")
+  log(f"[C={c} evaluator] first call {row['first_s']:.1f} s (compiles {sum(row['first_compile_s'].values()):.1f} s), "
+      f"warm {row['run_s']:.3f} s (validation only, as during training: ~{row['periodic_s']:.3f} s)")
+  if cfg.evaluator_reference:
+    row["reference"] = reference_rollouts(setup, ev, calls[0], log)
   return row
+
+
+def reference_rollouts(setup: Setup, ev, record: dict, log=print) -> dict:
+  """The Evaluator's rollouts (every set of ``ev``, every readout) as one program per readout: a jitted
+  ``evaluate_rollouts`` of each head's own ``make_policy_fn`` (the per-step performance kept), compiled
+  once per readout (both sets share it) and called once per set. Returns ``{"compile_s": {readout: s},
+  "run_s": {part: s}, "same_episodes": bool}`` (parts named as ``eval_parts_s``); ``same_episodes``: every
+  per_config metric equals the Evaluator's ``record``."""
+  from dense6d_jax import heads as heads_lib
+  config, model = setup.config, setup.model
+  heads = {config.head: model.head, **heads_lib.readout_twins(config.head, **dict(config.head_options))}
+  out = {"compile_s": {}, "run_s": {}, "same_episodes": True}
+  for r, readout in enumerate(ev.readouts):
+    policy_fn = eval_lib.make_policy_fn(setup.env, dataclasses.replace(model, head=heads[readout]),
+                                        config.data.num_points, setup.points_per_wall, config.data.observe_kwargs())
+    fn = jax.jit(lambda v, p, k: eval_lib.evaluate_rollouts(setup.env, policy_fn, v, p, k, config.data.num_steps,
+                                                            stacked_seeds=True))  # the Evaluator's steps
+    compiled = None
+    for name in ev.configs:
+      args = (setup.variables, ev.configs[name], ev.keys[name])
+      if compiled is None:
+        compiled, _, out["compile_s"][readout] = _compile(fn, args)
+      t0 = time.perf_counter()
+      final = jax.device_get(compiled(*args)[0])
+      part = name if r == 0 else f"{readout}/{name}"
+      out["run_s"][part] = time.perf_counter() - t0
+      mine = record[name] if r == 0 else record["twins"][readout][name]
+      out["same_episodes"] &= mine["per_config"] == eval_lib.per_config_metrics(final)
+      log(f"[reference {part}] {out['run_s'][part]:.2f} s (compile {out['compile_s'][readout]:.1f} s a readout)")
+  return out
 
 
 # ------------------------------------------------------------------------------------------ output
@@ -448,6 +489,29 @@ def markdown(result: dict) -> str:
                  f"100.0% |")
     lines.append(f"| validation only (as during training; sum of its parts) | - | {r['periodic_s']:.3f} | "
                  f"{100 * r['periodic_s'] / r['run_s']:.1f}% |")
+    if r.get("first_compile_s") is not None:
+      comp = r["first_compile_s"]
+      lines += ["", f"compiles in the first call ({sum(comp.values()):.2f} s of {r['first_s']:.2f} s; readouts "
+                    f"{', '.join(r['readouts'])} share one rollout program): "
+                + (", ".join(f"{k} {t:.2f} s" for k, t in comp.items()) or "none")]
+    ref = r.get("reference")
+    if ref:
+      comp = r["first_compile_s"]
+      roll = lambda k: not k.endswith("_loss")
+      new_c = sum(t for k, t in comp.items() if roll(k))
+      new_run = sum(r["first_parts_s"][k] - comp.get(k, 0.0) for k in r["first_parts_s"] if roll(k))
+      old_c, old_run = sum(ref["compile_s"].values()), sum(ref["run_s"].values())
+      lines += ["", "the same rollouts, one program for every readout (the Evaluator's first call) vs one program "
+                    f"per readout (the former way, timed after it in the same process); same episodes: "
+                    f"{'yes' if ref['same_episodes'] else 'NO'}:", "",
+                "| rollouts | programs compiled | compile s | run s | compile + run s |", "|---|---|---|---|---|",
+                f"| one program per readout | {len(ref['compile_s'])} | {old_c:.2f} | {old_run:.2f} | "
+                f"{old_c + old_run:.2f} |",
+                f"| one program (Evaluator) | {sum(1 for k in comp if roll(k))} | {new_c:.2f} | {new_run:.2f} | "
+                f"{new_c + new_run:.2f} |",
+                f"| ratio (per readout / one) | - | {old_c / new_c if new_c else float('nan'):.2f} | "
+                f"{old_run / new_run if new_run else float('nan'):.2f} | "
+                f"{(old_c + old_run) / (new_c + new_run) if new_c + new_run else float('nan'):.2f} |"]
   return "\n".join(lines) + "\n"
 
 
@@ -473,6 +537,9 @@ def define_flags(flag_values=None):
       "evaluator_samples": flags.DEFINE_list("evaluator_samples", None, "TRAIN,TEST: the evaluator stage's "
                                              "split sizes (default the preset's num_demos and num_test_demos "
                                              "x num_steps).", **fv),
+      "evaluator_reference": flags.DEFINE_bool("evaluator_reference", False, "The evaluator stage also rolls "
+                                               "out its sets as one program per readout (the former way), "
+                                               "timed side by side and checked episode for episode.", **fv),
       "profile_dir": flags.DEFINE_string("profile_dir", None, "Trace one call of stage 4 into DIR "
                                          "(switches the GPU's command buffers off).", **fv),
       "compiler_option": flags.DEFINE_multi_string(
@@ -502,6 +569,7 @@ def config_from_flags(fl) -> BenchConfig:
                     repeats=fl["repeats"].value, stages=tuple(fl["stages"].value),
                     split_samples=fl["split_samples"].value,
                     evaluator_samples=ints("evaluator_samples") if fl["evaluator_samples"].value else None,
+                    evaluator_reference=fl["evaluator_reference"].value,
                     profile_dir=fl["profile_dir"].value,
                     compiler_options=compiler_options(fl["compiler_option"].value))
   validate(cfg)

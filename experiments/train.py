@@ -1,6 +1,6 @@
 r"""Train a policy by behaviour cloning, evaluate it, and keep everything in a work directory.
 
-  python -m experiments.train --head=rp_dense --preset=quick            # README main job, <= 15 min CPU
+  python -m experiments.train --head=flow --preset=quick                # the README's first training run
   python -m experiments.train --head=flow --preset=paper --workdir=runs/flow_paper
   python -m experiments.train --head=sfp_dense --preset=quick --set lr=3e-4 --config.epochs=20
 
@@ -73,16 +73,18 @@ def run(fl: dict) -> int:
 
 
 def report(summary: dict, config, workdir: str) -> int:
-  """Prints how the run ended (stopped on its time budget, or its held-out success); exit status 0."""
+  """Prints how the run ended: stopped on its time budget, or its validation success first, then the
+  held-out configurations' as a report (each with its eval_twins' readouts); exit status 0."""
   if not summary.get("complete", True):
     print(f"STOPPED ON ITS TIME BUDGET (max_train_seconds={summary['max_train_seconds']:g}) at epoch "
           f"{summary['epoch']}/{summary['epochs']}: checkpoint of epoch {summary['epoch']} saved in {workdir}, "
           "no final evaluation yet. To resume, run the same command again (same --workdir and settings; "
           "max_train_seconds may change).", flush=True)
     return 0
-  if "success" in summary:
-    print(f"success rate {summary['success']} | performance {summary['performance']} "
-          f"({config.data.num_eval} held-out configs, epoch {summary['epoch']}) | workdir {workdir}")
+  from dense6d_jax.train.evaluator import success_lines  # pylint: disable=g-import-not-at-top
+  for line in success_lines(summary):
+    print(line)
+  print(f"epoch {summary['epoch']} | workdir {workdir}")
   return 0
 
 

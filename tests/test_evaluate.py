@@ -1,4 +1,5 @@
-"""Batched evaluation: one vmapped call == a loop of single rollouts; split losses == a per-sample loop.
+"""Batched evaluation: one vmapped call == a loop of single rollouts; split losses == a per-sample loop; the
+Evaluator's one program for every set and readout == each head's own program, episode for episode.
 
 The fast tests use a toy env with the pour-water env's interface (rigid tool walls that follow the action,
 a fixed target wall, water riding in the tool) and the real observation -> PointNet++ -> head policy; the
@@ -6,14 +7,18 @@ slow one uses the real (tiny) pour-water env.
 """
 
 
+import dataclasses
+import types
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import struct
 
+from dense6d_jax import heads as heads_lib
 from dense6d_jax.data import dataset
-from dense6d_jax.train import _inputs, config as config_lib, evaluate as eval_lib
+from dense6d_jax.train import _inputs, config as config_lib, evaluate as eval_lib, evaluator
 from dense6d_jax.train._model import build_model
 from dense6d_jax.sim import Walls
 from test_train import N, synthetic_config, synthetic_dataset
@@ -167,11 +172,88 @@ def test_evaluate_cli_reproduces_the_final_evaluation(tmp_path, capsys):
   from test_train import quiet
   ds = synthetic_dataset(tmp_path / "ds")
   summary = loop.train_and_evaluate(synthetic_config(ds, epochs=1), tmp_path / "run", log=quiet)
-  assert evaluate_cli.main([f"--workdir={tmp_path}/run"]) == 0
-  out = json.loads((tmp_path / "run" / "eval_1.json").read_text())
+  assert evaluate_cli.main([f"--workdir={tmp_path}/run"]) == 0  # validation only, the default
+  out = json.loads((tmp_path / "run" / "eval_1_validation.json").read_text())
   assert out["epoch"] == 1 and out["train_loss"] == summary["train_loss"] and out["test_loss"] == summary["test_loss"]
+  assert not (tmp_path / "run" / "eval_1.json").exists()
   assert evaluate_cli.main([f"--workdir={tmp_path}/empty"]) == 1
   assert "holds no checkpoint" in capsys.readouterr().err
+
+
+def _twin_evaluation(env, num_configs: int, num_steps: int, n: int = N):
+  """An rp_dense Evaluator with its sfp_dense twin (2 random-init seeds, random FPS starts) on
+  validation and held-out sets of `num_configs` configurations each; (evaluator, state, config, sets)."""
+  cfg = dataclasses.replace(config_lib.apply_overrides(config_lib.get_preset("test"), {
+      "data.num_points": n, "data.num_steps": num_steps, "head": "rp_dense", "eval_twins": True,
+      "backbone_overrides.fps_start": "random"}), num_seeds=2)
+  model = build_model(cfg)
+  params = jax.jit(jax.vmap(lambda k: model.init(k, n)))(jax.random.split(jax.random.PRNGKey(0), 2))["params"]
+  sets = {name: jax.vmap(env.sample_params)(jax.random.split(jax.random.PRNGKey(seed), num_configs))
+          for name, seed in (("validation", 6), ("heldout", 5))}
+  lines: list[str] = []
+  ev = evaluator.Evaluator(env, model, cfg, sets["heldout"], {}, points_per_wall=16, val_params=sets["validation"],
+                           log=lines.append)
+  return ev, types.SimpleNamespace(params=params, model_state={}), cfg, sets, lines
+
+
+def _own_programs(env, state, cfg, sets, num_steps: int, n: int = N):
+  """Each readout's own evaluation as a program of its own (`evaluate_rollouts` with that head's
+  `make_policy_fn`, one jit per head): {(readout, set): final metrics (S, C)}."""
+  model = build_model(cfg)
+  out = {}
+  for readout, head in ((cfg.head, model.head), *heads_lib.readout_twins(cfg.head).items()):
+    policy_fn = eval_lib.make_policy_fn(env, dataclasses.replace(model, head=head), n, 16)
+    run = jax.jit(lambda v, p, k: eval_lib.evaluate_rollouts(env, policy_fn, v, p, k, num_steps, stacked_seeds=True))
+    for name, configs in sets.items():
+      out[readout, name] = jax.device_get(run({"params": state.params}, configs, evaluator.evaluation_key(cfg, name))[0])
+  return out
+
+
+def _check_same_episodes(ev, state, cfg, own, out):
+  """The Evaluator's episodes (`ev.rollout`, and the record `out` of `ev(state)`) are each readout's own,
+  bit for bit."""
+  variables = {"params": state.params}
+  for r, readout in enumerate(ev.readouts):
+    for name in ("validation", "heldout"):
+      got = ev.rollout(variables, name, r)
+      assert set(got) == set(own[readout, name])
+      for k, v in own[readout, name].items():
+        np.testing.assert_array_equal(np.asarray(got[k]), np.asarray(v), err_msg=f"{readout} {name} {k}")
+      block = out[name] if r == 0 else out["twins"][readout][name]
+      assert block["per_config"] == eval_lib.per_config_metrics(own[readout, name]), (readout, name)
+
+
+def test_one_program_rolls_out_every_set_and_readout_as_its_own_program():
+  """rp_dense and its sfp_dense twin, validation and held-out: one compiled rollout program (the readout
+  an argument) gives, episode for episode and bit for bit, what each head's own program gives; it is
+  compiled once, at the first part, and never again; the progress lines count the episodes part by part."""
+  env = _ToyEnv()
+  ev, state, cfg, sets, lines = _twin_evaluation(env, NUM_CONFIGS, NUM_STEPS)
+  assert ev.readouts == ("rp_dense", "sfp_dense")
+  out, again = ev(state), ev(state)
+  assert list(out["eval_compile_s"]) == ["validation"] and again["eval_compile_s"] == {}
+  assert list(out["eval_parts_s"]) == ["validation", "sfp_dense/validation", "heldout", "sfp_dense/heldout"]
+  _check_same_episodes(ev, state, cfg, _own_programs(env, state, cfg, sets, NUM_STEPS), out)
+  assert again["per_config"] == out["per_config"] and again["twins"] == out["twins"]
+  assert out["per_config"] != out["twins"]["sfp_dense"]["per_config"]  # the readouts do act differently
+  done = [ln.split(": ")[0] + ": " + ln.split(": ")[2].split(" |")[0] for ln in lines if " episodes | part " in ln]
+  assert done[:4] == ["[eval] validation, rp_dense: 6/24 episodes", "[eval] validation, sfp_dense: 12/24 episodes",
+                      "[eval] held-out (report), rp_dense: 18/24 episodes",
+                      "[eval] held-out (report), sfp_dense: 24/24 episodes"] and done[4:] == done[:4]
+  assert sum("compiled in" in ln for ln in lines) == 1
+
+
+@pytest.mark.slow
+def test_one_program_rolls_out_the_real_env_as_each_heads_own_program():
+  """As above on the pour-water env at its cheapest (a 2x2 water block of 32 particles, one substep, one
+  density iteration, no settling), 3 policy steps on 2 configurations a set."""
+  from dense6d_jax import envs
+  env = envs.make("pour_water", water_dim_range=(2, 2), num_particles=32, settle_steps=0, action_repeat=1,
+                  substeps=1, iterations=1, neighbour_search="all_pairs")
+  ev, state, cfg, sets, _ = _twin_evaluation(env, 2, 3, n=32)
+  out = ev(state)
+  _check_same_episodes(ev, state, cfg, _own_programs(env, state, cfg, sets, 3, n=32), out)
+  assert list(out["eval_compile_s"]) == ["validation"]
 
 
 @pytest.mark.slow

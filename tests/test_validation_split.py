@@ -181,7 +181,7 @@ def test_evaluator_rolls_out_each_set_on_its_own_configurations():
   assert list(full["eval_parts_s"]) == ["validation", "heldout"] and list(periodic["eval_parts_s"]) == ["validation"]
   assert sum(full["eval_parts_s"].values()) <= full["eval_s"]
   line = evaluator.eval_line(1, {**full, "train_loss": [0.1, 0.1], "test_loss": [0.2, 0.2]})
-  assert "validation: success" in line and "held-out: success" in line
+  assert "validation: success" in line and "held-out (report): success" in line
   assert evaluator.evaluation_key(cfg, "heldout").tolist() == jax.random.fold_in(
       jax.random.PRNGKey(cfg.seed), 0xE7A1).tolist()  # the held-out key of every run's records
   with pytest.raises(ValueError, match="unknown configuration set 'test'"):

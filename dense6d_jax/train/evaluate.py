@@ -3,12 +3,14 @@
 A policy is `policy_fn(variables, env_state, key) -> action (6,)` (BUILD_NOTES "Action": world-frame delta
 about the pouring box's floor centre). `rollout` runs one episode as a `lax.scan`; `evaluate_rollouts`
 vmaps it over the held-out configurations (and, with stacked variables, over seeds) so the whole
-evaluation is one jitted call.
+evaluation is one jitted call. `make_readout_policy_fn` reads the same networks out by any of several heads
+(a head and its `heads.readout_twins`) chosen by an argument, so one compiled rollout serves every readout.
 """
 
 from __future__ import annotations
 
-from typing import Any, Callable
+import dataclasses
+from typing import Any, Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -57,6 +59,35 @@ def evaluate_rollouts(env, policy_fn: PolicyFn, variables, eval_params, key: jax
 def episode_keys(key: jax.Array, num_seeds: int, num_configs: int) -> jax.Array:
   """(num_seeds, num_configs) keys: episode (seed s, configuration c) of a stacked-seed evaluation."""
   return jax.random.split(key, (num_seeds, num_configs))
+
+
+@dataclasses.dataclass(frozen=True)
+class _ReadoutSwitch:
+  """The action of `heads[index]`, a head in `Model.act`'s place. `index` a traced int32 scalar outside
+  any vmap: a conditional, only the chosen head's action runs."""
+  heads: tuple
+  index: jax.Array
+
+  def action(self, outputs, points, classes, mask, key=None):
+    return jax.lax.switch(self.index, [h.action for h in self.heads], outputs, points, classes, mask, key)
+
+
+def make_readout_policy_fn(env, model: Model, heads: Sequence, num_points: int,
+                           points_per_wall: int | None = None, observe_kwargs: dict | None = None):
+  """`policy_fn(variables, env_state, key, readout) -> action (6,)`: `make_policy_fn`'s policy read out by
+  `heads[readout]` (heads with the same network outputs as `model.head`, e.g. its `heads.readout_twins`).
+  `readout`: an int32 scalar, traced (an argument of the jitted rollout, not vmapped with the episodes) so
+  one program serves every head; its action is the one `make_policy_fn` gives with `model.head` replaced by
+  that head (same key, same observation, the network's part of the program unchanged)."""
+  heads = tuple(heads)
+  if not heads:
+    raise ValueError("make_readout_policy_fn needs at least one head")
+  if any(h.out_dim != model.head.out_dim for h in heads):
+    raise ValueError(f"readout heads must share the network's output size {model.head.out_dim}, got "
+                     f"{[h.out_dim for h in heads]}")
+  policies = lambda r: make_policy_fn(env, dataclasses.replace(model, head=_ReadoutSwitch(heads, r)),
+                                      num_points, points_per_wall, observe_kwargs)
+  return lambda variables, env_state, key, readout: policies(readout)(variables, env_state, key)
 
 
 def make_policy_fn(env, model: Model, num_points: int, points_per_wall: int | None = None,

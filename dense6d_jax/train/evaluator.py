@@ -1,13 +1,13 @@
 """Evaluation during and after training: rollouts on the validation configurations (every evaluation) and
 the held-out ones (the final evaluation only), and the split losses.
 
-`Evaluator` evaluates a stacked TrainState in one jitted call per rollout set (vmapped over seeds and
-configurations); `evaluate_workdir` evaluates a finished work directory's checkpoint the same way.
+`Evaluator` evaluates a stacked TrainState in one jitted call per configuration set and readout (vmapped over
+seeds and configurations, one compiled program for all of them), printing its progress;
+`evaluate_workdir` evaluates a finished work directory's checkpoint the same way.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import datetime
 import functools
 import json
@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from dense6d_jax import atomic
@@ -38,6 +39,7 @@ from dense6d_jax.train.metrics_log import jsonable
 # configurations at every evaluation during training, the held-out ones at the final evaluation only.
 CONFIG_SETS = ("validation", "heldout")
 PERIODIC_SETS = ("validation",)
+SET_LABELS = {"validation": "validation", "heldout": "held-out (report)"}  # how printouts name the sets
 VALIDATION_STREAM = 0x7A11  # fold_in data of the validation rollouts' key
 
 
@@ -53,40 +55,70 @@ def evaluation_key(config: TrainConfig, configs: str = "heldout") -> jax.Array:
 
 
 class Evaluator:
-  """Rollouts on the validation and held-out configurations (one jitted call per set, vmapped over seeds
-  and configurations) and the split losses (eval mode), for a stacked TrainState.
+  """Rollouts on the validation and held-out configurations (one jitted call per set and readout, vmapped
+  over seeds and configurations) and the split losses (eval mode), for a stacked TrainState.
 
   Each set's results sit under its name, `{"validation": {success, performance, per_config}, "heldout":
   {...}}`, in the head's own results, in each of `twins` and in `raw`. Where the held-out configurations
   were rolled out, their results are also the top-level `success`, `performance` and `per_config` (of the
   head, of each twin, of raw): those keys mean the held-out configurations in every record
   (experiments.table1 and the training printout read them); an evaluation of the validation set only has
-  none. `eval_parts_s` gives the seconds of each part of `eval_s` (each split's loss, each set's rollouts per
-  readout), the first call's with its compiles."""
+  none.
+
+  One rollout program serves every call: the readout (the head or one of its `eval_twins`, which read out
+  the same networks) is an argument of it, so the sets (same number of configurations), the readouts, the
+  raw parameters and every later evaluation reuse one compile (the split losses: one a split size). Each
+  program is compiled ahead of its first call. `eval_parts_s` gives the seconds of each part
+  of `eval_s` (each split's loss, each set's rollouts per readout, "raw/..." the trained parameters' under
+  `ema_decay`), compiles included; `eval_compile_s` the compile seconds within them (a part that compiled
+  nothing is absent). `log` (None = silent) gets a progress line as each part starts, compiles and ends:
+  the set and readout, episodes done, the part's seconds, elapsed and ETA."""
 
   def __init__(self, env, model: Model, config: TrainConfig, eval_params, splits: dict[str, dict],
-               points_per_wall: int | None = None, val_params=None, observe_kwargs: dict | None = None):
-    self.config, self.eval_params, self.splits = config, eval_params, splits
+               points_per_wall: int | None = None, val_params=None, observe_kwargs: dict | None = None,
+               log: Callable[[str], None] | None = None):
+    self.config, self.eval_params, self.splits, self.log = config, eval_params, splits, log
     self.configs = {name: p for name, p in (("validation", val_params), ("heldout", eval_params))
                     if p is not None}
-
-    def rollouts(m: Model):
-      policy_fn = eval_lib.make_policy_fn(env, m, config.data.num_points, points_per_wall, observe_kwargs)
-      return jax.jit(lambda v, p, k: eval_lib.evaluate_rollouts(
-          env, policy_fn, v, p, k, config.data.num_steps, stacked_seeds=True))
-
-    self._rollouts = rollouts(model)
     # config.eval_twins: the same networks read out by each head that trains like this one (same loss).
     twins = heads_lib.readout_twins(config.head, **dict(config.head_options)) if config.eval_twins else {}
-    self._twin_rollouts = {n: rollouts(dataclasses.replace(model, head=h)) for n, h in twins.items()}
-    # batches of rollouts per evaluation (the head's + its twins', + the raw parameters' with ema_decay)
-    raw = int(config.ema_decay > 0)
-    self._per_set = 1 + len(self._twin_rollouts) + raw  # batches of rollouts per configuration set
+    self.readouts = (config.head, *twins)  # readout r of the rollout program: the head, then its twins
+    policy_fn = eval_lib.make_readout_policy_fn(env, model, (model.head, *twins.values()), config.data.num_points,
+                                                points_per_wall, observe_kwargs)
+    steps = config.data.num_steps
+    # final env metrics (S, C) of readout r; the per-step performance is not kept
+    self._rollouts = jax.jit(lambda v, p, k, r: eval_lib.evaluate_rollouts(
+        env, lambda v_, state, k_: policy_fn(v_, state, k_, r), v, p, k, steps, stacked_seeds=True)[0])
+    raw = int(config.ema_decay > 0)  # the raw parameters are read out by the head only
+    # batches of rollouts (one readout, one set) per evaluation: the head's + its twins', + raw's
+    self._per_set = len(self.readouts) + raw
     self.rollout_sets = self._per_set * len(self.configs) or 1  # ... in an evaluation of every set
-    self._split_loss = jitted_split_loss(model, config.eval_batch_size)
+    self._split_loss = jitted_split_loss(model, config.eval_batch_size)  # one program per split size
     self.keys = {name: evaluation_key(config, name) for name in CONFIG_SETS}
     self.key = self.keys["heldout"]
+    self._executables: dict = {}  # (function, argument types) -> its compiled program
     self.compiled = False
+
+  def _executable(self, fn, args) -> tuple[Any, float]:
+    """`fn` compiled for `args` (once per argument shapes, dtypes and placements) and the seconds this
+    call spent compiling it (0 when it was compiled before)."""
+    leaves, tree = jax.tree.flatten(args)
+    sig = (fn, tree, tuple((np.shape(x), np.result_type(x), getattr(x, "sharding", None)) for x in leaves))
+    if sig not in self._executables:
+      t = time.perf_counter()
+      self._executables[sig] = fn.lower(*args).compile()
+      return self._executables[sig], time.perf_counter() - t
+    return self._executables[sig], 0.0
+
+  def rollout_args(self, variables: dict, name: str, readout: int) -> tuple:
+    """The arguments of the rollout program for set `name` read out by `self.readouts[readout]`."""
+    return variables, self.configs[name], self.keys[name], np.int32(readout)
+
+  def rollout(self, variables: dict, name: str, readout: int = 0) -> dict:
+    """The final env metrics `(S, C)` of set `name` read out by `self.readouts[readout]`, on the host: the
+    program and arguments `__call__` runs (`variables` seed-stacked, as `{"params": ..., **model_state}`)."""
+    args = self.rollout_args(variables, name, readout)
+    return jax.device_get(self._executable(self._rollouts, args)[0](*args))
 
   def __call__(self, state: step_lib.TrainState, sets=None) -> dict:
     """The evaluation of `state`'s moving average of the parameters when it keeps one (`ema_params`), else of
@@ -98,31 +130,52 @@ class Evaluator:
       raise ValueError(f"unknown configuration sets {sorted(set(sets) - set(CONFIG_SETS))}; valid: "
                        f"{', '.join(CONFIG_SETS)}")
     sets = [n for n in CONFIG_SETS if n in self.configs and (sets is None or n in sets)]
+    num_seeds = int(jax.tree.leaves(state.params)[0].shape[0])
+    num_configs = {n: int(jax.tree.leaves(self.configs[n])[0].shape[0]) for n in sets}
+    progress = EvalProgress(self.log, num_seeds * sum(num_configs.values()) * self._per_set, t0)
     parts: dict[str, float] = {}  # seconds of each part, each ending in a device_get (compiles included)
+    compiles: dict[str, float] = {}  # ... of which compiling
+    readouts = list(self.readouts) + (["raw " + self.readouts[0]] if self._per_set > len(self.readouts) else [])
+    progress.emit(f"evaluating: split losses ({', '.join(self.splits) or 'none'}); "
+                  + (f"{progress.episodes} episodes: {' + '.join(SET_LABELS[n] for n in sets)} read out by "
+                     f"{', '.join(readouts)}" if sets else "no rollouts"))
 
-    def timed(part: str, fn: Callable[[], Any]) -> Any:
+    def timed(part: str, what: str, fn, args, episodes: int = 0):
+      """`fn(*args)` on the host, compiled first where it is new, as the part `part` (`what`, for people)."""
       t = time.perf_counter()
-      out = fn()
+      progress.start(what, episodes)
+      compiled, compile_s = self._executable(fn, args)
+      if compile_s:
+        compiles[part] = compile_s
+        progress.compiled(what, compile_s)
+      out = jax.device_get(compiled(*args))
       parts[part] = time.perf_counter() - t
+      progress.finish(what, parts[part], compile_s, episodes)
       return out
 
-    def evaluate(params, twins: bool, prefix: str = "") -> dict:
+    def evaluate(params, raw: bool) -> dict:
+      prefix = "raw/" if raw else ""
       variables = {"params": params, **state.model_state}
       res: dict[str, Any] = {}
       for name, data in self.splits.items():
-        losses = timed(f"{prefix}{name}_loss", lambda: jax.device_get(self._split_loss(variables, data)))
+        m = int(jax.tree.leaves(data)[0].shape[0])
+        losses = timed(f"{prefix}{name}_loss", f"{prefix}{name} loss ({m} samples)", self._split_loss,
+                       (variables, data))
         res[f"{name}_loss"] = np.asarray(losses["loss"]).tolist()
-      def rollout_results(fn, name, part) -> dict:  # success, performance per seed; per_config (seeds, configs)
-        final = timed(part, lambda: jax.device_get(fn(variables, self.configs[name], self.keys[name])[0]))
-        summ = eval_lib.summarize_rollouts(final)
-        return {"success": summ["success"].tolist(), "performance": summ["performance"].tolist(),
-                "per_config": eval_lib.per_config_metrics(final)}
-
       for name in sets:
-        res[name] = rollout_results(self._rollouts, name, f"{prefix}{name}")
-        if twins and self._twin_rollouts:  # same key: the same noise as the head's own rollouts
-          for twin, fn in self._twin_rollouts.items():
-            res.setdefault("twins", {}).setdefault(twin, {})[name] = rollout_results(fn, name, f"{twin}/{name}")
+        for r, readout in enumerate(self.readouts[:1] if raw else self.readouts):
+          part = f"{prefix}{name}" if r == 0 else f"{readout}/{name}"
+          what = (f"{prefix}{SET_LABELS[name]}, {readout}: {num_seeds} seed(s) x {num_configs[name]} "
+                  f"configurations, {self.config.data.num_steps} steps")
+          final = timed(part, what, self._rollouts, self.rollout_args(variables, name, r),
+                        num_seeds * num_configs[name])
+          summ = eval_lib.summarize_rollouts(final)
+          block = {"success": summ["success"].tolist(), "performance": summ["performance"].tolist(),
+                   "per_config": eval_lib.per_config_metrics(final)}  # per seed; per (seed, config)
+          if r == 0:
+            res[name] = block
+          else:  # a twin: the same networks and keys, its own readout
+            res.setdefault("twins", {}).setdefault(readout, {})[name] = block
       if "heldout" in sets:  # the top-level keys: the held-out configurations'
         res.update(res["heldout"])
         for t in res.get("twins", {}).values():
@@ -130,15 +183,63 @@ class Evaluator:
       return res
 
     ema = getattr(state, "ema_params", None)  # any object with params and model_state will do
-    out = evaluate(state.params if ema is None else ema, twins=True)
+    out = evaluate(state.params if ema is None else ema, raw=False)
     if ema is not None:
-      out["raw"] = evaluate(state.params, twins=False, prefix="raw/")
+      out["raw"] = evaluate(state.params, raw=True)
     out["eval_s"] = time.perf_counter() - t0
     out["eval_parts_s"] = parts  # "train_loss", "validation", "sfp_dense/heldout", "raw/test_loss", ...
+    out["eval_compile_s"] = compiles
     out["rollout_sets"] = self._per_set * len(sets) or 1  # batches of rollouts timed in eval_s (head's, twins', raw)
     out["first_eval_includes_compile"] = not self.compiled
     self.compiled = True
+    progress.summary(out["eval_s"])
     return out
+
+
+class EvalProgress:
+  """The progress lines of one evaluation, as `data.collect`'s: each part (a split's loss, a set's
+  rollouts) when it starts, when its compile ends and when it ends, with the episodes done of the
+  evaluation's, the part's seconds, the elapsed seconds and an ETA of the rollouts left (their episodes at
+  the run seconds per episode so far, compiles apart). `log` None: silent."""
+
+  def __init__(self, log: Callable[[str], None] | None, episodes: int, t0: float | None = None,
+               clock: Callable[[], float] = time.perf_counter):
+    self.log, self.episodes, self.done, self.clock = log, episodes, 0, clock
+    self.run_s = {"rollouts": 0.0, "split losses": 0.0}  # seconds so far, compiles apart
+    self.compile_s = 0.0
+    self.t0 = clock() if t0 is None else t0
+
+  def emit(self, text: str) -> None:
+    if self.log is not None:
+      self.log(f"[eval] {text} | elapsed {self.clock() - self.t0:.1f}s")
+
+  def eta(self) -> str:
+    """The rollouts left at the run seconds per episode so far: "?" before any has run."""
+    if self.done >= self.episodes:
+      return "0s"
+    per_episode = self.run_s["rollouts"] / self.done if self.done else 0.0
+    return f"{(self.episodes - self.done) * per_episode:.0f}s" if per_episode else "?"
+
+  def start(self, what: str, episodes: int = 0) -> None:
+    self.emit(f"{what}: rolling out {episodes} episodes ..." if episodes else f"{what} ...")
+
+  def compiled(self, what: str, seconds: float) -> None:
+    self.emit(f"{what}: compiled in {seconds:.1f}s")
+
+  def finish(self, what: str, seconds: float, compile_s: float = 0.0, episodes: int = 0) -> None:
+    """A part of `seconds` ended, `compile_s` of them compiling; `episodes` rolled out (0: a split loss)."""
+    self.compile_s += compile_s
+    self.run_s["rollouts" if episodes else "split losses"] += seconds - compile_s
+    took = f"{seconds:.1f}s" + (f" (compile {compile_s:.1f}s)" if compile_s else "")
+    if not episodes:
+      self.emit(f"{what}: done in {took}")
+      return
+    self.done += episodes
+    self.emit(f"{what}: {self.done}/{self.episodes} episodes | part {took} | ETA {self.eta()}")
+
+  def summary(self, seconds: float) -> None:
+    self.emit(f"evaluation done in {seconds:.1f}s: compiles {self.compile_s:.1f}s, split losses "
+               f"{self.run_s['split losses']:.1f}s, rollouts {self.run_s['rollouts']:.1f}s")
 
 
 @functools.lru_cache(maxsize=16)
@@ -147,15 +248,17 @@ def jitted_split_loss(model: Model, chunk: int):
 
 
 def eval_line(epoch: int, ev: dict) -> str:
+  """One evaluation record as a line: validation first, then the held-out configurations labelled a report
+  (SET_LABELS), the split losses, the seconds, each twin's and raw's rollouts."""
   f = lambda xs: " ".join(f"{x:.4g}" for x in xs)
-  label = {"validation": "validation", "heldout": "held-out"}
+  short = {"validation": "validation", "heldout": "held-out"}
 
-  def sets(block: dict) -> list[tuple[str, dict]]:  # (label, results) per configuration set rolled out
+  def sets(block: dict, label=short) -> list[tuple[str, dict]]:  # (label, results) per set rolled out
     out = [(label[n], block[n]) for n in CONFIG_SETS if n in block]
-    return out or ([("held-out", block)] if "success" in block else [])  # a record with no set keys
+    return out or ([(label["heldout"], block)] if "success" in block else [])  # a record with no set keys
 
   roll = "".join(f"{n}: success {f(r['success'])} | performance {f(r['performance'])} | "
-                 for n, r in sets(ev)) or "no rollouts (num_eval=0) | "
+                 for n, r in sets(ev, SET_LABELS)) or "no rollouts (num_eval=0) | "
   twins = "".join(f" | {n} (same networks): " + "; ".join(
       f"success {f(r['success'])}, performance {f(r['performance'])} ({s})" for s, r in sets(t))
                   for n, t in ev.get("twins", {}).items())
@@ -165,6 +268,26 @@ def eval_line(epoch: int, ev: dict) -> str:
               + f"test loss {f(r['test_loss'])}")
   return (f"eval epoch {epoch}: {roll}train loss {f(ev['train_loss'])} | test loss {f(ev['test_loss'])} | "
           f"{ev['eval_s']:.1f}s{twins}")
+
+
+def success_lines(record: dict) -> list[str]:
+  """A finished evaluation's success lines, for people: validation first, then the held-out configurations
+  labelled a report (SET_LABELS), each with its twins' readouts of the same networks. A record with no set
+  keys holds the held-out configurations' at its top level."""
+  readouts = [(record.get("head", "the head"), record),
+              *((f"{n} (same networks)", t) for n, t in record.get("twins", {}).items())]
+  lines = []
+  for name in CONFIG_SETS:
+    for i, (readout, block) in enumerate(readouts):
+      res = block.get(name, block if name == "heldout" and not set(CONFIG_SETS) & set(block) else None)
+      if not res or "success" not in res:
+        continue
+      configs = len(res["per_config"]["success"][0]) if "per_config" in res else 0
+      lead = f"  {readout}: " if i else f"{SET_LABELS[name]}: "
+      what = readout + (f", {configs} configurations" if configs else "")
+      lines.append(f"{lead}success rate {res['success']} | performance {res['performance']}"
+                   + ("" if i else f" ({what})"))
+  return lines
 
 
 def evaluate_workdir(workdir: str | os.PathLike, epoch: int | None = None,
@@ -192,7 +315,8 @@ def evaluate_workdir(workdir: str | os.PathLike, epoch: int | None = None,
   val_params = ds.val_params if rollouts and "validation" in sets else None
   splits = {name: _inputs.device_split(model, getattr(ds, name)) for name in ("train", "test")}
   result = Evaluator(env, model, config, eval_params, splits, ds.meta.get("points_per_wall"),
-                     val_params=val_params, observe_kwargs=observation.observe_kwargs_from_meta(ds.meta))(state)
+                     val_params=val_params, observe_kwargs=observation.observe_kwargs_from_meta(ds.meta),
+                     log=log)(state)
   out = {"head": config.head, "epoch": epoch, "seeds": list(config.seeds), **result,
          "hardware": hardware.describe(), "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
   name = f"eval_{epoch}.json" if split is None else f"eval_{epoch}_{split}.json"

@@ -117,7 +117,7 @@ def train_and_evaluate(config: TrainConfig, workdir: str | os.PathLike,
 
   evaluator = Evaluator(env, model, config, eval_params, {"train": train_data, "test": test_data},
                         ds.meta.get("points_per_wall"), val_params=val_params,
-                        observe_kwargs=observation.observe_kwargs_from_meta(ds.meta))
+                        observe_kwargs=observation.observe_kwargs_from_meta(ds.meta), log=log)
   # Expected evaluation cost for the time budget: the slowest evaluation recorded so far (any process),
   # scaled to this evaluator's number of rollout batches (eval_twins may have changed since it was timed;
   # an overestimate, as the split losses in eval_s do not scale).
