@@ -4,7 +4,11 @@ plumbing (ops.farthest_point_sample, PointNet2Config.fps_impl); its CUDA lowerin
 and the GPU check script's CPU smoke run.
 
 Random clouds have no near-equidistant pairs, so every rounding order of the squared distances gives
-the same indices there; exact duplicates are exact ties under any rounding (lowest index wins)."""
+the same indices there; exact duplicates are exact ties under any rounding (lowest index wins).
+
+No bf16 option: the kernel and the XLA loop take float32 points (`farthest_point_sample` casts them) and
+compute float32 squared distances, and their output is integer indices, so there is no bf16 case to compare.
+Every test here runs in the default test run."""
 
 import json
 

@@ -4,6 +4,13 @@ gradient; ties; other kernel configurations (split / unsplit last-layer gradient
 hoisted weights, program counts); bf16 dot operands; the shared-memory footprint model; the network
 with fused=True; and the Pallas -> Triton lowering for CUDA.
 
+Coverage in the default run: every kernel (fwd, the main bwd, wgrad, and all three with the first layer on
+chip) against the XLA reference in float32 and with bf16 dot operands (test_kernel_configs_agree: each
+KernelConfig knob in both dtypes; test_first_layer_on_chip_bf16; test_bf16_dots at SA1 widths), and the
+network with both local SA levels fused (test_network_fused_equals_unfused_tiny, SA1's first layer on chip and
+not); the "small" preset's network is the slow test_network_fused_equals_unfused. The network has no bf16 option
+on the fused path (dtype "bfloat16" uses the unfused layers; dot_dtype is a kernel option only).
+
 Tolerances. All float32 paths compute the same float32 expressions, in different orders: the
 unfused and XLA paths let XLA fuse / reassociate the LayerNorm sums and matmuls, the kernels sum per
 tile and accumulate the parameter gradients per program before a final sum. Each result is a short
@@ -12,7 +19,9 @@ chain (2 layers) of O(C)-term float32 sums, so the error is a few ulps of the la
 at these sizes), i.e. far below any real bug (a wrong term is O(1) relative).
 bf16 dot operands (dot_dtype="bfloat16"), SA1 widths, G = 4 (test_bf16_dots): the kernels match the
 XLA reference with the same operand rounding to <= 3.5e-3 max-rel (measured; bound 1e-2: values
-near a bf16 rounding boundary round differently after float32 reassociation). Against float32 the
+near a bf16 rounding boundary round differently after float32 reassociation, and one bf16 ulp is
+2^-8 = 3.9e-3 relative); at widths (16, 16, 32), G = 13, every KernelConfig of test_kernel_configs_agree
+<= 5.8e-3 (dh0; 1.5 bf16 ulps), the first layer on chip (G = 10) <= 5.3e-3, same bound. Against float32 the
 forward output differs by 3.9e-3 max-rel (bound 1e-2), the gradients by 5e-2 .. 2.6e-1 max-rel
 (bound 0.5) and 3.7e-2 .. 7.6e-2 relative L2 (bound 0.1): the recomputed pre-activations flip ReLU
 masks (and near-tied argmaxes), which LayerNorm's backward spreads over the row; the bf16 XLA
@@ -214,19 +223,46 @@ _CONFIGS = (
 )
 
 
-@pytest.mark.slow
-def test_kernel_configs_agree():
+@pytest.mark.parametrize("dot_dtype", ["float32", "bfloat16"])
+@pytest.mark.parametrize("kc", _CONFIGS, ids=[f"config{i}" for i in range(len(_CONFIGS))])
+def test_kernel_configs_agree(kc, dot_dtype):
+  # float32: each config's kernels == the XLA reference to RTOL. bfloat16: the same config with bf16 dot
+  # operands == the XLA reference with the same operand rounding (impl="xla" honours dot_dtype), every
+  # array to BF16_SAME_RTOL max-rel (module docstring).
   widths = (16, 16, 32)
+  kc = kc.replace(dot_dtype=dot_dtype)
   h0, norms, denses, cot = _problem(13, 8, widths, seed=4)
-  base = _value_and_grads(lambda h, n, d: fm.grouped_mlp_max(h, n, d, impl="xla"),
-                          h0, norms, denses, cot)
-  for kc in _CONFIGS:
-    got = _value_and_grads(
-        jax.jit(lambda h, n, d, kc=kc: fm.grouped_mlp_max(h, n, d, impl="interpret",
-                                                          kernel_config=kc)),
-        h0, norms, denses, cot)
-    for name, a, b in zip(_names(2), jax.tree.leaves(got), jax.tree.leaves(base)):
+  base = _value_and_grads(
+      jax.jit(lambda h, n, d: fm.grouped_mlp_max(h, n, d, impl="xla",
+                                                 kernel_config=None if dot_dtype == "float32" else kc)),
+      h0, norms, denses, cot)
+  got = _value_and_grads(
+      jax.jit(lambda h, n, d: fm.grouped_mlp_max(h, n, d, impl="interpret", kernel_config=kc)),
+      h0, norms, denses, cot)
+  for name, a, b in zip(_names(2), jax.tree.leaves(got), jax.tree.leaves(base)):
+    if dot_dtype == "float32":
       _close(a, b, f"{name} {kc}")
+    else:
+      assert _rel_err(a, b) <= BF16_SAME_RTOL, (name, _rel_err(a, b), kc)
+
+
+def test_first_layer_on_chip_bf16():
+  # The first Dense on chip with bf16 dot operands (x @ W0 rounded too) == the XLA reference with the same
+  # rounding, output and the gradients of W0, b0 and every other parameter, to BF16_SAME_RTOL max-rel.
+  widths, g, k, cx = (16, 16, 32), 10, 8, 6
+  x, w0, b0, norms, denses, cot = _first_problem(g, k, widths, cx, seed=8)
+  kc = fm.default_kernel_config(widths, k).replace(dot_dtype="bfloat16")
+  res = {}
+  for impl in ("xla", "interpret"):
+    fn = jax.jit(lambda w0, b0, n, d, impl=impl: fm.grouped_mlp_max(
+        x, n, d, first=(w0, b0), impl=impl, kernel_config=kc))
+    out, vjp = jax.vjp(fn, w0, b0, norms, denses)
+    res[impl] = [out] + jax.tree.leaves(vjp(cot))
+  names = ["out", "dW0", "db0"] + _names(len(norms))[2:]
+  for name, a, b in zip(names, res["interpret"], res["xla"]):
+    assert _rel_err(a, b) <= BF16_SAME_RTOL, (name, _rel_err(a, b))
+  f32 = jax.jit(lambda: fm.grouped_mlp_max(x, norms, denses, first=(w0, b0), impl="xla"))()
+  assert _rel_err(res["interpret"][0], f32) >= 1e-4   # the option really rounds the dots
 
 
 def test_bf16_dots():
@@ -303,40 +339,49 @@ def test_sweep_candidates():
 
 # ----------------------------------------------------------------------------- network level
 
-def _net_batch(b=2, n=64, seed=0):
+def _net_batch(b=2, n=64, seed=0, masked=20):
   rng = np.random.default_rng(seed)
   pts = rng.uniform(-0.25, 0.25, size=(b, n, 3)).astype(np.float32)
   feats = np.eye(3, dtype=np.float32)[rng.integers(0, 3, size=(b, n))]
   mask = np.ones((b, n), bool)
-  mask[1, rng.permutation(n)[:20]] = False
+  mask[1, rng.permutation(n)[:masked]] = False
   return jnp.asarray(pts), jnp.asarray(feats), jnp.asarray(mask)
 
 
-@pytest.mark.slow
-def test_network_fused_equals_unfused():
-  # fused=True with the Pallas kernels interpreted (the CPU's "auto" runs the XLA reference,
-  # covered above) against fused=False: same params, output and parameter gradients.
+# The network at the smallest sizes that still fuse both local SA levels on the Pallas path (K and widths
+# powers of two): SA1 with its first layer on chip or not (3 input channels < 16), SA2 with the projected
+# features gathered (its input has as many channels as its first layer).
+TINY_NET = pointnet2.PointNet2Config(
+    sa1=pointnet2.SetAbstractionConfig(0.5, 0.2, 8, (16, 16, 32)),
+    sa2=pointnet2.SetAbstractionConfig(0.25, 0.4, 8, (32, 32, 32)),
+    global_mlp=(32, 64), fp3_mlp=(32,), fp2_mlp=(32,), fp1_mlp=(16, 16), head_mlp=(16,))
+
+
+def _check_network_fused_equals_unfused(cfg, b, n, masked, out_dim=6):
+  """fused=True with the Pallas kernels interpreted (the CPU's "auto" runs the XLA reference, covered
+  above) against fused=False: same params, output and parameter gradients."""
   impl = "interpret"
-  cfg = pointnet2.PRESETS["small"]
-  pts, feats, mask = _net_batch()
+  pts, feats, mask = _net_batch(b, n, masked=masked)
   idx = jax.jit(jax.vmap(lambda p, m: pointnet2.precompute_indices(p, m, cfg)))(pts, mask)
-  nets = {f: pointnet2.PointNet2Seg(cfg.replace(fused=f, fused_impl=impl), out_dim=6)
+  nets = {f: pointnet2.PointNet2Seg(cfg.replace(fused=f, fused_impl=impl), out_dim=out_dim)
           for f in (False, True)}
+  assert all(pointnet2._use_fused(sa, cfg.norm, jnp.float32, True, impl) for sa in (cfg.sa1, cfg.sa2)) or \
+      cfg.sa2.mlp[-1] > fm.MAX_NETWORK_WIDTH
   # (init does not depend on impl: check the fused tree with the cheaper XLA path.)
   init_nets = {False: nets[False], True: pointnet2.PointNet2Seg(cfg.replace(fused=True,
-                                                                            fused_impl="xla"), 6)}
+                                                                            fused_impl="xla"), out_dim)}
   params = {f: jax.jit(net.init)({"params": jax.random.key(0)}, pts, feats, mask, indices=idx)
             for f, net in init_nets.items()}
   # Same parameter tree and identical initial values (checkpoints load either way).
   assert jax.tree.structure(params[True]) == jax.tree.structure(params[False])
-  for a, b in zip(jax.tree.leaves(params[True]), jax.tree.leaves(params[False])):
-    np.testing.assert_array_equal(a, b)
+  for a, b_ in zip(jax.tree.leaves(params[True]), jax.tree.leaves(params[False])):
+    np.testing.assert_array_equal(a, b_)
   # Perturb every parameter so LayerNorm scales/biases are not trivially 1/0.
   leaves, tree = jax.tree.flatten(params[False])
   keys = jax.random.split(jax.random.key(1), len(leaves))
   p = jax.tree.unflatten(tree, [x + 0.1 * jax.random.normal(k_, x.shape) for x, k_ in
                                 zip(leaves, keys)])
-  target = jax.random.normal(jax.random.key(2), (2, 64, 6))
+  target = jax.random.normal(jax.random.key(2), (b, n, out_dim))
 
   def loss(p, net):
     out = net.apply(p, pts, feats, mask, indices=idx)
@@ -350,8 +395,21 @@ def test_network_fused_equals_unfused():
   _close(l1, l0, "loss")
   flat1 = jax.tree_util.tree_flatten_with_path(g1)[0]
   flat0 = jax.tree.leaves(g0)
-  for (path, a), b in zip(flat1, flat0):
-    _close(a, b, f"grad {jax.tree_util.keystr(path)}", rtol=1e-4)
+  for (path, a), b_ in zip(flat1, flat0):
+    _close(a, b_, f"grad {jax.tree_util.keystr(path)}", rtol=1e-4)
+
+
+@pytest.mark.parametrize("first_layer", [True, False])
+def test_network_fused_equals_unfused_tiny(first_layer):
+  # Both local SA levels on the interpreted kernels, SA1's first layer on chip or in XLA.
+  cfg = TINY_NET.replace(fused_first_layer=first_layer)
+  _check_network_fused_equals_unfused(cfg, b=2, n=32, masked=10)
+
+
+@pytest.mark.slow
+def test_network_fused_equals_unfused():
+  # The "small" preset (the quick preset's backbone, K = 16, SA2 64 wide) at N = 64.
+  _check_network_fused_equals_unfused(pointnet2.PRESETS["small"], b=2, n=64, masked=20)
 
 
 def test_config_validation():

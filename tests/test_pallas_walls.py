@@ -11,6 +11,9 @@ op, differs by 1.5e-8 m. The kernel's unrolled and looped forms are bitwise equa
 >= 98% of coordinates bitwise equal, untouched particles exactly equal. Three substeps of a block in a
 moving, tilting box with pallas_walls=True vs False: measured bitwise equal; asserted 1e-6 m / 1e-4 m/s
 (as kernels="interpret" vs "xla" in tests/test_pbf_pallas.py).
+
+No bf16 option: the kernel computes in the particles' dtype (float32 in the simulator), as walls.collide does, so
+there is no bf16 case to compare. Every test here runs in the default test run.
 """
 
 import dataclasses

@@ -8,6 +8,10 @@ term by term; only the sums over the K neighbour slots run in another order, so 
 ulps of the largest term: lambda 5e-11 of 1e-4 (5e-7 relative), delta p 3e-9 of 6e-3 (5e-7), XSPH 4.5e-8
 of 0.28 (1.6e-7). We assert 1e-5 relative to the largest value. Five substeps of a compressed block
 falling into a box: positions 4e-8 m apart (velocities 3e-6 m/s, of ~1 m/s): asserted 1e-6 m / 1e-4 m/s.
+
+No bf16 option: the kernels compute in float32 only (the simulator's positions and the pair terms), as the XLA
+path does, so there is no bf16 case to compare. Every kernel (search, density, correction, XSPH) and both kernel
+configurations run in the default test run.
 """
 
 import dataclasses
