@@ -11,13 +11,20 @@ redrawn, so the box sweeps, tilts and pours rather than jittering in place. Epis
 (one jitted, vmapped `env.rollout`); per episode and over every policy step it counts
 
   nan          policy steps whose state held a non-finite particle position or velocity
-  outside      the largest number of valid particles on or outside a face of the fluid domain
-               (`PBFParams.domain_lo/hi`, within EDGE = 1.1 mm: the clamp's per-particle inset and 0.1 mm): the
-               solver clamps particles into the domain, so one that reached its edge sits there, held (lost to
-               the scene)
+  outside      the largest number of valid particles that left the scene's world: beyond a face of the fluid
+               domain (`PBFParams.domain_lo/hi`), on its top face, or on one of its side faces above the
+               floor's film (z > FLOOR_FILM): water the domain's clamp stopped in flight, where the scene (like
+               SoftGym's, whose only collision plane is the ground) has no wall. "On a face": within EDGE =
+               1.1 mm of it (the clamp's per-particle inset and 0.1 mm).
   below        the largest number of valid particles below the ground's top (z < 0), i.e. lost through it
   overflow     neighbour candidates dropped by the fixed-capacity neighbour search, summed over the episode
   rejected     policy steps with a refused move (informational: random actions often hit the rules)
+  at_edge      (informational) the largest number of valid particles on a side face within the floor's film:
+               spilled water that slid along the frictionless floor to the edge of the simulated floor. On
+               SoftGym's unbounded floor it would slide on; here the clamp holds it at the edge, over 0.8 m
+               from the target box and out of the pouring box's reach (the rejection rules keep the box 5 cm
+               inside the domain and above the ground), so no metric of the task changes (BUILD_NOTES
+               "Simulator": the fluid domain)
 
 and prints a table of the totals (episodes with any fault, and the sums) with the hardware, the sizes and the
 seconds (compile apart). Zero episodes with nan, outside, below or overflow is the bar. `--out` writes JSON.
@@ -43,16 +50,28 @@ FAULTS = ("nan", "outside", "below", "overflow")
 # m: a particle this close to a face of the fluid domain is held there by the solver's clamp (whose per-particle
 # inset, sim.pbf.DOMAIN_INSET, is below 1 mm)
 EDGE = pbf_lib.DOMAIN_INSET + 1e-4
+# m above the ground: the floor's film at a side face of the domain, three rest distances (a puddle three
+# particles deep against the edge; water resting on the ground sits one collision radius, 9 mm, up). A particle
+# on a side face above it met the face in flight.
+FLOOR_FILM = 3 * pbf_lib.PBFParams().rest_distance
 
 
 def state_faults(state, lo, hi):
-  """(any non-finite position or velocity, particles on or outside a face of [lo, hi], particles below z = 0),
-  as () int32 arrays, counting valid particles only."""
+  """(any non-finite position or velocity, particles that left the world, particles below z = 0, particles at
+  the floor's edge) of one state, as () int32 arrays, counting valid particles only. Left the world: beyond a
+  face of [lo, hi], on its top face, or on a side (x or y) face above FLOOR_FILM; at the floor's edge: on a
+  side face at most FLOOR_FILM above the ground (see the module docstring)."""
   pos, vel, valid = state.fluid.pos, state.fluid.vel, state.fluid.valid
   finite = jnp.all(jnp.isfinite(pos) & jnp.isfinite(vel), axis=-1) | ~valid
-  out = valid & ~jnp.all((pos > lo + EDGE) & (pos < hi - EDGE), axis=-1)
+  beyond = jnp.any((pos < lo) | (pos > hi), axis=-1)
+  top = pos[:, 2] >= hi[2] - EDGE
+  side = jnp.any((pos[:, :2] <= lo[:2] + EDGE) | (pos[:, :2] >= hi[:2] - EDGE), axis=-1)
+  film = pos[:, 2] <= FLOOR_FILM
+  out = valid & (beyond | top | (side & ~film))
+  edge = valid & side & film & ~beyond & ~top
   below = valid & (pos[:, 2] < 0.0)
-  return (~jnp.all(finite)).astype(jnp.int32), jnp.sum(out, dtype=jnp.int32), jnp.sum(below, dtype=jnp.int32)
+  return ((~jnp.all(finite)).astype(jnp.int32), jnp.sum(out, dtype=jnp.int32), jnp.sum(below, dtype=jnp.int32),
+          jnp.sum(edge, dtype=jnp.int32))
 
 
 def random_rollout(env, key, steps: int, hold: int, probe):
@@ -92,10 +111,10 @@ def make_episode(env, steps: int, hold: int, domain=None):
     return (*faults(st), m["overflow"], m["rejected"], m["performance"])
 
   def episode(key):
-    state0, state, (n, o, b, overflow, rejected, perf) = random_rollout(env, key, steps, hold, probe)
-    n0, o0, b0 = faults(state0)  # after the settle steps of reset
+    state0, state, (n, o, b, e, overflow, rejected, perf) = random_rollout(env, key, steps, hold, probe)
+    n0, o0, b0, e0 = faults(state0)  # after the settle steps of reset
     return {"nan": n0 + jnp.sum(n), "outside": jnp.maximum(o0, jnp.max(o)), "below": jnp.maximum(b0, jnp.max(b)),
-            "overflow": jnp.sum(overflow),
+            "overflow": jnp.sum(overflow), "at_edge": jnp.maximum(e0, jnp.max(e)),
             "rejected": jnp.sum(rejected > 0), "performance": perf[-1], "num_water": state.params.num_water}
 
   return episode
@@ -122,7 +141,7 @@ def run(env, episodes: int, batch: int, steps: int, hold: int, seed: int, log=pr
   t0 = time.perf_counter()
   compiled = fn.lower(keys_of(0)).compile()
   compile_s = time.perf_counter() - t0
-  per_ep = {k: [] for k in (*FAULTS, "rejected", "performance", "num_water")}
+  per_ep = {k: [] for k in (*FAULTS, "at_edge", "rejected", "performance", "num_water")}
   t0 = time.perf_counter()
   done = 0
   while done < episodes:
@@ -144,6 +163,7 @@ def run(env, episodes: int, batch: int, steps: int, hold: int, seed: int, log=pr
       "env_steps_per_s": round(episodes * steps / run_s, 1),
       "mean_final_performance": float(per_ep["performance"].mean()),
       "episodes_with_rejection": int((per_ep["rejected"] > 0).sum()),
+      "episodes_with_at_edge": int((per_ep["at_edge"] > 0).sum()), "max_at_edge": int(per_ep["at_edge"].max()),
       "device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(),
       "jax": jax.__version__, "host": platform.processor() or platform.machine(),
   }
@@ -161,7 +181,8 @@ def render(res: dict) -> str:
           f"{res['num_particles']} particle slots (mean {res['mean_water']:.0f} water), batch {res['batch']}, "
           f"{res['device']} ({res['backend']}, jax {res['jax']}): compile {res['compile_s']} s, run "
           f"{res['run_s']} s ({res['episodes_per_s']} episodes/s); "
-          f"{res['episodes_with_rejection']} episodes had a refused move")
+          f"{res['episodes_with_rejection']} episodes had a refused move; {res['episodes_with_at_edge']} had "
+          f"spilled water at the floor's edge (informational, at most {res['max_at_edge']} particles)")
   return "\n".join([head, "", "| fault | episodes with it | total (nan, overflow: sum; outside, below: max) |",
                     "|---|---|---|", *rows, "",
                     *[f"episodes with {k}: {v}" for k, v in res.get("faulty_episodes", {}).items() if v],

@@ -19,16 +19,25 @@ def _recount(env, key, steps, hold, lo, hi):
   state = env.reset(k_params)
   step = jax.jit(env.step)
   action = jnp.zeros(6, jnp.float32)
-  counts = {"nan": 0, "outside": 0, "below": 0, "overflow": 0, "rejected": 0}
+  counts = {"nan": 0, "outside": 0, "below": 0, "overflow": 0, "rejected": 0, "at_edge": 0}
+  per = {"outside": 0, "at_edge": 0}
 
   def count(st):
     pos, vel, valid = (np.asarray(a, np.float64) for a in (st.fluid.pos, st.fluid.vel, st.fluid.valid))
     valid = valid.astype(bool)
     finite = np.all(np.isfinite(pos) & np.isfinite(vel), axis=-1) | ~valid
     counts["nan"] += int(not finite.all())
-    e = robustness.EDGE
-    outside = valid & ~np.all((pos > lo + e) & (pos < hi - e), axis=-1)
-    counts["outside"] = max(counts["outside"], int(outside.sum()))
+    e, film = robustness.EDGE, robustness.FLOOR_FILM
+    for i in np.flatnonzero(valid):  # particle by particle, as the docstring words it
+      x = pos[i]
+      beyond = any(x[d] < lo[d] or x[d] > hi[d] for d in range(3))
+      top = x[2] >= hi[2] - e
+      side = any(x[d] <= lo[d] + e or x[d] >= hi[d] - e for d in range(2))
+      per["outside"] += int(beyond or top or (side and x[2] > film))
+      per["at_edge"] += int(side and x[2] <= film and not beyond and not top)
+    for k in ("outside", "at_edge"):
+      counts[k] = max(counts[k], per.pop(k))
+      per[k] = 0
     counts["below"] = max(counts["below"], int((valid & (pos[:, 2] < 0)).sum()))
 
   count(state)
@@ -94,3 +103,31 @@ def test_a_particle_held_on_a_face_of_the_domain_counts_as_outside():
   assert [int(v) for v in robustness.state_faults(near, lo, hi)] == [0, 0, 0]
   bad = state.replace(fluid=state.fluid.replace(vel=state.fluid.vel.at[i, 2].set(jnp.nan)))
   assert int(robustness.state_faults(bad, lo, hi)[0]) == 1
+
+
+def test_state_faults_classify_placed_particles():
+  # One particle in each class of the module docstring, placed by hand in the default fluid domain.
+  class Fluid:  # the fields state_faults reads
+    pass
+
+  lo, hi = jnp.array([-1.0, -1.0, -0.05]), jnp.array([2.5, 1.0, 2.0])
+  e, film = robustness.EDGE, robustness.FLOOR_FILM
+  pos = np.array([
+      [0.3, 0.0, 0.2],                 # inside: nothing
+      [-1.5, 0.0, 0.1],                # beyond the -x face: outside
+      [0.0, 1.5, 0.0],                 # beyond the +y face at floor height: outside, not at the edge
+      [0.2, 0.1, 2.0 - e / 2],         # on the top face: outside
+      [0.5, 1.0 - e / 2, 0.3],         # on the +y face, 0.3 m up (stopped in flight): outside
+      [-1.0 + e / 2, 0.2, film / 2],   # on the -x face in the floor's film: at the edge
+      [0.4, -1.0 + e / 2, film + 1e-3],  # on the -y face just above the film: outside
+      [0.1, 0.1, -0.01],               # below the ground
+      [0.5, 1.0, 1.0],                 # on a face but not a valid slot: ignored
+      [np.nan, 0.0, 0.5],              # non-finite
+  ], np.float32)
+  valid = np.ones(len(pos), bool)
+  valid[8] = False
+  fluid = Fluid()
+  fluid.pos, fluid.vel, fluid.valid = jnp.asarray(pos), jnp.zeros_like(jnp.asarray(pos)), jnp.asarray(valid)
+  state = type("S", (), {"fluid": fluid})()
+  nan, outside, below, at_edge = (int(v) for v in robustness.state_faults(state, lo, hi))
+  assert (nan, outside, below, at_edge) == (1, 5, 1, 1)

@@ -91,6 +91,11 @@ class PBFParams:
   # loop). Opt-in until measured on a GPU.
   pallas_walls: bool = False
   gradient: str = "all"              # GRADIENTS: what reverse mode differentiates through
+  # The fluid domain (m): the neighbour grid's extent, particles clamped into it. SoftGym's scene collides with the
+  # ground plane only, so spilled water slides on without bound; here the side faces are the simulated floor's
+  # edge, where such water is held, over 0.8 m from the target box and out of the pouring box's reach (the move
+  # rules keep the box 5 cm inside): no task metric changes. Water meeting a side face above the floor's film,
+  # or the top face, is a fault (benchmarks.robustness, BUILD_NOTES "Simulator").
   domain_lo: tuple[float, float, float] = (-1.0, -1.0, -0.05)
   domain_hi: tuple[float, float, float] = (2.5, 1.0, 2.0)
 
