@@ -28,6 +28,8 @@ masks (and near-tied argmaxes), which LayerNorm's backward spreads over the row;
 reference shows the same errors, so they belong to bf16, not to the kernels.
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -357,9 +359,10 @@ TINY_NET = pointnet2.PointNet2Config(
     global_mlp=(32, 64), fp3_mlp=(32,), fp2_mlp=(32,), fp1_mlp=(16, 16), head_mlp=(16,))
 
 
-def _check_network_fused_equals_unfused(cfg, b, n, masked, out_dim=6):
+def _check_network_fused_equals_unfused(cfg, b, n, masked, out_dim=6, init_values=True):
   """fused=True with the Pallas kernels interpreted (the CPU's "auto" runs the XLA reference, covered
-  above) against fused=False: same params, output and parameter gradients."""
+  above) against fused=False: same params, output and parameter gradients. `init_values`: also the same
+  initial values (else the same parameter tree, from jax.eval_shape: one compile fewer)."""
   impl = "interpret"
   pts, feats, mask = _net_batch(b, n, masked=masked)
   idx = jax.jit(jax.vmap(lambda p, m: pointnet2.precompute_indices(p, m, cfg)))(pts, mask)
@@ -370,18 +373,22 @@ def _check_network_fused_equals_unfused(cfg, b, n, masked, out_dim=6):
   # (init does not depend on impl: check the fused tree with the cheaper XLA path.)
   init_nets = {False: nets[False], True: pointnet2.PointNet2Seg(cfg.replace(fused=True,
                                                                             fused_impl="xla"), out_dim)}
-  params = {f: jax.jit(net.init)({"params": jax.random.key(0)}, pts, feats, mask, indices=idx)
-            for f, net in init_nets.items()}
+  init = lambda net, **kw: (jax.jit(net.init) if init_values else functools.partial(jax.eval_shape, net.init))(
+      {"params": jax.random.key(0)}, pts, feats, mask, indices=idx)
+  params = {False: jax.jit(init_nets[False].init)({"params": jax.random.key(0)}, pts, feats, mask, indices=idx),
+            True: init(init_nets[True])}
   # Same parameter tree and identical initial values (checkpoints load either way).
   assert jax.tree.structure(params[True]) == jax.tree.structure(params[False])
   for a, b_ in zip(jax.tree.leaves(params[True]), jax.tree.leaves(params[False])):
-    np.testing.assert_array_equal(a, b_)
+    if init_values:
+      np.testing.assert_array_equal(a, b_)
+    else:
+      assert a.shape == b_.shape and a.dtype == b_.dtype
   # Perturb every parameter so LayerNorm scales/biases are not trivially 1/0.
-  leaves, tree = jax.tree.flatten(params[False])
-  keys = jax.random.split(jax.random.key(1), len(leaves))
-  p = jax.tree.unflatten(tree, [x + 0.1 * jax.random.normal(k_, x.shape) for x, k_ in
-                                zip(leaves, keys)])
-  target = jax.random.normal(jax.random.key(2), (b, n, out_dim))
+  # (NumPy draws: an eager jax.random call per parameter shape would compile one program each.)
+  rng = np.random.default_rng(1)
+  p = jax.tree.map(lambda x: jnp.asarray(x + 0.1 * rng.normal(size=x.shape), jnp.float32), params[False])
+  target = jnp.asarray(rng.normal(size=(b, n, out_dim)), jnp.float32)
 
   def loss(p, net):
     out = net.apply(p, pts, feats, mask, indices=idx)
@@ -403,7 +410,7 @@ def _check_network_fused_equals_unfused(cfg, b, n, masked, out_dim=6):
 def test_network_fused_equals_unfused_tiny(first_layer):
   # Both local SA levels on the interpreted kernels, SA1's first layer on chip or in XLA.
   cfg = TINY_NET.replace(fused_first_layer=first_layer)
-  _check_network_fused_equals_unfused(cfg, b=2, n=32, masked=10)
+  _check_network_fused_equals_unfused(cfg, b=2, n=32, masked=10, init_values=False)
 
 
 @pytest.mark.slow
