@@ -4,7 +4,7 @@ r"""Numerics check: the fast training path (fused Pallas SA kernels, Pallas FPS)
   python -m benchmarks.numerics_check --preset=test --updates=240 --set data.num_demos=8 --set data.num_test_demos=2 \
       --set data.num_steps=4 --set backbone_overrides.fps_start=random --out=results/bench/numerics/cpu_test_preset
 
-Issue 40's "same learning": a faster path may change the numerics only where the loss curve does not. This trains
+Same learning: a faster training path may change the numerics only where the loss curve does not. This trains
 one config (`--preset`, `--head` and `--set key=value` overrides, as `experiments.train`) on two paths, each with
 the trainer itself (`train.train_and_evaluate`: its jitted epoch, `lax.scan` over minibatches with the
 `num_seeds` = `--seeds` seeds vmapped, its split losses), on the same dataset:
