@@ -11,23 +11,27 @@ redrawn, so the box sweeps, tilts and pours rather than jittering in place. Epis
 (one jitted, vmapped `env.rollout`); per episode and over every policy step it counts
 
   nan          policy steps whose state held a non-finite particle position or velocity
-  outside      the largest number of valid particles that left the scene's world: beyond a face of the fluid
-               domain (`PBFParams.domain_lo/hi`), on its top face, or on one of its side faces above the
-               floor's film (z > FLOOR_FILM): water the domain's clamp stopped in flight, where the scene (like
-               SoftGym's, whose only collision plane is the ground) has no wall. "On a face": within EDGE =
-               1.1 mm of it (the clamp's per-particle inset and 0.1 mm).
+  outside      the largest number of valid particles that left the world: beyond a face of the fluid domain
+               (`PBFParams.domain_lo/hi`) or on its top face, from where water falls back onto the scene
+  returned     the largest number of valid particles counted in the target or the pouring box after they met a
+               side face of the domain: the only way the side faces, a wall the scene does not have (SoftGym
+               collides with the ground plane only), could change a metric of the task
   below        the largest number of valid particles below the ground's top (z < 0), i.e. lost through it
   overflow     neighbour candidates dropped by the fixed-capacity neighbour search, summed over the episode
   rejected     policy steps with a refused move (informational: random actions often hit the rules)
-  at_edge      (informational) the largest number of valid particles on a side face within the floor's film:
-               spilled water that slid along the frictionless floor to the edge of the simulated floor. On
-               SoftGym's unbounded floor it would slide on; here the clamp holds it at the edge, over 0.8 m
-               from the target box and out of the pouring box's reach (the rejection rules keep the box 5 cm
-               inside the domain and above the ground), so no metric of the task changes (BUILD_NOTES
-               "Simulator": the fluid domain)
+  at_edge      (informational) the largest number of valid particles on a side face within the floor's film
+               (z <= FLOOR_FILM): spilled water that slid along the frictionless floor to the simulated floor's
+               edge, where the clamp holds it (on SoftGym's unbounded floor it would slide on)
+  wall_hits    (informational) the largest number of valid particles on a side face above the film: water
+               flung into the face and stopped there in flight (it would fly on in SoftGym)
+
+"On a face": within EDGE = 1.1 mm of it (the clamp's per-particle inset and 0.1 mm). The side faces lie over
+0.8 m from the target box, and the move rules keep the pouring box 5 cm inside them and above the ground, so
+water held there stays outside both boxes unless something carries it back in, which `returned` counts
+(BUILD_NOTES "Simulator": the fluid domain).
 
 and prints a table of the totals (episodes with any fault, and the sums) with the hardware, the sizes and the
-seconds (compile apart). Zero episodes with nan, outside, below or overflow is the bar. `--out` writes JSON.
+seconds (compile apart). Zero episodes with nan, outside, returned, below or overflow is the bar. `--out` writes JSON.
 """
 
 from __future__ import annotations
@@ -46,7 +50,8 @@ from dense6d_jax import overrides
 from dense6d_jax.sim import pbf as pbf_lib
 from experiments import cli
 
-FAULTS = ("nan", "outside", "below", "overflow")
+FAULTS = ("nan", "outside", "returned", "below", "overflow")
+INFO = ("at_edge", "wall_hits")
 # m: a particle this close to a face of the fluid domain is held there by the solver's clamp (whose per-particle
 # inset, sim.pbf.DOMAIN_INSET, is below 1 mm)
 EDGE = pbf_lib.DOMAIN_INSET + 1e-4
@@ -56,42 +61,58 @@ EDGE = pbf_lib.DOMAIN_INSET + 1e-4
 FLOOR_FILM = 3 * pbf_lib.PBFParams().rest_distance
 
 
-def state_faults(state, lo, hi):
-  """(any non-finite position or velocity, particles that left the world, particles below z = 0, particles at
-  the floor's edge) of one state, as () int32 arrays, counting valid particles only. Left the world: beyond a
-  face of [lo, hi], on its top face, or on a side (x or y) face above FLOOR_FILM; at the floor's edge: on a
-  side face at most FLOOR_FILM above the ground (see the module docstring)."""
-  pos, vel, valid = state.fluid.pos, state.fluid.vel, state.fluid.valid
-  finite = jnp.all(jnp.isfinite(pos) & jnp.isfinite(vel), axis=-1) | ~valid
+def face_masks(state, lo, hi):
+  """Per valid particle (P,) bool: (beyond a face of [lo, hi] or on its top face, on a side (x or y) face)."""
+  pos, valid = state.fluid.pos, state.fluid.valid
   beyond = jnp.any((pos < lo) | (pos > hi), axis=-1)
   top = pos[:, 2] >= hi[2] - EDGE
   side = jnp.any((pos[:, :2] <= lo[:2] + EDGE) | (pos[:, :2] >= hi[:2] - EDGE), axis=-1)
+  return valid & (beyond | top), valid & side & ~beyond & ~top
+
+
+def state_faults(state, lo, hi):
+  """(any non-finite position or velocity, particles that left the world, particles below z = 0, particles on a
+  side face within the floor's film, particles on a side face above it) of one state, as () int32 arrays,
+  counting valid particles only (see the module docstring)."""
+  pos, vel, valid = state.fluid.pos, state.fluid.vel, state.fluid.valid
+  finite = jnp.all(jnp.isfinite(pos) & jnp.isfinite(vel), axis=-1) | ~valid
+  out, side = face_masks(state, lo, hi)
   film = pos[:, 2] <= FLOOR_FILM
-  out = valid & (beyond | top | (side & ~film))
-  edge = valid & side & film & ~beyond & ~top
   below = valid & (pos[:, 2] < 0.0)
-  return ((~jnp.all(finite)).astype(jnp.int32), jnp.sum(out, dtype=jnp.int32), jnp.sum(below, dtype=jnp.int32),
-          jnp.sum(edge, dtype=jnp.int32))
+  count = lambda m: jnp.sum(m, dtype=jnp.int32)
+  return ((~jnp.all(finite)).astype(jnp.int32), count(out), count(below), count(side & film),
+          count(side & ~film))
 
 
-def random_rollout(env, key, steps: int, hold: int, probe):
+def returned_count(env, state, touched):
+  """Valid particles in the target or the pouring box (`env.water_in_boxes`) among those `touched` (P,) bool."""
+  in_target, in_tool = env.water_in_boxes(state)
+  return jnp.sum(state.fluid.valid & touched & (in_target | in_tool), dtype=jnp.int32)
+
+
+def random_rollout(env, key, steps: int, hold: int, probe, probe_init=None):
   """Episode ``key``: reset from sampled params, then `steps` policy steps of uniform random actions over the
   action box, each held `hold` steps. Returns (reset state, final state, ``probe(state)`` after every step, stacked
-  over steps). Episode i of `run` is this with key fold_in(PRNGKey(seed), i)."""
+  over steps). Episode i of `run` is this with key fold_in(PRNGKey(seed), i). With ``probe_init(reset state)``,
+  the probe carries a state of its own: ``probe(state, carry) -> (out, carry)``."""
   cfg = env.config
   bound = jnp.asarray([cfg.translation_bound] * 3 + [cfg.rotation_bound] * 3, jnp.float32) * cfg.action_repeat
   k_params, k_act = jax.random.split(key)
   state0 = env.reset(k_params)
 
+  carried = probe_init is not None
+
   def body(carry, t):
-    st, key, action = carry
+    st, key, action, pc = carry
     k_new, key = jax.random.split(key)
     fresh = jax.random.uniform(k_new, (6,), minval=-1.0, maxval=1.0) * bound
     action = jnp.where(t % hold == 0, fresh, action)
     st = env.step(st, action)
-    return (st, key, action), probe(st)
+    out, pc = probe(st, pc) if carried else (probe(st), pc)
+    return (st, key, action, pc), out
 
-  (state, _, _), out = jax.lax.scan(body, (state0, k_act, jnp.zeros(6, jnp.float32)), jnp.arange(steps))
+  pc0 = probe_init(state0) if carried else ()
+  (state, _, _, _), out = jax.lax.scan(body, (state0, k_act, jnp.zeros(6, jnp.float32), pc0), jnp.arange(steps))
   return state0, state, out
 
 
@@ -105,16 +126,21 @@ def make_episode(env, steps: int, hold: int, domain=None):
     domain = (pbf.domain_lo, pbf.domain_hi)
   lo, hi = jnp.asarray(domain[0], jnp.float32), jnp.asarray(domain[1], jnp.float32)
   faults = lambda state: state_faults(state, lo, hi)
+  touched_now = lambda state: face_masks(state, lo, hi)[1]
 
-  def probe(st):
+  def probe(st, touched):  # touched: (P,) particles that have met a side face so far
+    touched = touched | touched_now(st)
     m = st.metrics
-    return (*faults(st), m["overflow"], m["rejected"], m["performance"])
+    return (*faults(st), returned_count(env, st, touched), m["overflow"], m["rejected"], m["performance"]), touched
 
   def episode(key):
-    state0, state, (n, o, b, e, overflow, rejected, perf) = random_rollout(env, key, steps, hold, probe)
-    n0, o0, b0, e0 = faults(state0)  # after the settle steps of reset
-    return {"nan": n0 + jnp.sum(n), "outside": jnp.maximum(o0, jnp.max(o)), "below": jnp.maximum(b0, jnp.max(b)),
-            "overflow": jnp.sum(overflow), "at_edge": jnp.maximum(e0, jnp.max(e)),
+    state0, state, (n, o, b, e, w, r, overflow, rejected, perf) = random_rollout(
+        env, key, steps, hold, probe, touched_now)
+    n0, o0, b0, e0, w0 = faults(state0)  # after the settle steps of reset
+    r0 = returned_count(env, state0, touched_now(state0))
+    mx = lambda a0, a: jnp.maximum(a0, jnp.max(a))
+    return {"nan": n0 + jnp.sum(n), "outside": mx(o0, o), "returned": mx(r0, r), "below": mx(b0, b),
+            "overflow": jnp.sum(overflow), "at_edge": mx(e0, e), "wall_hits": mx(w0, w),
             "rejected": jnp.sum(rejected > 0), "performance": perf[-1], "num_water": state.params.num_water}
 
   return episode
@@ -141,7 +167,7 @@ def run(env, episodes: int, batch: int, steps: int, hold: int, seed: int, log=pr
   t0 = time.perf_counter()
   compiled = fn.lower(keys_of(0)).compile()
   compile_s = time.perf_counter() - t0
-  per_ep = {k: [] for k in (*FAULTS, "at_edge", "rejected", "performance", "num_water")}
+  per_ep = {k: [] for k in (*FAULTS, *INFO, "rejected", "performance", "num_water")}
   t0 = time.perf_counter()
   done = 0
   while done < episodes:
@@ -163,7 +189,8 @@ def run(env, episodes: int, batch: int, steps: int, hold: int, seed: int, log=pr
       "env_steps_per_s": round(episodes * steps / run_s, 1),
       "mean_final_performance": float(per_ep["performance"].mean()),
       "episodes_with_rejection": int((per_ep["rejected"] > 0).sum()),
-      "episodes_with_at_edge": int((per_ep["at_edge"] > 0).sum()), "max_at_edge": int(per_ep["at_edge"].max()),
+      **{f"episodes_with_{k}": int((per_ep[k] > 0).sum()) for k in INFO},
+      **{f"max_{k}": int(per_ep[k].max()) for k in INFO},
       "device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(),
       "jax": jax.__version__, "host": platform.processor() or platform.machine(),
   }
@@ -181,9 +208,11 @@ def render(res: dict) -> str:
           f"{res['num_particles']} particle slots (mean {res['mean_water']:.0f} water), batch {res['batch']}, "
           f"{res['device']} ({res['backend']}, jax {res['jax']}): compile {res['compile_s']} s, run "
           f"{res['run_s']} s ({res['episodes_per_s']} episodes/s); "
-          f"{res['episodes_with_rejection']} episodes had a refused move; {res['episodes_with_at_edge']} had "
-          f"spilled water at the floor's edge (informational, at most {res['max_at_edge']} particles)")
-  return "\n".join([head, "", "| fault | episodes with it | total (nan, overflow: sum; outside, below: max) |",
+          f"{res['episodes_with_rejection']} episodes had a refused move; informational: "
+          f"{res['episodes_with_at_edge']} had spilled water at the floor's edge (at most {res['max_at_edge']} "
+          f"particles), {res['episodes_with_wall_hits']} water stopped by a side face in flight (at most "
+          f"{res['max_wall_hits']})")
+  return "\n".join([head, "", "| fault | episodes with it | total (nan, overflow: sum; outside, returned, below: max) |",
                     "|---|---|---|", *rows, "",
                     *[f"episodes with {k}: {v}" for k, v in res.get("faulty_episodes", {}).items() if v],
                     "PASS: no faults" if res["ok"] else "FAIL: faults above"])

@@ -19,8 +19,9 @@ def _recount(env, key, steps, hold, lo, hi):
   state = env.reset(k_params)
   step = jax.jit(env.step)
   action = jnp.zeros(6, jnp.float32)
-  counts = {"nan": 0, "outside": 0, "below": 0, "overflow": 0, "rejected": 0, "at_edge": 0}
-  per = {"outside": 0, "at_edge": 0}
+  counts = {"nan": 0, "outside": 0, "below": 0, "overflow": 0, "rejected": 0, "at_edge": 0, "wall_hits": 0,
+            "returned": 0}
+  touched = np.zeros(env.config.num_particles, bool)
 
   def count(st):
     pos, vel, valid = (np.asarray(a, np.float64) for a in (st.fluid.pos, st.fluid.vel, st.fluid.valid))
@@ -28,17 +29,20 @@ def _recount(env, key, steps, hold, lo, hi):
     finite = np.all(np.isfinite(pos) & np.isfinite(vel), axis=-1) | ~valid
     counts["nan"] += int(not finite.all())
     e, film = robustness.EDGE, robustness.FLOOR_FILM
+    in_target, in_tool = (np.asarray(m) for m in env.water_in_boxes(st))
+    per = {"outside": 0, "at_edge": 0, "wall_hits": 0, "returned": 0}
     for i in np.flatnonzero(valid):  # particle by particle, as the docstring words it
       x = pos[i]
       beyond = any(x[d] < lo[d] or x[d] > hi[d] for d in range(3))
       top = x[2] >= hi[2] - e
-      side = any(x[d] <= lo[d] + e or x[d] >= hi[d] - e for d in range(2))
-      per["outside"] += int(beyond or top or (side and x[2] > film))
-      per["at_edge"] += int(side and x[2] <= film and not beyond and not top)
-    for k in ("outside", "at_edge"):
-      counts[k] = max(counts[k], per.pop(k))
-      per[k] = 0
-    counts["below"] = max(counts["below"], int((valid & (pos[:, 2] < 0)).sum()))
+      side = (not beyond and not top) and any(x[d] <= lo[d] + e or x[d] >= hi[d] - e for d in range(2))
+      touched[i] |= side
+      per["outside"] += int(beyond or top)
+      per["at_edge"] += int(side and x[2] <= film)
+      per["wall_hits"] += int(side and x[2] > film)
+      per["returned"] += int(touched[i] and (in_target[i] or in_tool[i]))
+    for k, v in per.items():
+      counts[k] = max(counts[k], v)
 
   count(state)
   for t in range(steps):
@@ -90,21 +94,21 @@ def test_episode_ids_replay_the_same_episodes():
     robustness.run(env, episodes=0, batch=2, steps=2, hold=1, seed=0, episode_ids=[-1])
 
 
-def test_a_particle_held_on_a_face_of_the_domain_counts_as_outside():
+def test_a_particle_held_on_a_face_of_the_domain_is_classified_by_where_it_is_held():
   env = envs.make("pour_water", **TINY)
   state = env.reset(jax.random.PRNGKey(0))
   pbf = env.config.pbf_params()
   lo, hi = jnp.asarray(pbf.domain_lo, jnp.float32), jnp.asarray(pbf.domain_hi, jnp.float32)
-  assert [int(v) for v in robustness.state_faults(state, lo, hi)] == [0, 0, 0]
+  faults = lambda st: [int(v) for v in robustness.state_faults(st, lo, hi)]  # nan, outside, below, at_edge, wall_hits
+  assert faults(state) == [0, 0, 0, 0, 0]
   i = int(np.argmax(np.asarray(state.fluid.valid)))
-  on_face = state.replace(fluid=state.fluid.replace(pos=state.fluid.pos.at[i, 0].set(hi[0])))  # where the clamp holds it
-  assert [int(v) for v in robustness.state_faults(on_face, lo, hi)] == [0, 1, 0]
-  near = state.replace(fluid=state.fluid.replace(pos=state.fluid.pos.at[i, 0].set(hi[0] - 2 * robustness.EDGE)))
-  assert [int(v) for v in robustness.state_faults(near, lo, hi)] == [0, 0, 0]
+  moved = lambda xyz: state.replace(fluid=state.fluid.replace(pos=state.fluid.pos.at[i].set(jnp.asarray(xyz))))
+  assert faults(moved([hi[0], 0.0, 0.01])) == [0, 0, 0, 1, 0]   # on the +x face where the clamp holds it, on the floor
+  assert faults(moved([hi[0], 0.0, 0.5])) == [0, 0, 0, 0, 1]    # on it 0.5 m up: stopped in flight
+  assert faults(moved([0.3, 0.0, hi[2]])) == [0, 1, 0, 0, 0]    # on the top face: left the world
+  assert faults(moved([hi[0] - 2 * robustness.EDGE, 0.0, 0.01])) == [0, 0, 0, 0, 0]  # near a face, not on it
   bad = state.replace(fluid=state.fluid.replace(vel=state.fluid.vel.at[i, 2].set(jnp.nan)))
-  assert int(robustness.state_faults(bad, lo, hi)[0]) == 1
-
-
+  assert faults(bad)[0] == 1
 def test_state_faults_classify_placed_particles():
   # One particle in each class of the module docstring, placed by hand in the default fluid domain.
   class Fluid:  # the fields state_faults reads
@@ -129,5 +133,22 @@ def test_state_faults_classify_placed_particles():
   fluid = Fluid()
   fluid.pos, fluid.vel, fluid.valid = jnp.asarray(pos), jnp.zeros_like(jnp.asarray(pos)), jnp.asarray(valid)
   state = type("S", (), {"fluid": fluid})()
-  nan, outside, below, at_edge = (int(v) for v in robustness.state_faults(state, lo, hi))
-  assert (nan, outside, below, at_edge) == (1, 5, 1, 1)
+  nan, outside, below, at_edge, wall_hits = (int(v) for v in robustness.state_faults(state, lo, hi))
+  assert (nan, outside, below, at_edge, wall_hits) == (1, 3, 1, 1, 2)
+
+
+def test_returned_counts_touched_particles_in_either_box():
+  env = envs.make("pour_water", **TINY)
+  state = env.reset(jax.random.PRNGKey(5))
+  valid = np.asarray(state.fluid.valid)
+  in_target, in_tool = (np.asarray(m) for m in env.water_in_boxes(state))
+  assert not in_target[valid].any() and in_tool[valid].all()  # at reset all water is in the pouring box
+  a, b, c, d = np.flatnonzero(valid)[:4]
+  p = state.params
+  pos = np.asarray(state.fluid.pos).copy()
+  pos[b] = [float(p.target_x), 0.0, float(p.target_size[2]) / 2]  # moved into the target box
+  pos[c] = [-0.9, 0.9, 0.01]                                       # moved onto the floor, far from both boxes
+  state = state.replace(fluid=state.fluid.replace(pos=jnp.asarray(pos)))
+  touched = np.zeros(len(valid), bool)
+  touched[[a, b, c]] = True  # d untouched, in the pouring box: not counted
+  assert int(robustness.returned_count(env, state, jnp.asarray(touched))) == 2  # a (pouring box), b (target)
