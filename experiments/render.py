@@ -8,6 +8,8 @@ r"""Render a scripted-demonstrator pour headless on the CPU (matplotlib Agg; no 
       --out=/tmp/opt.gif --still=/tmp/opt.png     # an iterate of experiments.optimize_pour, replayed
   python -m experiments.render --observation_figure=docs/figures/observation.png --particles=medium \
       --config=0 --step=61                      # the policy's input, validation configuration 0
+  python -m experiments.render --run=runs/quick_flow_s0 --config=3 --out=/tmp/flow.gif --still=/tmp/flow.png
+  python -m experiments.render --run=runs/quick_flow_s0 --config=3 --demonstrator --out=/tmp/demo.gif
 
 Each frame: side view (x-z, the pouring plane) and a 3/4 3D view; walls are the env's colliders
 (``env.walls``, oriented boxes), particles coloured in the pouring box / in the target / spilled (the
@@ -18,6 +20,12 @@ the first frame with < 70% of the water left in the pouring box).
 ``--optimized=DIR`` replays, open loop, the action sequence of one iterate (``--iterate``; 0 = the start, -1 =
 the last) of one sequence (``--config``, its row in the record: configuration x start x learning rate) that ``experiments.optimize_pour`` wrote
 into DIR, on that record's env and validation configuration, instead of running the demonstrator.
+
+``--run=WORKDIR`` pours validation configuration ``--config`` of that training run (its dataset's validation
+configurations, its env) with the run's trained policy (seed ``--seed_index``, latest checkpoint, what its
+evaluation rolls out: the same per-episode key, observation and head), or with ``--demonstrator`` the scripted
+demonstrator on the same configuration; the log prints the run's recorded outcome of that episode beside the
+replay's (a single rollout equals the vmapped one to round-off, which a long episode can amplify).
 
 ``--observation_figure=PATH`` writes, instead of the animation, the policy's input (``observation_figure``):
 the paper preset's point cloud (PourWater6D, the camera observation) of validation configuration ``--config``
@@ -94,11 +102,36 @@ def optimized_episode(directory: str, config: int, iterate: int):
   return env, params, (act, lambda state: jnp.zeros((), jnp.int32)), title, seq.shape[0]
 
 
+def run_episode(workdir: str, config: int, seed_index: int = 0, demonstrator: bool = False):
+  """(env, params, (act, init), title, num_steps, recorded success or None) for validation configuration
+  ``config`` of the training run in ``workdir``: its trained policy's episode as the run's evaluation rolls
+  it out (``experiments.trace_episode.evaluated_episode``), or the scripted demonstrator's on the same
+  configuration (policy None)."""
+  from experiments import trace_episode
+  try:
+    ep = trace_episode.evaluated_episode(workdir, config, seed_index, "validation")
+  except ValueError as e:
+    raise ValueError(str(e).replace("--configs:", "--config:")) from None
+  cfg, env, policy_fn, variables = ep["config"], ep["env"], ep["policy_fn"], ep["variables"]
+  steps = cfg.data.num_steps
+  where = f"validation configuration {config} (seed {cfg.data.val_seed_start + config})"
+  if demonstrator:
+    return env, ep["params"], None, f"scripted demonstrator, {where}", steps, None
+  step_keys = jax.random.split(ep["key"], steps)  # as evaluate.rollout splits them
+
+  def act(env_state, t):
+    return policy_fn(variables, env_state, step_keys[t]), t + 1
+
+  recorded = trace_episode.recorded_success(workdir, "validation", cfg.num_seeds, seed_index, config)
+  title = f"{cfg.head} ({cfg.preset} preset, epoch {ep['epoch']}, seed {cfg.seeds[seed_index]}), {where}"
+  return env, ep["params"], (act, lambda env_state: jnp.zeros((), jnp.int32)), title, steps, recorded
+
+
 def render(out: str, *, particles: str = "full", seed: int = 0, steps: int | None = None, stride: int = 1,
            fps: float = 10.0, still: str | None = None, still_step: int | None = None,
            frames_dir: str | None = None, npz: str | None = None, env_overrides: dict | None = None,
            camera: bool = False, optimized: str | None = None, config: int = 0, iterate: int = -1,
-           log=print) -> dict:
+           run: str | None = None, seed_index: int = 0, demonstrator: bool = False, log=print) -> dict:
   """Run the demonstrator on the config sampled from ``seed`` (or, with ``optimized``, replay an optimiser's
   iterate: ``optimized_episode``) and write the animation (and still).
 
@@ -113,9 +146,16 @@ def render(out: str, *, particles: str = "full", seed: int = 0, steps: int | Non
     raise ValueError(f"--out must end in .gif or .mp4, got {out!r}")
   if still is not None and not still.lower().endswith(".png"):
     raise ValueError(f"--still must end in .png, got {still!r}")
-  policy = None
+  policy, recorded = None, None
+  if optimized and run:
+    raise ValueError("--optimized and --run each choose the episode: give one")
+  if demonstrator and not run:
+    raise ValueError("--demonstrator needs --run (the run whose validation configuration it pours)")
   if optimized:
     env, params, policy, title, length = optimized_episode(optimized, config, iterate)
+    steps = length if steps is None else min(int(steps), length)
+  elif run:
+    env, params, policy, title, length, recorded = run_episode(run, config, seed_index, demonstrator)
     steps = length if steps is None else min(int(steps), length)
   else:
     env = envs.make("pour_water", **{**PARTICLES[particles], **(env_overrides or {})})
@@ -127,12 +167,15 @@ def render(out: str, *, particles: str = "full", seed: int = 0, steps: int | Non
   log(f"recorded {rec['pos'].shape[0] - 1} policy steps, {n_valid} particles, in {t_rec:.1f} s "
       f"(incl. compile); final performance {rec['performance'][-1]:.3f}, spilled {rec['spilled'][-1]:.3f}, "
       f"left in pouring box {rec['in_tool'][-1]:.3f}")
+  if recorded is not None:
+    replay = float(rec["performance"][-1] > env.config.success_threshold)  # the env's success rule
+    log(f"success: {replay:g} in this replay, {recorded:g} in the run's recorded evaluation of this episode")
   if npz:
     viz.pour.write_npz(npz, rec)
     log(f"wrote {npz}")
   limits = viz.frame_limits(rec)
   cams = viz.camera_images(rec) if camera else None  # depth + segmentation beside the 3D view
-  title = (title if optimized else f"pour_water seed {seed}") + f", {n_valid} particles"
+  title = (title if (optimized or run) else f"pour_water seed {seed}") + f", {n_valid} particles"
   idx = list(range(0, rec["pos"].shape[0], stride))
   if idx[-1] != rec["pos"].shape[0] - 1:
     idx.append(rec["pos"].shape[0] - 1)
@@ -249,9 +292,14 @@ def define_flags(flag_values=None):
                                      "images (what observation='camera' sees).", **fv),
       "optimized": flags.DEFINE_string("optimized", None, "Replay an iterate of experiments.optimize_pour's "
                                        "record in this directory instead of the demonstrator.", **fv),
-      "config": flags.DEFINE_integer("config", 0, "With --optimized: the configuration (record row); with "
+      "config": flags.DEFINE_integer("config", 0, "With --optimized: the configuration (record row); with --run or "
                                      "--observation_figure: the validation configuration (seed val_seed_start + "
                                      "config).", **fv),
+      "run": flags.DEFINE_string("run", None, "Pour validation configuration --config of this training run's "
+                                 "work directory with its trained policy (as its evaluation does).", **fv),
+      "seed_index": flags.DEFINE_integer("seed_index", 0, "With --run: which of the run's seeds.", **fv),
+      "demonstrator": flags.DEFINE_boolean("demonstrator", False, "With --run: the scripted demonstrator on "
+                                           "that configuration instead of the policy.", **fv),
       "iterate": flags.DEFINE_integer("iterate", -1, "With --optimized: the iterate (0 = start, -1 = last).",
                                       **fv),
       "observation_figure": flags.DEFINE_string(
@@ -277,7 +325,8 @@ def main(argv, fl) -> None:
          stride=fl["stride"].value, fps=fl["fps"].value, still=fl["still"].value,
          still_step=fl["still_step"].value, frames_dir=fl["frames_dir"].value, npz=fl["npz"].value,
          env_overrides=overrides, camera=fl["camera"].value, optimized=fl["optimized"].value,
-         config=fl["config"].value, iterate=fl["iterate"].value)
+         config=fl["config"].value, iterate=fl["iterate"].value, run=fl["run"].value,
+         seed_index=fl["seed_index"].value, demonstrator=fl["demonstrator"].value)
 
 
 if __name__ == "__main__":

@@ -48,6 +48,9 @@ VARIANTS = {
     "medium": ("backbone=medium",),
     # The paper's optimiser values (ToolFlowNet's: Adam 1e-4 constant, dropout 0.5) against the preset's.
     "paper_optim": ("lr=1e-4", "lr_schedule=constant", "backbone_overrides.dropout=0.5"),
+    # The dense loss in raw units (Eqs. 1-3 as written: radians and metres) instead of network units
+    # (rotation / 0.05 rad, translation / 0.02 m); a labelled option, dense heads only (deviation 20).
+    "raw_units": ("head_options.loss_units=raw",),
 }
 # The default points, most informative first (a sweep cut short has the ones that matter).
 POINTS = ("base@16000", "demos64@16000", "base@32000", "n512@16000", "demos16@16000", "base@8000",

@@ -47,15 +47,17 @@ def recorded_outcome(summary: dict, split: str) -> dict:
   return (summary.get("per_config") or {}) if split == "heldout" else {}
 
 
-def trace(workdir: str, config_index: int, seed_index: int = 0, split: str = "validation") -> dict:
-  """{"steps": [per-step dict], "target_rim": m, "recorded_success": float | None, ...} for one episode of
-  the `split` configurations ("validation" or "heldout")."""
+def evaluated_episode(workdir: str, config_index: int, seed_index: int = 0, split: str = "validation",
+                      **env_kwargs):
+  """What the run's Evaluator rolls out as episode (`seed_index`, `config_index`) of `split`: a dict of the run's
+  `config`, its checkpoint's `epoch`, `env` (the run's, with `env_kwargs` such as `rejection_rules=True`, which
+  change no simulation), `policy_fn(variables, state, key)`, the seed's `variables` (what the run evaluates, its
+  EMA if kept), the configuration's TaskParams `params` and the episode's `key` (split per step as
+  `evaluate.rollout` splits it)."""
   import jax
   import jax.numpy as jnp
-  import numpy as np
   from dense6d_jax import envs
   from dense6d_jax.data import observation
-  from dense6d_jax.envs.pour_water import REJECTION_RULES
   from dense6d_jax.train import checkpoint as ckpt_lib, demos, evaluate as eval_lib, evaluator
 
   if split not in SPLITS:
@@ -69,14 +71,39 @@ def trace(workdir: str, config_index: int, seed_index: int = 0, split: str = "va
                      f"(0..{num_configs - 1})")
   if not 0 <= seed_index < config.num_seeds:
     raise ValueError(f"--seed_index: {seed_index} out of range: the run trained {config.num_seeds} seed(s)")
-  env = envs.make(config.data.env_name, config.data.env, rejection_rules=True)
+  env = envs.make(config.data.env_name, config.data.env, **env_kwargs)
   policy_fn = eval_lib.make_policy_fn(env, model, config.data.num_points, ds.meta.get("points_per_wall"),
                                       observation.observe_kwargs_from_meta(ds.meta))
   one = jax.tree.map(lambda x: jnp.asarray(x[seed_index]), state)
-  variables = {"params": one.eval_params(), **one.model_state}  # what the run evaluates (its EMA if kept)
   keys = eval_lib.episode_keys(evaluator.evaluation_key(config, split), config.num_seeds, num_configs)
-  ep_key = keys[seed_index, config_index]
-  params = jax.tree.map(lambda x: x[config_index], eval_params)
+  return {"config": config, "epoch": epoch, "env": env, "policy_fn": policy_fn,
+          "variables": {"params": one.eval_params(), **one.model_state},
+          "params": jax.tree.map(lambda x: x[config_index], eval_params), "key": keys[seed_index, config_index]}
+
+
+def recorded_success(workdir: str, split: str, num_seeds: int, seed_index: int, config_index: int):
+  """The run's recorded final success of that episode (its summary.json), or None."""
+  import numpy as np
+  summary = Path(workdir) / "summary.json"
+  if not summary.exists():
+    return None
+  pc = recorded_outcome(json.loads(summary.read_text()), split)
+  if "success" not in pc:
+    return None
+  return float(np.asarray(pc["success"], np.float64).reshape(num_seeds, -1)[seed_index, config_index])
+
+
+def trace(workdir: str, config_index: int, seed_index: int = 0, split: str = "validation") -> dict:
+  """{"steps": [per-step dict], "target_rim": m, "recorded_success": float | None, ...} for one episode of
+  the `split` configurations ("validation" or "heldout")."""
+  import jax
+  import jax.numpy as jnp
+  import numpy as np
+  from dense6d_jax.envs.pour_water import REJECTION_RULES
+
+  ep = evaluated_episode(workdir, config_index, seed_index, split, rejection_rules=True)
+  config, epoch, env, policy_fn = ep["config"], ep["epoch"], ep["env"], ep["policy_fn"]
+  variables, params, ep_key = ep["variables"], ep["params"], ep["key"]
 
   @jax.jit
   def run(variables, params, k):
@@ -98,12 +125,7 @@ def trace(workdir: str, config_index: int, seed_index: int = 0, split: str = "va
     steps.append({"step": t + 1, "x": float(per["pivot"][t, 0]), "z": float(per["pivot"][t, 2]),
                   "tilt_deg": float(np.degrees(per["tilt"][t])), "in_tool": float(per["in_tool"][t]),
                   "performance": float(per["performance"][t]), "refused_by": rules})
-  recorded = None
-  summary = Path(workdir) / "summary.json"
-  if summary.exists():
-    pc = recorded_outcome(json.loads(summary.read_text()), split)
-    if "success" in pc:
-      recorded = float(np.asarray(pc["success"], np.float64).reshape(config.num_seeds, -1)[seed_index, config_index])
+  recorded = recorded_success(workdir, split, config.num_seeds, seed_index, config_index)
   return {"config": config_index, "split": split, "seed_index": seed_index, "epoch": epoch, "steps": steps,
           "box_height": float(p.box_size[2] + p.box_wall),
           "target_rim": float(p.target_size[2] + p.target_wall),

@@ -112,6 +112,12 @@ def test_bad_paths_and_presets_are_named(tmp_path):
     viz.write_gif(str(tmp_path / "x.gif"), [])
   with pytest.raises(ValueError, match="not of the form key=value"):
     render.overrides_lib.parse("settle_steps")
+  with pytest.raises(ValueError, match="--optimized and --run each choose the episode"):
+    render.render(str(tmp_path / "x.gif"), optimized=str(tmp_path), run=str(tmp_path))
+  with pytest.raises(ValueError, match="--demonstrator needs --run"):
+    render.render(str(tmp_path / "x.gif"), demonstrator=True)
+  with pytest.raises(Exception, match="holds no checkpoint"):
+    render.render(str(tmp_path / "x.gif"), run=str(tmp_path / "none"))
 
 
 def _fake_optimizer_record(d, actions):
