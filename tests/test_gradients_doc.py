@@ -8,6 +8,7 @@ import re
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from dense6d_jax import diff, envs
 
@@ -106,6 +107,7 @@ def test_env_resets_and_steps_in_float64_under_x64():
   assert float(step64.metrics["rejected"]) == float(step32.metrics["rejected"]) == 0.0
 
 
+@pytest.mark.slow  # ~25 s on the 2-core CI machine; the 3-DoF float64 test stays in the default run
 def test_tilted_start_and_a_6dof_step_run_in_float64_under_x64():
   """6-DoF, under x64: the tilted start's lift / tilt / rest moves end at the sampled start pose and one policy
   step moves the pivot by the action's translation and turns the box by its rotation (8 equal increments about

@@ -78,6 +78,7 @@ def test_paths_differ_only_in_the_backbone_kernels():
   assert nc.kernels("xla") == "xla" and nc.kernels("") in ("pallas", "interpret")
 
 
+@pytest.mark.slow  # ~40 s on the 2-core CI machine (compiles the trainer twice); the table logic stays fast
 def test_tiny_check_with_the_xla_fast_path_agrees_per_seed(tmp_path, capsys):
   ds = synthetic_dataset(tmp_path / "ds", test_episodes=4)  # test split as large as train: one compile each
   out = tmp_path / "out"
