@@ -25,7 +25,8 @@ into DIR, on that record's env and validation configuration, instead of running 
 configurations, its env) with the run's trained policy (seed ``--seed_index``, latest checkpoint, what its
 evaluation rolls out: the same per-episode key, observation and head), or with ``--demonstrator`` the scripted
 demonstrator on the same configuration; the log prints the run's recorded outcome of that episode beside the
-replay's (a single rollout equals the vmapped one to round-off, which a long episode can amplify).
+replay's. A single rollout is another XLA program than the batched evaluation: it equals it to round-off, which
+a closed loop with the move rules can amplify until the episode ends otherwise (results/runs/quick_2026-12-24/).
 
 ``--observation_figure=PATH`` writes, instead of the animation, the policy's input (``observation_figure``):
 the paper preset's point cloud (PourWater6D, the camera observation) of validation configuration ``--config``
