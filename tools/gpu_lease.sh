@@ -1,0 +1,54 @@
+#!/usr/bin/env bash
+# One lease, several device calls: a queue of jobs started once in the background (setsid, it outlives each call
+# on a warm machine) and polled by every call after it. Results live under /tmp/lease (outside the copied tree);
+# each poll packs what has finished, logs included and checkpoints excluded, into $OUT/lease.tgz.
+#   device run:  DENSE6D_COMMIT=<sha> bash tools/gpu_lease.sh start [POLL_S]   (carry: carry/site.tar.xz, .srcpkg)
+#                bash tools/gpu_lease.sh poll [POLL_S]       (the next call, within the machine's idle window)
+# POLL_S (default 560): how long the call waits for the queue before it packs and returns.
+# The queue (QUEUE, default "together timed"):
+#   together  at once, the GPU shared (results, not speeds): tools/gpu_quick_table.sh PARTS=main (Table I at the
+#             quick scale, 3 seeds a head), benchmarks.robustness (10,000 random-action episodes),
+#             benchmarks.numerics_check at the paper preset (5,000 updates, 3 seeds, fused against unfused), and
+#             torch_cluster's build on the CPU cores; each JAX process takes a fixed share of the card's memory
+#   timed     after `together`, one at a time (speeds): PARTS="sim torch eval grad" tools/gpu_figures.sh
+set -u
+MODE=${1:-poll}; POLL=${2:-560}
+L=/tmp/lease; mkdir -p "$L/out"
+OUT=${OUT:-./gpu_out}; mkdir -p "$OUT"; OUT=$(cd "$OUT" && pwd)
+export PYTHONUNBUFFERED=1
+if [ "$MODE" = start ] && [ ! -f "$L/started" ]; then
+  touch "$L/started"
+  . tools/mujoco_site.sh; install_mujoco || exit 1
+  echo "$PYTHONPATH" > "$L/pythonpath"
+  cat > "$L/queue.sh" <<EOF
+set -u; cd "$PWD"; export PYTHONPATH="$PYTHONPATH" PYTHONUNBUFFERED=1 DENSE6D_COMMIT="${DENSE6D_COMMIT:-}" NO_WHEELS=1
+for q in ${QUEUE:-together timed}; do
+  case \$q in
+    together)
+      (OUT=$L/out/qt XLA_PYTHON_CLIENT_MEM_FRACTION=0.3 PARTS=main bash tools/gpu_quick_table.sh ${T_QT:-1300} \
+         > $L/qt.log 2>&1; echo "qt rc=\$?" >> $L/done) &
+      (OUT=$L/out/rb XLA_PYTHON_CLIENT_MEM_FRACTION=0.25 PARTS="build robust" T_ROBUST=${T_ROBUST:-1200} \
+         TC_NICE=10 bash tools/gpu_figures.sh > $L/rb.log 2>&1; echo "rb rc=\$?" >> $L/done) &
+      (mkdir -p $L/out/nc; XLA_PYTHON_CLIENT_MEM_FRACTION=0.3 timeout ${T_NC:-1300} python -m benchmarks.numerics_check \
+         --out=$L/out/nc --workdir=/tmp/nc_work > $L/out/nc/run.log 2>&1; echo "nc rc=\$?" >> $L/done) &
+      wait ;;
+    timed)
+      OUT=$L/out/tm PARTS="\${TIMED_PARTS:-sim torch eval grad}" T_EVAL=300 T_GRAD=300 bash tools/gpu_figures.sh \
+        > $L/tm.log 2>&1; echo "tm rc=\$?" >> $L/done ;;
+  esac
+done
+echo "queue finished" >> $L/done
+EOF
+  setsid nohup bash "$L/queue.sh" > "$L/queue.log" 2>&1 < /dev/null &
+  echo "[lease] queue started: ${QUEUE:-together timed}"
+fi
+t0=$SECONDS
+while [ $((SECONDS - t0)) -lt "$POLL" ] && ! grep -q "queue finished" "$L/done" 2>/dev/null; do sleep 10; done
+echo "[lease] after $((SECONDS - t0)) s: $(tr '\n' ' ' < "$L/done" 2>/dev/null)"
+for f in "$L"/qt.log "$L"/rb.log "$L"/tm.log "$L"/out/nc/run.log; do
+  [ -f "$f" ] && { echo "== $f"; grep -av "^I1\|^W1\|Warning\|warn(" "$f" | cut -c1-180 | tail -${TAIL:-8}; }
+done
+ls /tmp/quick_table/main/*/ 2>/dev/null | head -20
+(cd "$L" && tar czf "$OUT/lease.tgz" --exclude='checkpoints' --exclude='*.whl' *.log done out 2>/dev/null)
+(cd /tmp && find quick_table -path '*/res/*' -type f -size -4M -print0 2>/dev/null | tar czf "$OUT/qt_res.tgz" --null -T - 2>/dev/null)
+ls -la "$OUT"
