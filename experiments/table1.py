@@ -133,7 +133,8 @@ def run(fl: dict, command: str) -> int:
     if variant_lines:
       config_line += "; labelled variant rows, this config but for: " + "; ".join(variant_lines)
     atomic.write_text(results / "table1.md", report.render_table(summaries, command, hw_line, config_line, pending))
-    report.plot_fig4(summaries, results / "fig4.png", report.fig_caption(command, hw_line, base))
+    report.plot_fig4(summaries, results / "fig4.png", report.fig_caption(command, hw_line, base),
+                     report.fig_title(base, seeds))
     print(f"wrote {results / 'table1.md'} and {results / 'fig4.png'} ({len(summaries)}/{len(heads)} methods)",
           flush=True)
     return 0
@@ -182,7 +183,8 @@ def run(fl: dict, command: str) -> int:
     # Rewritten after every head, so an interrupted table keeps the methods that finished.
     pending = [h for h in heads if h not in summaries]
     ordered = write_table(pending)
-    report.plot_fig4(ordered, results / "fig4.png", report.fig_caption(command, hw, base))
+    report.plot_fig4(ordered, results / "fig4.png", report.fig_caption(command, hw, base),
+                     report.fig_title(base, seeds))
     print(f"wrote {results / 'table1.md'} and {results / 'fig4.png'} ({len(summaries)}/{len(heads)} methods)",
           flush=True)
   return 0
