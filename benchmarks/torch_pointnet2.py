@@ -114,9 +114,16 @@ class ClusterOps:
     return row, col
 
   def knn_interpolate(self, x, pos_x, pos_y, b, k):
-    from torch_geometric.nn import knn_interpolate
-    return knn_interpolate(x, pos_x, pos_y, self._batch(pos_x.shape[0], b, x.device),
-                           self._batch(pos_y.shape[0], b, x.device), k=k)
+    """torch_geometric's `knn_interpolate` (inverse squared distance weights over the k nearest) on
+    torch_cluster's `knn`: torch_geometric >= 2.7 routes its own `knn` through pyg-lib, not torch_cluster."""
+    with torch.no_grad():
+      y_idx, x_idx = self.tc.knn(pos_x, pos_y, k, self._batch(pos_x.shape[0], b, x.device),
+                                 self._batch(pos_y.shape[0], b, x.device))
+      w = 1.0 / (pos_x[x_idx] - pos_y[y_idx]).square().sum(-1, keepdim=True).clamp_min(1e-16)
+    n = pos_y.shape[0]
+    num = torch.zeros(n, x.shape[1], device=x.device, dtype=x.dtype).index_add_(0, y_idx, x[x_idx] * w)
+    den = torch.zeros(n, 1, device=x.device, dtype=x.dtype).index_add_(0, y_idx, w)
+    return num / den
 
 
 class PygLibOps(ClusterOps):
@@ -126,6 +133,11 @@ class PygLibOps(ClusterOps):
   def __init__(self):  # pylint: disable=super-init-not-called
     from torch_geometric.nn import fps, radius
     self._fps, self._radius = fps, radius
+
+  def knn_interpolate(self, x, pos_x, pos_y, b, k):
+    from torch_geometric.nn import knn_interpolate
+    return knn_interpolate(x, pos_x, pos_y, self._batch(pos_x.shape[0], b, x.device),
+                           self._batch(pos_y.shape[0], b, x.device), k=k)
 
   def fps(self, pos, b, ratio):
     return self._fps(pos, self._batch(pos.shape[0], b, pos.device), ratio=ratio,

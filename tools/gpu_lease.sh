@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # One lease, several device calls: a queue of jobs started once in the background (setsid, it outlives each call
 # on a warm machine) and polled by every call after it. Results live under /tmp/lease (outside the copied tree);
-# each poll packs what has finished, logs included and checkpoints excluded, into $OUT/lease.tgz.
+# each poll packs what has finished, logs included and checkpoints excluded, into $OUT/lease.tgz (torch_cluster's
+# wheel, once built, inside it: carry it in .srcpkg/ next time and no build runs).
 #   device run:  DENSE6D_COMMIT=<sha> bash tools/gpu_lease.sh start [POLL_S]   (carry: carry/site.tar.xz, .srcpkg)
 #                bash tools/gpu_lease.sh poll [POLL_S]       (the next call, within the machine's idle window)
 # POLL_S (default 560): how long the call waits for the queue before it packs and returns.
@@ -18,8 +19,10 @@ OUT=${OUT:-./gpu_out}; mkdir -p "$OUT"; OUT=$(cd "$OUT" && pwd)
 export PYTHONUNBUFFERED=1
 if [ "$MODE" = start ] && [ ! -f "$L/started" ]; then
   touch "$L/started"
-  . tools/mujoco_site.sh; install_mujoco || exit 1
-  echo "$PYTHONPATH" > "$L/pythonpath"
+  # MuJoCo outside the tree: each call re-sends the tree, which removes an untracked .site/ there.
+  mkdir -p "$L/site" && tar -xJf carry/site.tar.xz -C "$L/site" || { echo "[lease] no carry/site.tar.xz"; exit 1; }
+  export PYTHONPATH="$L/site:$PWD"
+  python3 -c "import mujoco.mjx" 2>/dev/null || { echo "[lease] import mujoco.mjx fails"; exit 1; }
   cat > "$L/queue.sh" <<EOF
 set -u; cd "$PWD"; export PYTHONPATH="$PYTHONPATH" PYTHONUNBUFFERED=1 DENSE6D_COMMIT="${DENSE6D_COMMIT:-}" NO_WHEELS=1
 for q in ${QUEUE:-together timed}; do
@@ -49,6 +52,6 @@ for f in "$L"/qt.log "$L"/rb.log "$L"/tm.log "$L"/out/nc/run.log; do
   [ -f "$f" ] && { echo "== $f"; grep -av "^I1\|^W1\|Warning\|warn(" "$f" | cut -c1-180 | tail -${TAIL:-8}; }
 done
 ls /tmp/quick_table/main/*/ 2>/dev/null | head -20
-(cd "$L" && tar czf "$OUT/lease.tgz" --exclude='checkpoints' --exclude='*.whl' *.log done out 2>/dev/null)
+(cd "$L" && tar czf "$OUT/lease.tgz" --exclude='checkpoints' *.log done out 2>/dev/null)
 (cd /tmp && find quick_table -path '*/res/*' -type f -size -4M -print0 2>/dev/null | tar czf "$OUT/qt_res.tgz" --null -T - 2>/dev/null)
 ls -la "$OUT"
