@@ -226,3 +226,38 @@ def test_bad_config_values():
     envs.make("pour_water", water_dim_range=(5, 4))
   with pytest.raises(ValueError, match="dt"):
     envs.make("pour_water", dt=-0.01)
+
+
+def test_the_workspace_bounds_the_box_and_lies_far_inside_the_fluid_domain():
+  """The move rule "domain" reads Config.workspace_lo/hi (the box's bounds as they were when they were the fluid
+  domain less 5 cm), and the fluid domain reaches >= 4 m past it on every side and >= 6 m above it, so water
+  thrown or slid to the domain's faces is out of the box's reach (benchmarks.robustness's `returned`)."""
+  c = pour_water.Config(**{k: v for k, v in SMALL.items() if k != "unroll_walls"})
+  lo, hi = np.asarray(c.pbf.domain_lo), np.asarray(c.pbf.domain_hi)
+  assert c.workspace_lo == (-0.95, -0.95) and c.workspace_hi == (2.45, 0.95, 1.95)
+  assert np.all(np.asarray(c.workspace_lo) - lo[:2] >= 4.0) and np.all(hi[:2] - np.asarray(c.workspace_hi[:2]) >= 4.0)
+  assert hi[2] - c.workspace_hi[2] >= 6.0
+  env = envs.make("pour_water", **SMALL)
+  params = env.sample_params(jax.random.PRNGKey(0))
+  eye = jnp.eye(3)
+  inside = lambda e, x, y=0.0, z=0.5: bool(e._rules(jnp.array([x, y, z]), eye, params)[1])  # pylint: disable=protected-access
+  assert inside(env, 1.5) and not inside(env, 2.44) and not inside(env, 1.5, y=0.94) and not inside(env, 1.5, z=1.94)
+  wide = envs.make("pour_water", **SMALL, workspace_hi=(3.0, 0.95, 1.95))
+  assert inside(wide, 2.44)
+  with pytest.raises(ValueError, match="workspace_hi.*inside the fluid domain"):
+    pour_water.Config(workspace_hi=(2.45, 0.95, 7.99)).validate()
+  with pytest.raises(ValueError, match="workspace_lo.*inside the fluid domain"):
+    pour_water.Config(workspace_lo=(-4.99, -0.95)).validate()
+
+
+def test_the_ground_covers_the_fluid_domains_floor():
+  """Water slides on the ground to the domain's faces, never off the ground's edge (which would drop it below
+  z = 0: benchmarks.robustness's `below`); a domain wider than the ground is refused by name."""
+  from dense6d_jax.envs.pour_water import _scene  # pylint: disable=import-outside-toplevel
+  c = pour_water.Config()
+  for axis in (0, 1):
+    assert _scene.GROUND_CENTER[axis] - _scene.GROUND_HALF[axis] <= c.pbf.domain_lo[axis]
+    assert _scene.GROUND_CENTER[axis] + _scene.GROUND_HALF[axis] >= c.pbf.domain_hi[axis]
+  assert _scene.GROUND_CENTER[2] + _scene.GROUND_HALF[2] == 0.0
+  with pytest.raises(ValueError, match="pbf.domain_hi.*must lie on the ground"):
+    pour_water.Config(pbf=sim.PBFParams(domain_hi=(7.5, 5.0, 8.0))).validate()

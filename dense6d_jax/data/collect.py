@@ -54,7 +54,8 @@ from dense6d_jax.envs.pour_water import demonstrator as demo_lib
 # changes a recorded episode (physics, reset, demonstrator, observation). It is part of the dataset's cache key
 # (`train.TrainConfig.dataset_path`) and of its meta; the trainer refuses a dataset of another revision.
 # 1: the simulator with the per-slot wall and domain insets (842cf2e) and SoftGym's demonstrator as of 7fd3ec9.
-DATA_REVISION = 1
+# 2: the fluid domain grown to [-5, 6.5] x [-5, 5] x [-0.05, 8] m, the box's workspace kept where it was.
+DATA_REVISION = 2
 NOISE_STREAM = 0x4E01  # fold_in data of the action-noise key (not 0 or 1: `split`'s streams)
 LIFT_STREAM = 0x11F7  # fold_in data of the start-lift key
 # split name (meta "seed_ranges") -> the CollectConfig field where its seed range starts

@@ -93,11 +93,13 @@ class PBFParams:
   gradient: str = "all"              # GRADIENTS: what reverse mode differentiates through
   # The fluid domain (m): the neighbour grid's extent, particles clamped into it. SoftGym's scene collides with the
   # ground plane only, so spilled water slides on without bound; here the side faces are the simulated floor's
-  # edge, where such water is held, over 0.8 m from the target box and out of the pouring box's reach (the move
-  # rules keep the box 5 cm inside): no task metric changes. Water meeting a side face above the floor's film,
-  # or the top face, is a fault (benchmarks.robustness, BUILD_NOTES "Simulator").
-  domain_lo: tuple[float, float, float] = (-1.0, -1.0, -0.05)
-  domain_hi: tuple[float, float, float] = (2.5, 1.0, 2.0)
+  # edge, where such water is held. The domain reaches 4 m beyond the pouring box's workspace on every side and 6 m
+  # above it (pour_water Config.workspace_lo/hi), so water thrown or slid there is out of the box's reach and no
+  # task metric changes; water on the top face or a side face coming back into a box is a fault
+  # (benchmarks.robustness, BUILD_NOTES "Simulator"). Its size costs nothing: the neighbour search sorts cell ids
+  # (no cell table), and its 3.2e7 cells stay far inside int32.
+  domain_lo: tuple[float, float, float] = (-5.0, -5.0, -0.05)
+  domain_hi: tuple[float, float, float] = (6.5, 5.0, 8.0)
 
   @property
   def h(self) -> float:

@@ -12,8 +12,10 @@ import numpy as np
 
 from dense6d_jax.envs.pour_water import _geometry
 
+# The ground: a slab whose top is z = 0, wider than the fluid domain's floor (sim.PBFParams.domain_lo/hi, checked by
+# pour_water Config.validate), so water slides on it to the domain's faces and never off its edge.
 GROUND_CENTER = (0.75, 0.0, -0.1)
-GROUND_HALF = (2.0, 1.2, 0.1)
+GROUND_HALF = (6.25, 5.5, 0.1)
 NUM_GEOMS = 11
 TARGET_GEOMS = slice(1, 6)
 TOOL_GEOMS = slice(6, 11)

@@ -56,6 +56,13 @@ class Config:
   # same results, ~2x shorter CPU compile.
   pbf: sim.PBFParams = sim.PBFParams(cohesion=0.6)
   all_pairs_max_particles: int = 1024
+  # The pouring box's workspace (the move rule "domain"): every corner of its hull stays within x, y in
+  # [workspace_lo, workspace_hi[:2]] and below z = workspace_hi[2]. Kept apart from the fluid domain
+  # (pbf.domain_lo/hi, metres larger on every side), so water thrown or slid out to the domain's faces is out of
+  # the box's reach and never counted in a box again (benchmarks.robustness). These are the bounds the box had
+  # when they were the fluid domain less 5 cm.
+  workspace_lo: tuple[float, float] = (-0.95, -0.95)
+  workspace_hi: tuple[float, float, float] = (2.45, 0.95, 1.95)
   # True: metrics also say which rule rejected a move (REJECTION_RULES). Off by default:
   # it changes the compiled step, and every recorded demo set and run was made without it.
   rejection_rules: bool = False
@@ -124,11 +131,21 @@ class Config:
         "pbf.rest_distance": 0.002 <= self.pbf.rest_distance <= 0.1,
         "pbf.neighbour_search": self.pbf.neighbour_search in ("auto", *sim.NEIGHBOUR_SEARCHES),
         "all_pairs_max_particles": self.all_pairs_max_particles >= 0,
+        "pbf.domain_lo": all(d >= c - h for d, c, h in zip(self.pbf.domain_lo[:2], _scene.GROUND_CENTER, _scene.GROUND_HALF)),
+        "pbf.domain_hi": all(d <= c + h for d, c, h in zip(self.pbf.domain_hi[:2], _scene.GROUND_CENTER, _scene.GROUND_HALF)),
+        "workspace_lo": all(w >= d + 0.05 for w, d in zip(self.workspace_lo, self.pbf.domain_lo[:2])),
+        "workspace_hi": (all(h > l for h, l in zip(self.workspace_hi[:2], self.workspace_lo))
+                         and all(w <= d - 0.05 for w, d in zip(self.workspace_hi, self.pbf.domain_hi))),
     }
     for name, ok in checks.items():
       if not ok:
         value = getattr(self.pbf, name[4:]) if name.startswith("pbf.") else getattr(self, name)
-        raise ValueError(f"pour_water config: {name}={value!r} is out of range")
+        inside = (" (workspace_hi must exceed workspace_lo, and the workspace lie 5 cm inside the fluid domain "
+                  f"pbf.domain_lo/hi = {self.pbf.domain_lo} / {self.pbf.domain_hi})") if "workspace" in name else ""
+        if name.startswith("pbf.domain"):
+          inside = (f" (the fluid domain's floor must lie on the ground, x, y within {_scene.GROUND_CENTER[:2]} +- "
+                    f"{_scene.GROUND_HALF[:2]})")
+        raise ValueError(f"pour_water config: {name}={value!r} is out of range{inside}")
     if self.num_particles < self.max_water():
       raise ValueError(
           f"pour_water config: num_particles={self.num_particles} is below the largest water block "
@@ -266,16 +283,16 @@ class PourWater:
     """SoftGym's rejection, rule by rule: (above, in_domain, hit) () bools of a candidate pose (pivot
     (3,), rot (3, 3)), in REJECTION_RULES order; a move is allowed when above & in_domain & ~hit. above:
     every corner of the box's hull at least ``_clearance()`` above the ground; in_domain: every corner
-    inside the fluid domain less 5 cm (x, y) and below its top less 5 cm (z); hit: the hull, inflated
-    by ``_clearance()``, overlaps the target box's."""
+    inside the workspace (``Config.workspace_lo/hi``: x, y within it, z below its top); hit: the hull,
+    inflated by ``_clearance()``, overlaps the target box's."""
     hc, he = _geometry.hull(params.box_size, params.box_wall)
     center = pivot + rot @ hc
     signs = jnp.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], jnp.float32)
     corners = center + (signs * he) @ rot.T
     gap = self._clearance()
     above = jnp.all(corners[:, 2] >= gap - 1e-4)
-    lo = jnp.asarray(self._pbf.domain_lo) + 0.05
-    hi = jnp.asarray(self._pbf.domain_hi) - 0.05
+    lo = jnp.asarray(self.config.workspace_lo, jnp.float32)
+    hi = jnp.asarray(self.config.workspace_hi, jnp.float32)
     in_domain = jnp.all((corners[:, :2] >= lo[:2]) & (corners[:, :2] <= hi[:2])) & jnp.all(corners[:, 2] <= hi[2])
     tgt_e = jnp.stack([params.target_size[0] / 2 + params.target_wall,
                        params.target_size[1] / 2 + params.target_wall,
