@@ -8,8 +8,11 @@ r"""Render a scripted-demonstrator pour headless on the CPU (matplotlib Agg; no 
       --out=/tmp/opt.gif --still=/tmp/opt.png     # an iterate of experiments.optimize_pour, replayed
   python -m experiments.render --observation_figure=docs/figures/observation.png --particles=medium \
       --config=0 --step=61                      # the policy's input, validation configuration 0
-  python -m experiments.render --run=runs/quick_flow_s0 --config=3 --out=/tmp/flow.gif --still=/tmp/flow.png
-  python -m experiments.render --run=runs/quick_flow_s0 --config=3 --demonstrator --out=/tmp/demo.gif
+  python -m experiments.render --run=runs/quick_flow_s0 --config=3 --out=/tmp/flow.gif --still=/tmp/flow.png \
+      --npz=/tmp/flow.npz                      # the run's evaluated episode, from its batched rollouts
+  python -m experiments.render --run=runs/quick_flow_s0 --config=3 --demonstrator --out=/tmp/demo.gif \
+      --npz=/tmp/demo.npz
+  python -m experiments.render --comparison=/tmp/pair.png --recordings=/tmp/demo.npz,/tmp/flow.npz
 
 Each frame: side view (x-z, the pouring plane) and a 3/4 3D view; walls are the env's colliders
 (``env.walls``, oriented boxes), particles coloured in the pouring box / in the target / spilled (the
@@ -22,11 +25,24 @@ the last) of one sequence (``--config``, its row in the record: configuration x 
 into DIR, on that record's env and validation configuration, instead of running the demonstrator.
 
 ``--run=WORKDIR`` pours validation configuration ``--config`` of that training run (its dataset's validation
-configurations, its env) with the run's trained policy (seed ``--seed_index``, latest checkpoint, what its
-evaluation rolls out: the same per-episode key, observation and head), or with ``--demonstrator`` the scripted
-demonstrator on the same configuration; the log prints the run's recorded outcome of that episode beside the
-replay's. A single rollout is another XLA program than the batched evaluation: it equals it to round-off, which
-a closed loop with the move rules can amplify until the episode ends otherwise (results/runs/quick_2026-12-24/).
+configurations, its env) with the run's trained policy (seed ``--seed_index``, latest checkpoint), as its
+evaluation rolled it out: the run's Evaluator rolls out the whole validation set again, every seed and
+configuration in its one vmapped program with the run's keys and the head's readout, this time recording every
+step's state (``train.evaluator.Evaluator.recorded_rollout``; ``evaluated_recording``), and the picture is
+episode (``--seed_index``, ``--config``) of that batch. Before anything is drawn, the batch's final metrics are
+compared with the run's recorded evaluation (summary.json, validation ``per_config``): both are printed, and
+if the episode's success or performance differs the picture is refused (``OutcomeMismatch``). That costs one
+rollout of the set (quick preset, 25 configurations x 100 steps: ~4 minutes on 2 CPU cores, compile included).
+``--single_replay`` replays the one episode as its own program instead (seconds, no check): it equals the
+batched evaluation to round-off, which a closed loop with the move rules can amplify until the episode ends
+otherwise (results/runs/quick_2026-12-24/). ``--demonstrator``: the scripted demonstrator on the same
+configuration (its own single rollout; the run never evaluates it).
+
+``--npz`` also keeps, beside the recording's arrays, its ``label`` (the head's paper name, or "scripted
+demonstrator"), ``title`` and ``outcome`` (the run's recorded success and water fraction, or the
+demonstrator's own); ``--comparison=PATH.png --recordings=a.npz,b.npz,...`` draws such recordings side by
+side (``viz.pour.draw_comparison``): one column each, titled by label, configuration and outcome, rows the
+mid-pour frame (``choose_still``) and the last.
 
 ``--observation_figure=PATH`` writes, instead of the animation, the policy's input (``observation_figure``):
 the paper preset's point cloud (PourWater6D, the camera observation) of validation configuration ``--config``
@@ -104,7 +120,7 @@ def optimized_episode(directory: str, config: int, iterate: int):
 
 
 def run_episode(workdir: str, config: int, seed_index: int = 0, demonstrator: bool = False):
-  """(env, params, (act, init), title, num_steps, recorded success or None) for validation configuration
+  """(env, params, (act, init), title, num_steps, recorded success or None, head) for validation configuration
   ``config`` of the training run in ``workdir``: its trained policy's episode as the run's evaluation rolls
   it out (``experiments.trace_episode.evaluated_episode``), or the scripted demonstrator's on the same
   configuration (policy None)."""
@@ -117,7 +133,7 @@ def run_episode(workdir: str, config: int, seed_index: int = 0, demonstrator: bo
   steps = cfg.data.num_steps
   where = f"validation configuration {config} (seed {cfg.data.val_seed_start + config})"
   if demonstrator:
-    return env, ep["params"], None, f"scripted demonstrator, {where}", steps, None
+    return env, ep["params"], None, f"scripted demonstrator, {where}", steps, None, cfg.head
   step_keys = jax.random.split(ep["key"], steps)  # as evaluate.rollout splits them
 
   def act(env_state, t):
@@ -125,19 +141,157 @@ def run_episode(workdir: str, config: int, seed_index: int = 0, demonstrator: bo
 
   recorded = trace_episode.recorded_success(workdir, "validation", cfg.num_seeds, seed_index, config)
   title = f"{cfg.head} ({cfg.preset} preset, epoch {ep['epoch']}, seed {cfg.seeds[seed_index]}), {where}"
-  return env, ep["params"], (act, lambda env_state: jnp.zeros((), jnp.int32)), title, steps, recorded
+  return env, ep["params"], (act, lambda env_state: jnp.zeros((), jnp.int32)), title, steps, recorded, cfg.head
+
+
+class OutcomeMismatch(ValueError):
+  """A replayed episode ends otherwise than the run's recorded evaluation of it: no picture is drawn of it."""
+
+
+def head_label(head: str) -> str:
+  """The paper's name of a head (``report.table.PAPER``), or the head's own name."""
+  from dense6d_jax.report import table
+  return table.PAPER[head][0] if head in table.PAPER else head
+
+
+def outcome_text(success: float, performance: float) -> str:
+  return f"{'success' if success > 0.5 else 'failure'}, water in target {performance:.2f}"
+
+
+def check_outcome(recorded_pc: dict, batch_pc: dict, seed_index: int, config: int, where: str = "",
+                  log=print) -> dict:
+  """The replayed batch's final metrics against the run's record, both ``per_config`` dicts (metric -> (S, C)
+  nested lists, 6 decimals: ``evaluate.per_config_metrics``): ``recorded`` and ``batch`` (episode (``seed_index``,
+  ``config``)'s success and performance in each), ``agree`` / ``episodes`` (the episodes whose every final
+  metric the two share is equal, NaN equal to NaN). Logs both; ``OutcomeMismatch`` (naming ``where``) if the
+  episode's success or performance differs."""
+  keys = sorted(set(recorded_pc) & set(batch_pc))
+  shape = np.shape(recorded_pc["success"])
+  if np.shape(batch_pc["success"]) != shape:
+    raise OutcomeMismatch(f"--run: the recorded batch has {np.shape(batch_pc['success'])} (seeds, configurations), the "
+                          f"run's evaluation {shape}: not the evaluated episodes, no picture written")
+  grid = lambda pc, k: np.asarray(pc[k], np.float64).reshape(shape)  # noqa: E731
+  same = np.all([(grid(recorded_pc, k) == grid(batch_pc, k))
+                 | (np.isnan(grid(recorded_pc, k)) & np.isnan(grid(batch_pc, k))) for k in keys], 0)
+  pick = lambda pc: {k: float(grid(pc, k)[seed_index, config]) for k in ("success", "performance")}  # noqa: E731
+  recorded, batch = pick(recorded_pc), pick(batch_pc)
+  where = where or f"configuration {config}, seed index {seed_index}"
+  log(f"{int(same.sum())} of {same.size} episodes of the recorded batch end with every final metric "
+      f"({', '.join(keys)}) as the run's evaluation recorded")
+  log(f"{where}: the run's evaluation: success {recorded['success']:g}, performance {recorded['performance']:.6f}; "
+      f"the recorded batch: success {batch['success']:g}, performance {batch['performance']:.6f}")
+  if recorded != batch:
+    raise OutcomeMismatch(f"--run: the recorded batch's {where} ends with success {batch['success']:g}, performance "
+                          f"{batch['performance']:.6f}; the run's evaluation recorded success "
+                          f"{recorded['success']:g}, performance {recorded['performance']:.6f}: not the evaluated "
+                          "episode, no picture written")
+  return dict(recorded=recorded, batch=batch, agree=int(same.sum()), episodes=int(same.size))
+
+
+def evaluated_recording(workdir: str, config: int, seed_index: int = 0, log=print) -> dict:
+  """Episode (``seed_index``, ``config``) of the validation rollouts of the run in ``workdir`` as its evaluation
+  rolled them out, recorded step by step, after checking it ends as the run recorded.
+
+  The run's Evaluator (``train.evaluator.workdir_evaluator``: its dataset, env, readouts, keys; the latest
+  checkpoint, its moving average if kept) rolls out every seed x every validation configuration in the
+  evaluation's program with the head's readout, recording ``viz.pour.snapshot`` of every step
+  (``Evaluator.recorded_rollout``). The batch's final metrics (``evaluate.per_config_metrics``, 6 decimals as
+  recorded) are compared with summary.json's validation ``per_config``: ``OutcomeMismatch`` if the episode's
+  success or performance differs; ValueError if the summary holds no validation outcome or is of another
+  checkpoint, or if the dataset's validation configurations are not those of the run's dataset.json. Returns ``recording`` (``record_pour``'s layout), ``env``, ``config`` (the run's TrainConfig),
+  ``epoch``, ``recorded`` and ``batch`` (the episode's final metrics: summary's and the recorded batch's),
+  ``agree`` / ``episodes`` (the batch's episodes whose every recorded final metric equals the summary's),
+  ``record_s`` (the rollouts, compile included), ``title``, ``label`` and ``outcome``.
+  """
+  import functools
+  from dense6d_jax.train import evaluate as eval_lib, evaluator as evaluator_lib, fingerprint
+  from experiments import trace_episode
+  built = evaluator_lib.workdir_evaluator(workdir, None, None, split="validation", split_losses=False)
+  summary_path = Path(workdir) / "summary.json"
+  summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+  recorded_pc = trace_episode.recorded_outcome(summary, "validation")
+  if not {"success", "performance"} <= set(recorded_pc):
+    raise ValueError(f"--run: {summary_path} holds no recorded validation outcome (per_config) to check a batched "
+                     "replay against; --single_replay replays the episode unchecked")
+  cfg, ev, epoch = built["config"], built["evaluator"], built["epoch"]
+  if summary.get("epoch") != epoch:
+    raise ValueError(f"--run: {summary_path} records the evaluation of epoch {summary.get('epoch')}, the latest "
+                     f"checkpoint is epoch {epoch}")
+  stored = Path(workdir) / fingerprint.DATASET_FILE
+  if stored.is_file():  # the validation configurations the run was evaluated on, array by array
+    want = {k: v for k, v in (json.loads(stored.read_text()).get("arrays") or {}).items() if k.startswith("val/")}
+    got = fingerprint.dataset_array_hashes(built["dataset"])
+    differ = sorted(k for k in want if got.get(k) != want[k])
+    if differ:
+      raise ValueError(f"--run: the dataset {built['dataset'].path} holds other validation configurations than the "
+                       f"run's ({stored}: {', '.join(differ)} differ)")
+  num_configs = int(jax.tree.leaves(ev.configs["validation"])[0].shape[0])
+  if not 0 <= config < num_configs:
+    raise ValueError(f"--config: {config} is not a validation configuration index (0..{num_configs - 1})")
+  if not 0 <= seed_index < cfg.num_seeds:
+    raise ValueError(f"--seed_index: {seed_index} out of range: the run trained {cfg.num_seeds} seed(s)")
+  env = built["env"]
+  log(f"rolling out the run's validation set as its evaluation did: {cfg.num_seeds} seed(s) x {num_configs} "
+      f"configurations x {cfg.data.num_steps} steps, {cfg.head} readout, every step recorded ...")
+  t0 = time.perf_counter()
+  final, frames = ev.recorded_rollout(evaluator_lib.evaluated_variables(built["state"]), "validation", 0,
+                                      functools.partial(viz.pour.snapshot, env))
+  record_s = time.perf_counter() - t0
+  where = f"validation configuration {config} (seed {cfg.data.val_seed_start + config}), seed index {seed_index}"
+  check = check_outcome(recorded_pc, eval_lib.per_config_metrics(final), seed_index, config, where, log)
+  recorded, batch = check["recorded"], check["batch"]
+  log(f"recorded batch in {record_s:.1f} s (incl. compile)")
+  rec = viz.pour.recording(jax.tree.map(lambda x: x[seed_index, config], frames))
+  label = head_label(cfg.head)
+  title = (f"{label} ({cfg.head}, {cfg.preset} preset, epoch {epoch}, seed {cfg.seeds[seed_index]}), {where}, "
+           "its evaluation's batch")
+  return dict(recording=rec, env=env, config=cfg, epoch=epoch, recorded=recorded, batch=batch,
+              agree=check["agree"], episodes=check["episodes"], record_s=record_s, title=title, label=label,
+              outcome=outcome_text(recorded["success"], recorded["performance"]) + " (the run's evaluation)")
+
+
+def comparison(path: str, recordings: list[str], dpi: int = 80, log=print) -> dict:
+  """One PNG of the ``--npz`` recordings ``recordings`` side by side (``viz.pour.draw_comparison``): a column
+  each, titled with its label, title's configuration and outcome; rows the mid-pour frame (``choose_still``)
+  and the last. Returns ``frames`` (per recording) and ``image_shape``."""
+  import re
+  if not path.lower().endswith(".png"):
+    raise ValueError(f"--comparison must end in .png, got {path!r}")
+  if not recordings:
+    raise ValueError("--comparison needs --recordings=a.npz,b.npz,...")
+  recs, titles, frames = [], [], []
+  for r in recordings:
+    with np.load(r) as z:
+      missing = {"label", "title", "outcome"} - set(z.files)
+      if missing:
+        raise ValueError(f"--recordings: {r} holds no {', '.join(sorted(missing))} (write it with --run ... --npz)")
+      rec = {k: z[k] for k in z.files if k not in ("label", "title", "outcome")}
+      label, title, outcome = (str(z[k]) for k in ("label", "title", "outcome"))
+    found = re.search(r"validation configuration \d+", title)
+    titles.append(f"{label}" + (f", {found.group(0)}" if found else "") + f"\n{outcome}")
+    recs.append(rec)
+    frames.append([choose_still(rec), rec["pos"].shape[0] - 1])
+  image = viz.pour.draw_comparison(recs, titles, frames, dpi=dpi)
+  viz.write_png(path, image)
+  log(f"wrote {path} ({image.shape[1]}x{image.shape[0]}, {os.path.getsize(path) / 1e3:.0f} kB): "
+      + "; ".join(f"{t.splitlines()[0]} at steps {f}" for t, f in zip(titles, frames)))
+  return dict(frames=frames, image_shape=image.shape, titles=titles)
 
 
 def render(out: str, *, particles: str = "full", seed: int = 0, steps: int | None = None, stride: int = 1,
            fps: float = 10.0, still: str | None = None, still_step: int | None = None,
            frames_dir: str | None = None, npz: str | None = None, env_overrides: dict | None = None,
            camera: bool = False, optimized: str | None = None, config: int = 0, iterate: int = -1,
-           run: str | None = None, seed_index: int = 0, demonstrator: bool = False, log=print) -> dict:
+           run: str | None = None, seed_index: int = 0, demonstrator: bool = False,
+           single_replay: bool = False, log=print) -> dict:
   """Run the demonstrator on the config sampled from ``seed`` (or, with ``optimized``, replay an optimiser's
-  iterate: ``optimized_episode``) and write the animation (and still).
+  iterate: ``optimized_episode``; with ``run``, the run's evaluated episode from its batched rollouts,
+  ``evaluated_recording``, or with ``single_replay`` / ``demonstrator`` one rollout, ``run_episode``) and write
+  the animation (and still).
 
   Returns a summary dict: frames drawn, final metrics, record / draw seconds, the still frame's step,
-  and ``recording`` (the ``viz.record_pour`` arrays).
+  and ``recording`` (the ``viz.record_pour`` arrays); with ``run`` (batched) also ``evaluated``
+  (``evaluated_recording``'s dict without its recording and env).
   """
   if particles not in PARTICLES:
     raise ValueError(f"unknown particle preset {particles!r}; choose from {sorted(PARTICLES)}")
@@ -152,18 +306,28 @@ def render(out: str, *, particles: str = "full", seed: int = 0, steps: int | Non
     raise ValueError("--optimized and --run each choose the episode: give one")
   if demonstrator and not run:
     raise ValueError("--demonstrator needs --run (the run whose validation configuration it pours)")
+  if single_replay and (demonstrator or not run):
+    raise ValueError("--single_replay needs --run (and no --demonstrator): it replays the run's policy")
+  rec, evaluated, label, outcome = None, None, None, None
   if optimized:
     env, params, policy, title, length = optimized_episode(optimized, config, iterate)
     steps = length if steps is None else min(int(steps), length)
+  elif run and not (demonstrator or single_replay):
+    if steps is not None:
+      raise ValueError("--steps: a batched replay records the run's whole episodes; --single_replay for fewer steps")
+    evaluated = evaluated_recording(run, config, seed_index, log)
+    rec, env, title, t_rec = evaluated["recording"], evaluated["env"], evaluated["title"], evaluated["record_s"]
+    label, outcome = evaluated["label"], evaluated["outcome"]
   elif run:
-    env, params, policy, title, length, recorded = run_episode(run, config, seed_index, demonstrator)
+    env, params, policy, title, length, recorded, head = run_episode(run, config, seed_index, demonstrator)
     steps = length if steps is None else min(int(steps), length)
   else:
     env = envs.make("pour_water", **{**PARTICLES[particles], **(env_overrides or {})})
     params = env.sample_params(jax.random.key(seed))
-  t0 = time.perf_counter()
-  rec = viz.record_pour(env, params, steps, policy=policy)
-  t_rec = time.perf_counter() - t0
+  if rec is None:
+    t0 = time.perf_counter()
+    rec = viz.record_pour(env, params, steps, policy=policy)
+    t_rec = time.perf_counter() - t0
   n_valid = int(rec["valid"].sum())
   log(f"recorded {rec['pos'].shape[0] - 1} policy steps, {n_valid} particles, in {t_rec:.1f} s "
       f"(incl. compile); final performance {rec['performance'][-1]:.3f}, spilled {rec['spilled'][-1]:.3f}, "
@@ -171,8 +335,15 @@ def render(out: str, *, particles: str = "full", seed: int = 0, steps: int | Non
   if recorded is not None:
     replay = float(rec["performance"][-1] > env.config.success_threshold)  # the env's success rule
     log(f"success: {replay:g} in this replay, {recorded:g} in the run's recorded evaluation of this episode")
+  if run and evaluated is None:  # a single rollout: the demonstrator's, or the policy's unchecked replay
+    own = float(rec["performance"][-1] > env.config.success_threshold)
+    label = "scripted demonstrator" if demonstrator else head_label(head)
+    outcome = outcome_text(own, float(rec["performance"][-1])) + (
+        " (its own rollout)" if demonstrator else " (a single replay, unchecked)")
   if npz:
-    viz.pour.write_npz(npz, rec)
+    meta = {} if label is None else {"label": np.asarray(label), "title": np.asarray(title),
+                                     "outcome": np.asarray(outcome)}
+    viz.pour.write_npz(npz, {**rec, **meta})
     log(f"wrote {npz}")
   limits = viz.frame_limits(rec)
   cams = viz.camera_images(rec) if camera else None  # depth + segmentation beside the 3D view
@@ -195,9 +366,12 @@ def render(out: str, *, particles: str = "full", seed: int = 0, steps: int | Non
     s = choose_still(rec) if still_step is None else int(still_step)
     viz.write_png(still, viz.draw_frame(rec, s, limits, title=title, dpi=100, camera=cams))
     log(f"wrote {still} (step {s})")
-  return dict(frames=len(images), performance=float(rec["performance"][-1]),
-              spilled=float(rec["spilled"][-1]), in_tool=float(rec["in_tool"][-1]), record_s=t_rec,
-              draw_s=t_draw, still_step=s, particles=n_valid, recording=rec)
+  out = dict(frames=len(images), performance=float(rec["performance"][-1]),
+             spilled=float(rec["spilled"][-1]), in_tool=float(rec["in_tool"][-1]), record_s=t_rec,
+             draw_s=t_draw, still_step=s, particles=n_valid, recording=rec)
+  if evaluated is not None:
+    out["evaluated"] = {k: v for k, v in evaluated.items() if k not in ("recording", "env")}
+  return out
 
 
 def validation_episode(env, config: int, data=None):
@@ -297,10 +471,18 @@ def define_flags(flag_values=None):
                                      "--observation_figure: the validation configuration (seed val_seed_start + "
                                      "config).", **fv),
       "run": flags.DEFINE_string("run", None, "Pour validation configuration --config of this training run's "
-                                 "work directory with its trained policy (as its evaluation does).", **fv),
+                                 "work directory with its trained policy: the episode of its evaluation's batched "
+                                 "rollouts, checked against its summary.json.", **fv),
       "seed_index": flags.DEFINE_integer("seed_index", 0, "With --run: which of the run's seeds.", **fv),
       "demonstrator": flags.DEFINE_boolean("demonstrator", False, "With --run: the scripted demonstrator on "
                                            "that configuration instead of the policy.", **fv),
+      "single_replay": flags.DEFINE_boolean("single_replay", False, "With --run: replay the one episode as its own "
+                                            "program (seconds; may end otherwise than the batched evaluation, "
+                                            "unchecked) instead of the run's batched rollouts.", **fv),
+      "comparison": flags.DEFINE_string("comparison", None, "Write only a side-by-side figure of --recordings "
+                                        "(mid-pour and last frame of each) to this .png.", **fv),
+      "recordings": flags.DEFINE_list("recordings", [], "With --comparison: .npz recordings written by --run ... "
+                                      "--npz, one column each, in order.", **fv),
       "iterate": flags.DEFINE_integer("iterate", -1, "With --optimized: the iterate (0 = start, -1 = last).",
                                       **fv),
       "observation_figure": flags.DEFINE_string(
@@ -318,6 +500,9 @@ def main(argv, fl) -> None:
   overrides = {}
   if fl["env"].value:
     overrides = overrides_lib.parse(fl["env"].value)
+  if fl["comparison"].value:
+    comparison(fl["comparison"].value, fl["recordings"].value)
+    return
   if fl["observation_figure"].value:
     observation_figure(fl["observation_figure"].value, particles=fl["particles"].value, config=fl["config"].value,
                        step=fl["step"].value, env_overrides=overrides)
@@ -327,7 +512,8 @@ def main(argv, fl) -> None:
          still_step=fl["still_step"].value, frames_dir=fl["frames_dir"].value, npz=fl["npz"].value,
          env_overrides=overrides, camera=fl["camera"].value, optimized=fl["optimized"].value,
          config=fl["config"].value, iterate=fl["iterate"].value, run=fl["run"].value,
-         seed_index=fl["seed_index"].value, demonstrator=fl["demonstrator"].value)
+         seed_index=fl["seed_index"].value, demonstrator=fl["demonstrator"].value,
+         single_replay=fl["single_replay"].value)
 
 
 if __name__ == "__main__":

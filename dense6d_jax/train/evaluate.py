@@ -5,6 +5,8 @@ about the pouring box's floor centre). `rollout` runs one episode as a `lax.scan
 vmaps it over the held-out configurations (and, with stacked variables, over seeds) so the whole
 evaluation is one jitted call. `make_readout_policy_fn` reads the same networks out by any of several heads
 (a head and its `heads.readout_twins`) chosen by an argument, so one compiled rollout serves every readout.
+Their `record` argument also returns what each step's env state looks like (for pictures of the evaluated
+episodes); the evaluation itself passes none.
 """
 
 from __future__ import annotations
@@ -21,34 +23,44 @@ from dense6d_jax.train._model import Model
 PolicyFn = Callable[[Any, Any, jax.Array], jax.Array]
 
 
-def rollout(env, policy_fn: PolicyFn, variables, task_params, key: jax.Array, num_steps: int):
+def rollout(env, policy_fn: PolicyFn, variables, task_params, key: jax.Array, num_steps: int,
+            record: Callable[[Any], Any] | None = None):
   """One episode from `env.reset_from_params(task_params)` with the policy in the loop.
 
   Returns `(final_metrics, performance)`: the env's metrics dict after the last step and the
-  per-step performance `(num_steps,)` (fraction of water in the target box).
+  per-step performance `(num_steps,)` (fraction of water in the target box). With `record(env_state) ->
+  pytree` (what a picture needs, e.g. `viz.pour.snapshot`), also its value at the reset state and after every
+  step, each leaf with a leading axis `num_steps + 1`: `(final_metrics, performance, frames)`. The episode's
+  computation is the same with or without it; None (the evaluation's) traces the program it always did.
   """
   state = env.reset_from_params(task_params)
 
   def body(state, k):
     action = policy_fn(variables, state, k)
     state = env.step(state, action)
-    return state, state.metrics["performance"]
+    out = state.metrics["performance"]
+    return state, out if record is None else (out, record(state))
 
-  final, performance = jax.lax.scan(body, state, jax.random.split(key, num_steps))
-  return final.metrics, performance
+  final, per_step = jax.lax.scan(body, state, jax.random.split(key, num_steps))
+  if record is None:
+    return final.metrics, per_step
+  performance, frames = per_step
+  frames = jax.tree.map(lambda first, rest: jnp.concatenate([first[None], rest]), record(state), frames)
+  return final.metrics, performance, frames
 
 
 def evaluate_rollouts(env, policy_fn: PolicyFn, variables, eval_params, key: jax.Array, num_steps: int,
-                      *, stacked_seeds: bool = False):
+                      *, stacked_seeds: bool = False, record: Callable[[Any], Any] | None = None):
   """Rolls out every configuration of `eval_params` (leading dim C) in one vmapped call.
 
   With `stacked_seeds`, `variables` has a leading seed axis S and the result has leading dims (S, C),
   else (C,). Each (seed, configuration) pair gets its own key. Wrap in `jax.jit` (as `make_evaluator`).
-  Returns `(final_metrics, performance)` as `rollout`, batched.
+  Returns `(final_metrics, performance)` as `rollout`, batched; with `record`, `rollout`'s frames too, leading
+  dims (S, C, num_steps + 1) (or (C, num_steps + 1)).
   """
   num_configs = jax.tree.leaves(eval_params)[0].shape[0]
   over_configs = jax.vmap(
-      lambda v, p, k: rollout(env, policy_fn, v, p, k, num_steps), in_axes=(None, 0, 0))
+      lambda v, p, k: rollout(env, policy_fn, v, p, k, num_steps, record), in_axes=(None, 0, 0))
   if not stacked_seeds:
     return over_configs(variables, eval_params, jax.random.split(key, num_configs))
   num_seeds = jax.tree.leaves(variables)[0].shape[0]

@@ -3,7 +3,8 @@ the held-out ones (the final evaluation only), and the split losses.
 
 `Evaluator` evaluates a stacked TrainState in one jitted call per configuration set and readout (vmapped over
 seeds and configurations, one compiled program for all of them), printing its progress;
-`evaluate_workdir` evaluates a finished work directory's checkpoint the same way.
+`evaluate_workdir` evaluates a finished work directory's checkpoint the same way; `Evaluator.recorded_rollout`
+runs a set's rollouts again with every step's env state recorded (pictures of the evaluated episodes).
 """
 
 from __future__ import annotations
@@ -89,6 +90,11 @@ class Evaluator:
     # final env metrics (S, C) of readout r; the per-step performance is not kept
     self._rollouts = jax.jit(lambda v, p, k, r: eval_lib.evaluate_rollouts(
         env, lambda v_, state, k_: policy_fn(v_, state, k_, r), v, p, k, steps, stacked_seeds=True)[0])
+    # the same rollouts returning record(env state) of every step too (recorded_rollout), one per record
+    self._recording = lambda record: jax.jit(lambda v, p, k, r: eval_lib.evaluate_rollouts(
+        env, lambda v_, state, k_: policy_fn(v_, state, k_, r), v, p, k, steps, stacked_seeds=True,
+        record=record)[::2])
+    self._recordings: dict = {}  # record -> its jitted rollouts
     raw = int(config.ema_decay > 0)  # the raw parameters are read out by the head only
     # batches of rollouts (one readout, one set) per evaluation: the head's + its twins', + raw's
     self._per_set = len(self.readouts) + raw
@@ -119,6 +125,18 @@ class Evaluator:
     program and arguments `__call__` runs (`variables` seed-stacked, as `{"params": ..., **model_state}`)."""
     args = self.rollout_args(variables, name, readout)
     return jax.device_get(self._executable(self._rollouts, args)[0](*args))
+
+  def recorded_rollout(self, variables: dict, name: str, readout: int, record: Callable[[Any], Any]) -> tuple:
+    """`rollout`'s episodes with `record(env_state)` of the reset state and of every step: `(final metrics
+    (S, C), frames)` on the host, each leaf of frames with leading dims (S, C, num_steps + 1). The arguments
+    are the rollout program's (`rollout_args`: every seed, every configuration of the set, its key, the
+    readout traced); the program is that program with the frames as further outputs of its scan, compiled
+    apart. Whether its final metrics equal the evaluation's bit for bit is XLA's to decide (fusion may
+    differ); compare them (`per_config_metrics`) with the evaluation's record before trusting the frames."""
+    if record not in self._recordings:
+      self._recordings[record] = self._recording(record)
+    args = self.rollout_args(variables, name, readout)
+    return jax.device_get(self._executable(self._recordings[record], args)[0](*args))
 
   def __call__(self, state: step_lib.TrainState, sets=None) -> dict:
     """The evaluation of `state`'s moving average of the parameters when it keeps one (`ema_params`), else of
@@ -183,7 +201,7 @@ class Evaluator:
       return res
 
     ema = getattr(state, "ema_params", None)  # any object with params and model_state will do
-    out = evaluate(state.params if ema is None else ema, raw=False)
+    out = evaluate(evaluated_variables(state)["params"], raw=False)
     if ema is not None:
       out["raw"] = evaluate(state.params, raw=True)
     out["eval_s"] = time.perf_counter() - t0
@@ -194,6 +212,14 @@ class Evaluator:
     self.compiled = True
     progress.summary(out["eval_s"])
     return out
+
+
+def evaluated_variables(state) -> dict:
+  """The variables an evaluation of `state` (a seed-stacked TrainState, or any object with params,
+  model_state and optionally ema_params) rolls out first: `{"params": its moving average if it keeps one,
+  else its params, **model_state}` (the raw parameters' rollouts, under "raw", use `state.params`)."""
+  ema = getattr(state, "ema_params", None)
+  return {"params": state.params if ema is None else ema, **state.model_state}
 
 
 class EvalProgress:
@@ -290,22 +316,17 @@ def success_lines(record: dict) -> list[str]:
   return lines
 
 
-def evaluate_workdir(workdir: str | os.PathLike, epoch: int | None = None,
-                     log: Callable[[str], None] = print, rejection_rules: bool = False,
-                     split: str | None = None) -> dict:
-  """Evaluates checkpoint `epoch` (default: latest) of `workdir` exactly as training's evaluation does
-  (same dataset, configurations and evaluation keys); writes `WORKDIR/eval_<epoch>.json`, or
-  `eval_<epoch>_<split>.json` with `split`.
-  `split`: "validation" or "heldout" rolls out that set only; None both, as the final evaluation of a run
-  (the held-out configurations are for reports, never for choosing anything). The validation set needs a
-  dataset that holds one (DatasetError otherwise); the held-out set alone works on any.
-  `rejection_rules`: the env also records which rule refused a move (pour_water `Config.rejection_rules`),
-  so `per_config` gains rejected_ground / rejected_domain / rejected_target (of the last move, as
-  `rejected`); the simulation itself is the same."""
+def workdir_evaluator(workdir: str | os.PathLike, epoch: int | None = None,
+                      log: Callable[[str], None] | None = print, rejection_rules: bool = False,
+                      split: str | None = None, split_losses: bool = True) -> dict:
+  """The Evaluator of checkpoint `epoch` (default: latest) of `workdir` as training's evaluation builds it
+  (same dataset, env, configurations, readouts and evaluation keys): a dict of `config`, `model`, `state`
+  (seed-stacked), `epoch`, `dataset`, `env` and `evaluator`. `split`, `rejection_rules`: as `evaluate_workdir`;
+  `split_losses` False leaves the train / test splits out (rollouts only, no PointNet++ precompute)."""
   if split is not None and split not in CONFIG_SETS:
     raise ValueError(f"unknown split {split!r}; valid: {', '.join(CONFIG_SETS)}")
   config, model, state, epoch = ckpt_lib.load_state(workdir, epoch)
-  ds = demos.get_dataset(config, log)
+  ds = demos.get_dataset(config, log or (lambda _: None))
   _inputs.check_dataset(ds, config)
   env = envs.make(config.data.env_name, config.data.env, **({"rejection_rules": True} if rejection_rules else {}))
   sets = CONFIG_SETS if split is None else (split,)
@@ -313,10 +334,29 @@ def evaluate_workdir(workdir: str | os.PathLike, epoch: int | None = None,
   eval_params = (_inputs.check_eval_params(ds.eval_params, config.data.num_eval)
                  if rollouts and "heldout" in sets else None)
   val_params = ds.val_params if rollouts and "validation" in sets else None
-  splits = {name: _inputs.device_split(model, getattr(ds, name)) for name in ("train", "test")}
-  result = Evaluator(env, model, config, eval_params, splits, ds.meta.get("points_per_wall"),
-                     val_params=val_params, observe_kwargs=observation.observe_kwargs_from_meta(ds.meta),
-                     log=log)(state)
+  splits = ({name: _inputs.device_split(model, getattr(ds, name)) for name in ("train", "test")}
+            if split_losses else {})
+  ev = Evaluator(env, model, config, eval_params, splits, ds.meta.get("points_per_wall"), val_params=val_params,
+                 observe_kwargs=observation.observe_kwargs_from_meta(ds.meta), log=log)
+  return {"config": config, "model": model, "state": state, "epoch": epoch, "dataset": ds, "env": env,
+          "evaluator": ev}
+
+
+def evaluate_workdir(workdir: str | os.PathLike, epoch: int | None = None,
+                     log: Callable[[str], None] = print, rejection_rules: bool = False,
+                     split: str | None = None) -> dict:
+  """Evaluates checkpoint `epoch` (default: latest) of `workdir` exactly as training's evaluation does
+  (same dataset, configurations and evaluation keys: `workdir_evaluator`); writes `WORKDIR/eval_<epoch>.json`,
+  or `eval_<epoch>_<split>.json` with `split`.
+  `split`: "validation" or "heldout" rolls out that set only; None both, as the final evaluation of a run
+  (the held-out configurations are for reports, never for choosing anything). The validation set needs a
+  dataset that holds one (DatasetError otherwise); the held-out set alone works on any.
+  `rejection_rules`: the env also records which rule refused a move (pour_water `Config.rejection_rules`),
+  so `per_config` gains rejected_ground / rejected_domain / rejected_target (of the last move, as
+  `rejected`); the simulation itself is the same."""
+  built = workdir_evaluator(workdir, epoch, log, rejection_rules, split)
+  config, epoch = built["config"], built["epoch"]
+  result = built["evaluator"](built["state"])
   out = {"head": config.head, "epoch": epoch, "seeds": list(config.seeds), **result,
          "hardware": hardware.describe(), "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
   name = f"eval_{epoch}.json" if split is None else f"eval_{epoch}_{split}.json"

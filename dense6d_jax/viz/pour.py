@@ -49,16 +49,7 @@ def record_pour(env, params, num_steps: int | None = None,
   if steps < 0:
     raise ValueError(f"record_pour: num_steps must be >= 0, got {num_steps}")
 
-  def snap(state):
-    in_target, in_tool = env.water_in_boxes(state)
-    region = jnp.where(in_tool, 0, jnp.where(in_target, 1, 2)).astype(jnp.int8)
-    walls = env.walls(state)
-    pos, _ = env.water(state)
-    m = state.metrics
-    pivot, rot = env.tool_pose(state)
-    return dict(pos=pos, region=region, wall_center=walls.center, wall_rot=walls.rot, pivot=pivot,
-                tool_rot=rot,
-                performance=m["performance"], spilled=m["spilled"], in_tool=m["in_tool"], step=state.step)
+  snap = lambda state: frame_arrays(env, state)  # noqa: E731
 
   @jax.jit
   def episode(params):
@@ -73,13 +64,46 @@ def record_pour(env, params, num_steps: int | None = None,
 
     _, traj = jax.lax.scan(body, (state, init(state)), None, length=steps)
     traj = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, traj)
-    walls = env.walls(state)
-    static = dict(valid=state.fluid.valid, wall_half=walls.half_size, wall_owner=walls.owner,
-                  wall_valid=walls.valid)
-    return traj, static
+    return traj, scene_arrays(env, state)
 
   traj, static = jax.device_get(episode(params))
   return {**{k: np.asarray(v) for k, v in traj.items()}, **{k: np.asarray(v) for k, v in static.items()}}
+
+
+SCENE_FIELDS = ("valid", "wall_half", "wall_owner", "wall_valid")  # the same in every frame of an episode
+
+
+def frame_arrays(env, state) -> dict:
+  """What one frame of a recording holds of an env state (traceable): particle positions and regions, the
+  walls' poses, the pouring box's pose, the metrics and the policy step (``record_pour``'s per-frame keys)."""
+  in_target, in_tool = env.water_in_boxes(state)
+  region = jnp.where(in_tool, 0, jnp.where(in_target, 1, 2)).astype(jnp.int8)
+  walls = env.walls(state)
+  pos, _ = env.water(state)
+  m = state.metrics
+  pivot, rot = env.tool_pose(state)
+  return dict(pos=pos, region=region, wall_center=walls.center, wall_rot=walls.rot, pivot=pivot,
+              tool_rot=rot, performance=m["performance"], spilled=m["spilled"], in_tool=m["in_tool"],
+              step=state.step)
+
+
+def scene_arrays(env, state) -> dict:
+  """A recording's per-episode keys (``SCENE_FIELDS``) of an env state (traceable): the valid particle slots
+  and the walls' sizes, owners and valid slots."""
+  walls = env.walls(state)
+  return dict(valid=state.fluid.valid, wall_half=walls.half_size, wall_owner=walls.owner, wall_valid=walls.valid)
+
+
+def snapshot(env, state) -> dict:
+  """``frame_arrays`` and ``scene_arrays`` of one env state: the ``record`` of an evaluation's rollouts
+  (``train.evaluate.rollout``) whose episodes ``recording`` turns into ``record_pour``'s layout."""
+  return {**frame_arrays(env, state), **scene_arrays(env, state)}
+
+
+def recording(frames: dict) -> dict:
+  """``record_pour``'s dict (NumPy) of one episode from its ``snapshot`` frames (each leaf with a leading frame
+  axis T): the per-frame keys as they are, each of ``SCENE_FIELDS`` from frame 0."""
+  return {k: np.asarray(v[0] if k in SCENE_FIELDS else v) for k, v in frames.items()}
 
 
 def box_corners(center, rot, half) -> np.ndarray:
@@ -121,43 +145,33 @@ def frame_limits(rec: dict, margin: float = 0.12, particles: bool = False) -> tu
   return lo, hi
 
 
-def draw_frame(rec: dict, t: int, limits=None, *, title: str = "", dpi: int = 80,
-               size=(11.0, 5.0), point_size: float = 3.0, camera: dict | None = None) -> np.ndarray:
-  """RGB image (H, W, 3) uint8 of frame ``t`` of a ``record_pour`` recording: side view x-z (left) and a
-  3/4 3D view (right). ``limits`` = (lo, hi) from ``frame_limits`` keeps the camera fixed over frames.
-  ``camera``: ``viz.camera.camera_images(rec)``; its depth and segmentation images of frame ``t`` are drawn
-  beside the 3D view (what the "camera" observation sees), in a figure 1.8 x as wide."""
-  from matplotlib.backends.backend_agg import FigureCanvasAgg
-  from matplotlib.figure import Figure
-  from matplotlib.patches import Polygon
-  from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+def _walls_at(rec: dict, t: int) -> dict:
+  """{wall index: (8, 3) corners} of frame ``t``'s valid walls but the ground."""
+  walls = [w for w in np.flatnonzero(rec["wall_valid"]) if rec["wall_owner"][w] != _OWNER_GROUND]
+  return {w: box_corners(rec["wall_center"][t, w], rec["wall_rot"][t, w], rec["wall_half"][w]) for w in walls}
 
+
+def _water_at(rec: dict, t: int, lo, hi):
+  """(positions (n, 3), regions (n,), inside the view (n,) bool) of frame ``t``'s valid particles."""
   num_frames = rec["pos"].shape[0]
   if not 0 <= t < num_frames:
     raise ValueError(f"draw_frame: frame {t} out of range [0, {num_frames})")
-  lo, hi = frame_limits(rec) if limits is None else limits
-  valid = rec["valid"]
-  pos = rec["pos"][t][valid]
-  region = rec["region"][t][valid]
-  shown = np.all((pos >= lo) & (pos <= hi), axis=1)
-  walls = [w for w in np.flatnonzero(rec["wall_valid"]) if rec["wall_owner"][w] != _OWNER_GROUND]
-  corners = {w: box_corners(rec["wall_center"][t, w], rec["wall_rot"][t, w], rec["wall_half"][w])
-             for w in walls}
+  pos = rec["pos"][t][rec["valid"]]
+  return pos, rec["region"][t][rec["valid"]], np.all((pos >= lo) & (pos <= hi), axis=1)
 
-  cols = 2 if camera is None else 4
-  fig = Figure(figsize=size if camera is None else (size[0] * 1.8, size[1]), dpi=dpi)
-  FigureCanvasAgg(fig)
-  head = (f"step {int(rec['step'][t])}   performance {rec['performance'][t]:.2f}   "
-          f"spilled {rec['spilled'][t]:.2f}   in pouring box {rec['in_tool'][t]:.2f}")
-  fig.suptitle(f"{title}   {head}" if title else head, fontsize=10)
 
-  # side view: x-z, the pouring plane
-  ax = fig.add_subplot(1, cols, 1)
+def _side_view(ax, rec: dict, t: int, lo, hi, point_size: float, title: str | None = None,
+               legend: bool = True) -> None:
+  """Frame ``t`` on ``ax`` in x-z, the pouring plane: walls cut by y = 0 filled, the others outlined, the
+  pouring box's up axis as an arrow from its floor centre, particles by region."""
+  from matplotlib.patches import Polygon
+  pos, region, shown = _water_at(rec, t, lo, hi)
+  corners = _walls_at(rec, t)
   ax.axhspan(lo[2], 0.0, color=_OWNER_COLOURS[_OWNER_GROUND], alpha=0.5, lw=0)
-  for w in walls:  # walls cut by the plane y = 0 filled (a section), the others (front/back) outlined
-    poly = _hull_2d(corners[w][:, [0, 2]])
+  for w, c in corners.items():  # walls cut by the plane y = 0 filled (a section), the others (front/back) outlined
+    poly = _hull_2d(c[:, [0, 2]])
     colour = _OWNER_COLOURS[int(rec["wall_owner"][w])]
-    cut = corners[w][:, 1].min() <= 0.0 <= corners[w][:, 1].max()
+    cut = c[:, 1].min() <= 0.0 <= c[:, 1].max()
     ax.add_patch(Polygon(poly, closed=True, facecolor=colour if cut else "none",
                          edgecolor="k" if cut else colour, lw=0.5 if cut else 0.8, alpha=0.8 if cut else 0.6,
                          zorder=1))
@@ -174,15 +188,19 @@ def draw_frame(rec: dict, t: int, limits=None, *, title: str = "", dpi: int = 80
   ax.set_aspect("equal")
   ax.set_xlabel("x (m)")
   ax.set_ylabel("z (m)")
-  ax.set_title("side view (x-z; section at y = 0; arrow: pouring box up)", fontsize=9)
-  ax.legend(loc="upper left", fontsize=7, markerscale=3, frameon=False)
+  ax.set_title("side view (x-z; section at y = 0; arrow: pouring box up)" if title is None else title, fontsize=9)
+  if legend:
+    ax.legend(loc="upper left", fontsize=7, markerscale=3, frameon=False)
 
-  # 3/4 view
-  ax3 = fig.add_subplot(1, cols, 2, projection="3d", computed_zorder=False)  # particles drawn over walls
+
+def _view_3d(ax3, rec: dict, t: int, lo, hi, point_size: float) -> None:
+  """Frame ``t`` on the 3D axes ``ax3`` from 3/4 above: walls as translucent boxes, particles by region."""
+  from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+  pos, region, shown = _water_at(rec, t, lo, hi)
   faces, colours = [], []
-  for w in walls:
+  for w, c in _walls_at(rec, t).items():
     for f in _FACES:
-      faces.append(corners[w][list(f)])
+      faces.append(c[list(f)])
       colours.append(_OWNER_COLOURS[int(rec["wall_owner"][w])] + (0.25,))
   if faces:
     boxes = Poly3DCollection(faces, facecolors=colours, edgecolors=(0, 0, 0, 0.3), lw=0.3)
@@ -199,14 +217,71 @@ def draw_frame(rec: dict, t: int, limits=None, *, title: str = "", dpi: int = 80
   ax3.set_ylabel("y")
   ax3.set_zlabel("z")
   ax3.tick_params(labelsize=6)
+
+
+def _frame_line(rec: dict, t: int) -> str:
+  return (f"step {int(rec['step'][t])}   performance {rec['performance'][t]:.2f}   "
+          f"spilled {rec['spilled'][t]:.2f}   in pouring box {rec['in_tool'][t]:.2f}")
+
+
+def _image(fig) -> np.ndarray:
+  fig.canvas.draw()
+  return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+
+
+def draw_frame(rec: dict, t: int, limits=None, *, title: str = "", dpi: int = 80,
+               size=(11.0, 5.0), point_size: float = 3.0, camera: dict | None = None) -> np.ndarray:
+  """RGB image (H, W, 3) uint8 of frame ``t`` of a ``record_pour`` recording: side view x-z (left) and a
+  3/4 3D view (right). ``limits`` = (lo, hi) from ``frame_limits`` keeps the camera fixed over frames.
+  ``camera``: ``viz.camera.camera_images(rec)``; its depth and segmentation images of frame ``t`` are drawn
+  beside the 3D view (what the "camera" observation sees), in a figure 1.8 x as wide."""
+  from matplotlib.backends.backend_agg import FigureCanvasAgg
+  from matplotlib.figure import Figure
+
+  num_frames = rec["pos"].shape[0]
+  if not 0 <= t < num_frames:
+    raise ValueError(f"draw_frame: frame {t} out of range [0, {num_frames})")
+  lo, hi = frame_limits(rec) if limits is None else limits
+  cols = 2 if camera is None else 4
+  fig = Figure(figsize=size if camera is None else (size[0] * 1.8, size[1]), dpi=dpi)
+  FigureCanvasAgg(fig)
+  head = _frame_line(rec, t)
+  fig.suptitle(f"{title}   {head}" if title else head, fontsize=10)
+  _side_view(fig.add_subplot(1, cols, 1), rec, t, lo, hi, point_size)
+  # particles drawn over walls
+  _view_3d(fig.add_subplot(1, cols, 2, projection="3d", computed_zorder=False), rec, t, lo, hi, point_size)
   if camera is not None:
     from dense6d_jax.viz import camera as camera_viz  # imports data.camera (jax) only when asked for
     camera_viz.draw_camera_panels(fig.add_subplot(1, cols, 3), fig.add_subplot(1, cols, 4), camera, t)
   fig.subplots_adjust(left=0.06 if camera is None else 0.035, right=0.99, bottom=0.1, top=0.86,
                       wspace=0.02 if camera is None else 0.12)
+  return _image(fig)
 
-  fig.canvas.draw()
-  return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+
+def draw_comparison(recs: list[dict], titles: list[str], frames: list[list[int]], *, dpi: int = 80,
+                    column_size=(4.6, 3.3), point_size: float = 2.5) -> np.ndarray:
+  """RGB image (H, W, 3) uint8 of several recordings side by side, one column each (titled ``titles[i]``),
+  one row per frame of ``frames[i]`` (e.g. mid-pour and the last), each a side view (x-z) drawn as
+  ``draw_frame`` draws it, in view bounds shared by every column (``frame_limits`` of them all)."""
+  from matplotlib.backends.backend_agg import FigureCanvasAgg
+  from matplotlib.figure import Figure
+
+  if not recs or len(titles) != len(recs) or len(frames) != len(recs):
+    raise ValueError(f"draw_comparison: {len(recs)} recordings, {len(titles)} titles, {len(frames)} frame lists")
+  rows = len(frames[0])
+  if any(len(f) != rows for f in frames):
+    raise ValueError(f"draw_comparison: every recording needs as many frames, got {[len(f) for f in frames]}")
+  bounds = [frame_limits(r) for r in recs]
+  lo, hi = np.min([b[0] for b in bounds], 0), np.max([b[1] for b in bounds], 0)
+  fig = Figure(figsize=(column_size[0] * len(recs), column_size[1] * rows + 0.5), dpi=dpi)
+  FigureCanvasAgg(fig)
+  for i, (rec, title) in enumerate(zip(recs, titles)):
+    for j, t in enumerate(frames[i]):
+      ax = fig.add_subplot(rows, len(recs), j * len(recs) + i + 1)
+      line = _frame_line(rec, t).replace("   ", ", ").replace("performance", "in target")
+      _side_view(ax, rec, t, lo, hi, point_size, title=(f"{title}\n" if j == 0 else "") + line, legend=i == 0)
+  fig.subplots_adjust(left=0.05, right=0.99, bottom=0.08, top=0.9, wspace=0.18, hspace=0.3)
+  return _image(fig)
 
 
 def _atomic(path: str, write: Callable[[str], None]) -> None:
