@@ -243,8 +243,7 @@ def evaluated_recording(workdir: str, config: int, seed_index: int = 0, log=prin
   log(f"recorded batch in {record_s:.1f} s (incl. compile)")
   rec = viz.pour.recording(jax.tree.map(lambda x: x[seed_index, config], frames))
   label = head_label(cfg.head)
-  title = (f"{label} ({cfg.head}, {cfg.preset} preset, epoch {epoch}, seed {cfg.seeds[seed_index]}), {where}, "
-           "its evaluation's batch")
+  title = f"{label} ({cfg.preset} preset, epoch {epoch}, seed {cfg.seeds[seed_index]}), validation configuration {config}"
   return dict(recording=rec, env=env, config=cfg, epoch=epoch, recorded=recorded, batch=batch,
               agree=check["agree"], episodes=check["episodes"], record_s=record_s, title=title, label=label,
               outcome=outcome_text(recorded["success"], recorded["performance"]) + " (the run's evaluation)")

@@ -259,7 +259,7 @@ def draw_frame(rec: dict, t: int, limits=None, *, title: str = "", dpi: int = 80
 
 
 def draw_comparison(recs: list[dict], titles: list[str], frames: list[list[int]], *, dpi: int = 80,
-                    column_size=(4.6, 3.3), point_size: float = 2.5) -> np.ndarray:
+                    column_size=(4.9, 3.3), point_size: float = 2.5) -> np.ndarray:
   """RGB image (H, W, 3) uint8 of several recordings side by side, one column each (titled ``titles[i]``),
   one row per frame of ``frames[i]`` (e.g. mid-pour and the last), each a side view (x-z) drawn as
   ``draw_frame`` draws it, in view bounds shared by every column (``frame_limits`` of them all)."""
@@ -279,8 +279,10 @@ def draw_comparison(recs: list[dict], titles: list[str], frames: list[list[int]]
     for j, t in enumerate(frames[i]):
       ax = fig.add_subplot(rows, len(recs), j * len(recs) + i + 1)
       line = _frame_line(rec, t).replace("   ", ", ").replace("performance", "in target")
-      _side_view(ax, rec, t, lo, hi, point_size, title=(f"{title}\n" if j == 0 else "") + line, legend=i == 0)
-  fig.subplots_adjust(left=0.05, right=0.99, bottom=0.08, top=0.9, wspace=0.18, hspace=0.3)
+      _side_view(ax, rec, t, lo, hi, point_size, title=line, legend=i == 0)
+      if j == 0:
+        ax.text(0.5, 1.12, title, transform=ax.transAxes, ha="center", va="bottom", fontsize=10, fontweight="bold")
+  fig.subplots_adjust(left=0.05, right=0.99, bottom=0.08, top=0.84, wspace=0.18, hspace=0.3)
   return _image(fig)
 
 
