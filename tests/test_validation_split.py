@@ -277,15 +277,19 @@ def test_evaluate_trace_episode_and_compare_runs_take_the_split(tiny_run, capsys
 
 @pytest.mark.slow
 def test_render_run_pours_the_evaluated_episode(tiny_run, tmp_path):
-  # experiments.render --run replays validation configuration i as the run's evaluation rolled it out: the
-  # recorded final performance of that episode, to the round-off a single rollout differs from the vmapped one by.
+  # experiments.render --run draws validation configuration i from the run's batched evaluation, rolled out again:
+  # the recorded final performance of that episode (its 6 decimals); --single_replay replays the episode alone,
+  # to the round-off a single rollout differs from the vmapped one by.
   from experiments import render
   _, root, _, summary, _ = tiny_run
   for config in (0, 1):
     res = render.render(str(tmp_path / f"p{config}.gif"), run=str(root / "run"), config=config,
                         log=lambda s: None)
     want = summary["validation"]["per_config"]["performance"][0][config]
-    np.testing.assert_allclose(res["recording"]["performance"][-1], want, rtol=1e-5, atol=1e-6)
+    assert round(float(res["recording"]["performance"][-1]), 6) == want
+  one = render.render(str(tmp_path / "one.gif"), run=str(root / "run"), config=1, single_replay=True,
+                      log=lambda s: None)
+  np.testing.assert_allclose(one["recording"]["performance"][-1], want, rtol=1e-5, atol=1e-6)
   demo = render.render(str(tmp_path / "d.gif"), run=str(root / "run"), config=1, demonstrator=True,
                        log=lambda s: None)
   assert demo["recording"]["pos"].shape == res["recording"]["pos"].shape  # same env, same configuration
