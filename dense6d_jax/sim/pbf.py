@@ -97,7 +97,7 @@ class PBFParams:
   # above it (pour_water Config.workspace_lo/hi), so water thrown or slid there is out of the box's reach and no
   # task metric changes; water on the top face or a side face coming back into a box is a fault
   # (benchmarks.robustness, BUILD_NOTES "Simulator"). Its size costs nothing: the neighbour search sorts cell ids
-  # (no cell table), and its 3.2e7 cells stay far inside int32.
+  # (no cell table), and its 3.4e7 cells stay far inside int32.
   domain_lo: tuple[float, float, float] = (-5.0, -5.0, -0.05)
   domain_hi: tuple[float, float, float] = (6.5, 5.0, 8.0)
 
