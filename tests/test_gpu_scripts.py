@@ -85,3 +85,21 @@ def test_a_milestone_run_is_complete_only_up_to_its_epochs(tmp_path):
   (pack / "flow.manifest.json").write_text(json.dumps({"complete": True, "epoch": 2}))
   again = chunk("epochs=2")
   assert again.returncode == 0 and "the carried pack is complete (epoch >= 2)" in again.stdout
+
+
+def _epoch_log(ups: list[float]) -> str:
+  return "".join(f"I1225 {i} loop.py] epoch {i}/500 | loss 0.10000 | {u:.1f} updates/s | epoch 4.6s | ETA 1h\n"
+                 for i, u in enumerate(ups, 1))
+
+
+def test_fps_pick_takes_chunking_only_when_faster_than_both_baselines(tmp_path):
+  from tools import fps_pick
+  (tmp_path / "fps_chunk1_s1.log").write_text(_epoch_log([40.0, 137.0, 136.0, 138.0]))
+  (tmp_path / "fps_chunk1_s1_again.log").write_text(_epoch_log([40.0, 150.0, 151.0]))
+  # the first epoch is left out; the medians are 137, 150.5 and 160 / 152
+  (tmp_path / "fps_chunk25_s1.log").write_text(_epoch_log([200.0, 160.0, 159.0, 161.0]))
+  assert fps_pick.pick(tmp_path) == "--set fps_chunk=25"
+  (tmp_path / "fps_chunk25_s1.log").write_text(_epoch_log([200.0, 152.0, 152.0]))
+  assert fps_pick.pick(tmp_path) == ""  # within 3% of the faster baseline
+  (tmp_path / "fps_chunk25_s1.log").unlink()
+  assert fps_pick.pick(tmp_path) == ""  # not timed: nothing changes

@@ -15,7 +15,7 @@
 #   paper     Table I at the paper's scale to its next milestone (T1_EPOCHS, default 100), one network after
 #             another (T1_HEADS, default "rp_dense flow"; tools/gpu_chunk.sh, work directories in /tmp/t1, packs
 #             in out/packs, handed back as $OUT/ckpt_<tag>/; T1_SETS: further --set options, e.g. "--set
-#             fps_chunk=25"), each given what is left until T1_END_S after the queue's start (default 1230); beside it, the card shared: benchmarks.robustness (10,000 episodes), the
+#             fps_chunk=25"; "auto": tools/fps_pick.py's choice from an earlier timed fpschunk part), each given what is left until T1_END_S after the queue's start (default 1230); beside it, the card shared: benchmarks.robustness (10,000 episodes), the
 #             scale sweep's SWEEP_POINTS (experiments.scale_sweep) and torch_cluster's build; then, the card
 #             quiet and if the time allows, the FINAL_PARTS of tools/gpu_figures.sh (default: torch).
 # The queue runs from a copy of the tree in /tmp/lease/code: a later call's re-sent tree leaves it alone.
@@ -46,11 +46,13 @@ for q in ${QUEUE:-together timed}; do
       wait ;;
     paper)
       END=\$((T0 + \${T1_END_S:-1230}))
+      SETS="\${T1_SETS:-}"; [ "\$SETS" = auto ] && SETS="\$(python3 -m tools.fps_pick $L/out/tm)"
+      echo "t1 sets: '\$SETS'" >> $L/done
       (for h in \${T1_HEADS:-rp_dense flow}; do
          left=\$((END - \$(date +%s)))
          [ \$left -lt \${T1_MIN_S:-300} ] && { echo "t1 \$h: \${left}s left: not started" >> $L/done; break; }
          OUT=$L/out/packs WORKROOT=/tmp/t1 IN_QUEUE=1 EVAL_ESTIMATE_S=${T1_EVAL_S:-200} JAX_COMPILATION_CACHE_DIR=$L/jc XLA_PYTHON_CLIENT_MEM_FRACTION=0.4 \
-           bash tools/gpu_chunk.sh \$h 1 \$left 0 --set epochs=\${T1_EPOCHS:-100} --set eval_every=\${T1_EPOCHS:-100} \${T1_SETS:-} \
+           bash tools/gpu_chunk.sh \$h 1 \$left 0 --set epochs=\${T1_EPOCHS:-100} --set eval_every=\${T1_EPOCHS:-100} \$SETS \
            > $L/t1_\$h.log 2>&1; echo "t1 \$h rc=\$?" >> $L/done
        done) &
       (OUT=$L/out/rb XLA_PYTHON_CLIENT_PREALLOCATE=false PARTS="build robust" T_ROBUST=\${T_ROBUST:-700} \
