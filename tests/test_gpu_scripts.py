@@ -103,3 +103,11 @@ def test_fps_pick_takes_chunking_only_when_faster_than_both_baselines(tmp_path):
   assert fps_pick.pick(tmp_path) == ""  # within 3% of the faster baseline
   (tmp_path / "fps_chunk25_s1.log").unlink()
   assert fps_pick.pick(tmp_path) == ""  # not timed: nothing changes
+  # tools/gpu_common.sh's pack_out moves the logs into logs.tgz: they are read from there
+  import tarfile
+  (tmp_path / "fps_chunk25_s1.log").write_text(_epoch_log([200.0, 160.0, 159.0, 161.0]))
+  with tarfile.open(tmp_path / "logs.tgz", "w:gz") as tar:
+    for name in ("fps_chunk1_s1.log", "fps_chunk1_s1_again.log", "fps_chunk25_s1.log"):
+      tar.add(tmp_path / name, arcname=name)
+      (tmp_path / name).unlink()
+  assert fps_pick.pick(tmp_path) == "--set fps_chunk=25"

@@ -5,20 +5,35 @@
 Prints `--set fps_chunk=25` when 25 updates per FPS launch ran faster than 1 by more than the margin in both
 of the 1-seed runs of fps_chunk=1 (before and after), else nothing. The option changes no number (the epoch
 is bit-identical, tests/test_protocol.py), so this picks a speed only. The median epoch's updates/s of each
-log is used, the first epoch left out (it may include the first launch's transfers).
+log is used, the first epoch left out (it may include the first launch's transfers). A log is read from the
+directory, or from its logs.tgz, where tools/gpu_common.sh's `pack_out` moves the part logs when the part ends.
 """
 import pathlib
 import re
 import statistics
 import sys
+import tarfile
 
 _UPS = re.compile(r"^.*epoch \d+/\d+ \| loss [^|]+\| ([0-9.]+) updates/s", re.M)
 
 
+def _read(log: pathlib.Path) -> str | None:
+  if log.is_file():
+    return log.read_text(errors="replace")
+  packed = log.parent / "logs.tgz"
+  if packed.is_file():
+    with tarfile.open(packed) as tar:
+      for member in tar.getmembers():
+        if pathlib.PurePath(member.name).name == log.name and member.isfile():
+          return tar.extractfile(member).read().decode(errors="replace")
+  return None
+
+
 def median_ups(log: pathlib.Path) -> float | None:
-  if not log.is_file():
+  text = _read(log)
+  if text is None:
     return None
-  ups = [float(u) for u in _UPS.findall(log.read_text(errors="replace"))][1:]
+  ups = [float(u) for u in _UPS.findall(text)][1:]
   return statistics.median(ups) if ups else None
 
 
