@@ -108,7 +108,7 @@ def test_each_update_draws_its_fps_starts_from_the_seed_s_key():
   assert not np.array_equal(np.asarray(first_key.sa1_centers[:, 0]), starts[1])
 
 
-@pytest.mark.slow  # ~20 s on 2 cores; fps_chunk is off in every preset
+@pytest.mark.slow  # ~20 s on 2 cores; the paper preset sets fps_chunk=25
 def test_an_epoch_drawing_its_fps_indices_in_chunks_trains_bit_for_bit_alike():
   """fps_chunk: the indices of several updates computed in one batch before they run, from the keys each
   update would draw, give the very epoch of updates that compute their own (two seeds, two updates)."""
@@ -126,6 +126,13 @@ def test_an_epoch_drawing_its_fps_indices_in_chunks_trains_bit_for_bit_alike():
   assert [step_lib.fps_chunk_for(625, k) for k in (1, 24, 25, 1000)] == [1, 5, 25, 625]
   with pytest.raises(ValueError, match="fps_chunk"):
     config_lib.apply_overrides(config_lib.get_preset("test"), ["fps_chunk=0"])
+
+
+def test_the_paper_preset_chunks_fps_and_resumes_runs_trained_without():
+  paper = config_lib.get_preset("paper")
+  assert paper.fps_chunk == 25 and step_lib.fps_chunk_for(10_000 // paper.batch_size, paper.fps_chunk) == 25
+  unchunked = config_lib.apply_overrides(paper, ["fps_chunk=1"])
+  assert config_lib.diff(unchunked, paper) == {}  # a resumable field: runs trained at 1 go on at 25
 
 
 # ---------------------------------------------------------------------------- FPS starts, every policy step

@@ -3,8 +3,8 @@
   python -m tools.fps_pick TIMED_OUT_DIR [--margin=0.03]
 
 Prints `--set fps_chunk=25` when 25 updates per FPS launch ran faster than 1 by more than the margin in both
-of the 1-seed runs of fps_chunk=1 (before and after), else nothing. The option changes no number (the epoch
-is bit-identical, tests/test_protocol.py), so this picks a speed only. The median epoch's updates/s of each
+of the 1-seed runs of fps_chunk=1 (before and after), else nothing. The option computes the same indices (the
+epoch is bit-identical on a CPU, tests/test_protocol.py), so this picks a speed only. The median epoch's updates/s of each
 log is used, the first epoch left out (it may include the first launch's transfers). A log is read from the
 directory, or from its logs.tgz, where tools/gpu_common.sh's `pack_out` moves the part logs when the part ends.
 """

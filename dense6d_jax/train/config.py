@@ -103,8 +103,10 @@ class TrainConfig:
     log_every: print a progress line every this many epochs.
     fps_chunk: with the backbone's FPS redrawn every update (`fps_redraw="step"`), the indices of up to this
       many updates (a divisor of the epoch's updates) are computed in one batch before they run: the same
-      keys and indices, so the same training bit for bit (tested), in fewer, larger launches; 1 = inside each
-      update. Memory: that many minibatches' indices and ball-query distance matrices. Resumable.
+      keys and indices, so the same training bit for bit on a CPU (tested), in fewer, larger launches; 1 = inside
+      each update. (On a GPU the trainer does not repeat itself bit for bit: the same run twice differs in its
+      first epoch's loss by ~6e-4, as 1 against 25 do; BUILD_NOTES, Backbone and kernels.) Memory: that many
+      minibatches' indices and ball-query distance matrices. Resumable; the paper preset sets 25.
     max_train_seconds: wall-clock budget of one `train_and_evaluate` call, counted from its start (dataset
       load or collection, index precompute and compile included); 0 = no limit. The loop stops after the
       first epoch at which the time elapsed plus the expected cost of one more epoch (its slowest recent
@@ -264,8 +266,10 @@ def _paper() -> TrainConfig:
   # point, so its row is read out of the RP-Dense networks (paired by construction, BUILD_NOTES, Training).
   # observation "camera": ToolFlowNet's segmented depth camera (its pose, 45 degree field of view, 128 x 128),
   # chosen over surface sampling on the validation configurations (quick Table I, BUILD_NOTES, Data).
+  # fps_chunk 25: the FPS indices of 25 updates in one launch, the same keys and indices (bit for bit on a CPU,
+  # tested); 147.4 against 139.7 updates/s on an H200 (results/bench/trainer, c017ab9). A speed setting, resumable.
   return TrainConfig(preset="paper", backbone_overrides={"fused": True, "fps_start": "random", "fps_impl": "auto"},
-                     eval_twins=True, data=collect_lib.PRESETS["paper"])
+                     eval_twins=True, fps_chunk=25, data=collect_lib.PRESETS["paper"])
 
 
 def _quick() -> TrainConfig:
