@@ -149,6 +149,30 @@ def test_collect_toy(tmp_path):
       state = env.step(state, action)
 
 
+class _OverflowingEnv(_ToyEnv):
+  """The toy env whose simulator drops 3 neighbour candidates in every step of a dim-2 configuration."""
+
+  def _metrics(self, p, rejected=False):
+    return {**super()._metrics(p, rejected), "overflow": jnp.where(p.dim == 2, 3, 0).astype(jnp.int32)}
+
+
+def test_the_stats_name_the_kept_episodes_that_overflowed(tmp_path):
+  lines = []
+  cfg = _cfg(num_demos=8, eval_demonstrator=False)
+  ds = dataset.load(collect.collect(cfg, tmp_path / "ds", env=_OverflowingEnv(), demonstrator=_Demo,
+                                    log=lines.append))
+  env = _ToyEnv()
+  dims = {s: int(env.sample_params(jax.random.split(jax.random.key(s))[0]).dim) for s in ds.meta["seeds"]["train"]}
+  want = [s for s, d in dims.items() if d == 2]
+  assert want and len(want) < len(dims)  # the seeds exercise both kinds
+  got = ds.meta["stats"]["train"]["overflow"]
+  assert got == {"episodes": len(want), "dropped": 3 * cfg.num_steps * len(want), "seeds": want}
+  assert any(f"[train] {len(want)} kept episode(s) overflowed" in l for l in lines)
+  assert "overflow" not in ds.train  # stats only: the stored arrays (and the fingerprint) are as before
+  plain = dataset.load(collect.collect(cfg, tmp_path / "plain", env=_ToyEnv(), demonstrator=_Demo, log=lambda _: None))
+  assert plain.meta["stats"]["train"]["overflow"] == {"episodes": 0, "dropped": 0, "seeds": []}
+
+
 def test_camera_observation_is_what_the_demos_record(tmp_path):
   """`observation="camera"`: every recorded cloud is `observe(..., observation="camera")` with the config's
   camera size, and the dataset's meta names the mode (what the evaluation's policy reads)."""

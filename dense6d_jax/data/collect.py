@@ -195,7 +195,9 @@ def _perturbed(cfg: CollectConfig) -> bool:
 def _episode_fn(env, demonstrator, cfg: CollectConfig, perturbed: bool = True
                 ) -> Callable[[jax.Array], dict[str, jax.Array]]:
   """Single-episode rollout ``seed () int32 -> record`` (per-step arrays with leading dim T). ``record
-  ["executed"]`` is the action the env was given (the label plus the noise; not saved); ``perturbed=False``
+  ["executed"]`` is the action the env was given (the label plus the noise; not saved), ``record
+  ["overflow"]`` the neighbour candidates the simulator dropped in the step (0 for an env without the metric;
+  summed into the split's stats, not saved as an array); ``perturbed=False``
   ignores the config's noise and lifted starts (the clean demonstrator on the sampled configurations)."""
   n, t_steps = cfg.num_points, cfg.num_steps
   std = _noise_std(cfg) if perturbed else None
@@ -230,7 +232,8 @@ def _episode_fn(env, demonstrator, cfg: CollectConfig, perturbed: bool = True
       nxt = env.step(state, executed)
       ids = jnp.where(obs.mask, jnp.argmax(obs.classes, -1), dataset.PAD_CLASS).astype(jnp.uint8)
       rec = {"points": obs.points, "class_id": ids, "action": action, "executed": executed,
-             "pivot": obs.points[0], "rejected": jnp.asarray(nxt.metrics["rejected"], bool)}
+             "pivot": obs.points[0], "rejected": jnp.asarray(nxt.metrics["rejected"], bool),
+             "overflow": jnp.asarray(nxt.metrics.get("overflow", 0), jnp.int32)}
       return (nxt, demo_state), rec
 
     (final, _), rec = jax.lax.scan(body, (state, demo_state), jnp.arange(t_steps))
@@ -287,6 +290,13 @@ def _run_split(name: str, rollout, cfg: CollectConfig, start: int, wanted: int,
     prog.update(num_kept, attempted, succeeded, perf_sum / attempted)
   rec = {k: np.concatenate([r[k] for r in kept]) for k in kept[0]}
   e, t, n = rec["points"].shape[:3]
+  # Neighbour-search overflow per kept episode: a stored pour whose simulator dropped candidates depends on the
+  # capacity (PBFParams.row_capacity), so the stats name those episodes (not an array: the fingerprint stays).
+  lost = rec.pop("overflow").reshape(e, t).sum(axis=1)
+  overflowed = np.nonzero(lost)[0]
+  if len(overflowed):
+    log(f"[{name}] {len(overflowed)} kept episode(s) overflowed the neighbour search (seeds "
+        f"{rec['seed'][overflowed].tolist()}, {int(lost.sum())} candidates dropped): they depend on its capacity")
   split = {
       "points": rec["points"].reshape(e * t, n, 3),
       "class_id": rec["class_id"].reshape(e * t, n),
@@ -301,6 +311,8 @@ def _run_split(name: str, rollout, cfg: CollectConfig, start: int, wanted: int,
   }
   stats = {"attempted": attempted, "succeeded": succeeded, "kept": e,
            "mean_performance": round(perf_sum / attempted, 4), "seeds_used": [start, start + attempted],
+           "overflow": {"episodes": int(len(overflowed)), "dropped": int(lost.sum()),
+                        "seeds": rec["seed"][overflowed].tolist()},
            "run_s": round(time.perf_counter() - prog.t0, 3),
            "episodes_per_s": round(attempted / max(time.perf_counter() - prog.t0, 1e-9), 3)}
   return split, stats
