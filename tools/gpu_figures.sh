@@ -4,6 +4,7 @@
 # rc=<status>; the logs come back as logs.tgz, the JSONs beside it.
 #   device run:  PARTS="build robust sim camera" bash tools/gpu_figures.sh     (carry: carry/site.tar.xz, .srcpkg)
 #                PARTS="train torch grad" bash tools/gpu_figures.sh           (same carry)
+#                PARTS="trainer" bash tools/gpu_figures.sh                    (same carry: .srcpkg's built wheel)
 # Parts:
 #   build   starts tools/build_torch_cluster.sh (torch_cluster, ToolFlowNet's fps / radius / knn CUDA ops, from
 #           the carried sdist .srcpkg/torch_cluster-*.tar.gz, its 9 ops compiled in parallel) in the background
@@ -20,6 +21,10 @@
 #           25 updates at once (fps_chunk=25; and 3 seeds), then fps_chunk=1 again: updates/s side by side
 #   torch   benchmarks.torch_pointnet2 with torch_cluster if the build finished (waits up to TC_WAIT s for it),
 #           graphs recomputed every step (ToolFlowNet's way) and precomputed; plain-PyTorch ops alongside
+#   trainer benchmarks.bench_trainer at the paper preset (rp_dense): the trainer at 1 seed with fps_chunk=1, and at
+#           fps_chunk=25 with 1 and 3 seeds, each on a time budget (the first B_FIRST s, as it collects the demos on a
+#           fresh machine; then B_TRAINER s), beside its FLOP count and the card's peak, the PyTorch rows of part torch
+#           (the same torch_cluster wheel) and the numerics check's H100 verdict: $OUT/bench_trainer.md and .json
 #   eval    benchmarks.bench_eval --stages=evaluator: the trainer's whole final evaluation at the paper preset
 #           (split losses over 10,000 + 1,000 samples, 25 validation + 25 held-out rollouts by RP-Dense and its
 #           SFP-Dense twin), per part, first call (compiles) apart from the warm ones
@@ -86,17 +91,21 @@ if has train; then
   tr train_s3 3 ${B_TRAIN:-90}
   tr train_s1_cached 1 ${B_TRAIN_CACHED:-45}
 fi
-if has torch; then
-  waited=0
+tc_site() {  # tc_site PART: waits up to TC_WAIT s for part build's wheel, installs it in /tmp/tc/site; TCW: the wheel
+  local waited=0
   while [ -f /tmp/tc/started ] && ! grep -q "build rc=" /tmp/tc/build.log 2>/dev/null && [ $waited -lt ${TC_WAIT:-120} ]; do
     sleep 5; waited=$((waited + 5))
   done
-  echo "[torch] build: $(tail -1 /tmp/tc/build.log 2>/dev/null) (waited ${waited}s)"
+  echo "[$1] build: $(tail -1 /tmp/tc/build.log 2>/dev/null) (waited ${waited}s)"
   cp /tmp/tc/build.log "$OUT/tc_build.log" 2>/dev/null
   TCW=$(ls /tmp/tc/wheel/torch_cluster-*.whl .srcpkg/torch_cluster-*.whl 2>/dev/null | head -1)
   [ -n "$TCW" ] && cp "$TCW" "$OUT/"  # carry it next time (.srcpkg/): no second build
+  [ -n "$TCW" ] && [ ! -d /tmp/tc/site/torch_cluster ] \
+    && python3 -m pip install -q --no-deps --no-index --target /tmp/tc/site "$TCW"
+}
+if has torch; then
+  tc_site torch
   if [ -n "$TCW" ]; then
-    python3 -m pip install -q --no-deps --no-index --target /tmp/tc/site "$TCW" && TCP=/tmp/tc/site
     PYTHONPATH="/tmp/tc/site:$PYTHONPATH" part torch_tc_inside 80 python -m benchmarks.torch_pointnet2 --tf32 \
       --ops=torch_cluster --out_dims 3 --out="$OUT/torch_tc_inside.json"
     PYTHONPATH="/tmp/tc/site:$PYTHONPATH" part torch_tc_pre 60 python -m benchmarks.torch_pointnet2 --tf32 \
@@ -105,6 +114,14 @@ if has torch; then
   part torch_plain_pre 60 python -m benchmarks.torch_pointnet2 --tf32 --ops=plain-torch --precompute --out_dims 3 \
     --out="$OUT/torch_plain_pre.json"
   grep -h "updates/s\|backend\|^|" "$OUT"/torch_*.log 2>/dev/null | cut -c1-170
+fi
+if has trainer; then
+  tc_site trainer
+  PYTHONPATH="/tmp/tc/site${PYTHONPATH:+:$PYTHONPATH}" part trainer ${T_TRAINER:-560} python -m benchmarks.bench_trainer \
+    --preset=paper --head=rp_dense --runs=s1_chunk1,s1_chunk25,s3_chunk25 --first_budget_s=${B_FIRST:-240} \
+    --budget_s=${B_TRAINER:-60} --margin_s=60 --torch=recomputed,precomputed,plain --torch_timeout_s=90 \
+    --numerics=results/bench/numerics/h100_paper/numerics_check.json --out="$OUT"
+  grep -h "^|\|^- " "$OUT/bench_trainer.md" 2>/dev/null | cut -c1-240
 fi
 if has eval; then
   part eval ${T_EVAL:-420} python -m benchmarks.bench_eval --stages=evaluator --repeats=2 --out="$OUT/evaluator.json"
