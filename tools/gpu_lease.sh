@@ -15,9 +15,11 @@
 #   paper     Table I at the paper's scale to its next milestone (T1_EPOCHS, default 100), one network after
 #             another (T1_HEADS, default "rp_dense flow"; tools/gpu_chunk.sh, work directories in /tmp/t1, packs
 #             in out/packs, handed back as $OUT/ckpt_<tag>/; T1_SETS: further --set options, e.g. "--set
-#             fps_chunk=25"; "auto": tools/fps_pick.py's choice from an earlier timed fpschunk part), each given what is left until T1_END_S after the queue's start (default 1230); beside it, the card shared: benchmarks.robustness (10,000 episodes), the
-#             scale sweep's SWEEP_POINTS for SWEEP_HEADS (experiments.scale_sweep) and torch_cluster's build; then, the card
-#             quiet and if the time allows, the FINAL_PARTS of tools/gpu_figures.sh (default: torch).
+#             fps_chunk=1"; "auto": tools/fps_pick.py's choice from an earlier timed fpschunk part), each given what
+#             is left until T1_END_S after the queue's start (default 1230); beside it, the card shared:
+#             benchmarks.robustness (10,000 episodes; RB_PARTS=build leaves it out), the scale sweep's SWEEP_POINTS
+#             for SWEEP_HEADS (experiments.scale_sweep) and torch_cluster's build; then, the card quiet and if the
+#             time allows, the FINAL_PARTS of tools/gpu_figures.sh (default: torch).
 # The queue runs from a copy of the tree in /tmp/lease/code: a later call's re-sent tree leaves it alone.
 set -u
 MODE=${1:-poll}; POLL=${2:-560}
@@ -55,7 +57,7 @@ for q in ${QUEUE:-together timed}; do
            bash tools/gpu_chunk.sh \$h 1 \$left 0 --set epochs=\${T1_EPOCHS:-100} --set eval_every=\${T1_EPOCHS:-100} \$SETS \
            > $L/t1_\$h.log 2>&1; echo "t1 \$h rc=\$?" >> $L/done
        done) &
-      (OUT=$L/out/rb XLA_PYTHON_CLIENT_PREALLOCATE=false PARTS="build robust" T_ROBUST=\${T_ROBUST:-700} \
+      (OUT=$L/out/rb XLA_PYTHON_CLIENT_PREALLOCATE=false PARTS="\${RB_PARTS:-build robust}" T_ROBUST=\${T_ROBUST:-700} \
          TC_NICE=10 bash tools/gpu_figures.sh > $L/rb.log 2>&1; echo "rb rc=\$?" >> $L/done) &
       (mkdir -p $L/out/sw; XLA_PYTHON_CLIENT_PREALLOCATE=false JAX_COMPILATION_CACHE_DIR=$L/jc_sw timeout \${T_SW:-1000} \
          python -m experiments.scale_sweep --root=/tmp/sweep --points=\${SWEEP_POINTS:-n512@16000,medium@16000} --heads=\${SWEEP_HEADS:-flow,rp_dense} \
