@@ -5,6 +5,9 @@
 # wheel, once built, inside it: carry it in .srcpkg/ next time and no build runs).
 #   device run:  DENSE6D_COMMIT=<sha> bash tools/gpu_lease.sh start [POLL_S]   (carry: carry/site.tar.xz, .srcpkg)
 #                bash tools/gpu_lease.sh poll [POLL_S]       (the next call, within the machine's idle window)
+# The poll after the queue has finished also returns the compilation cache as $OUT/jax_cache.tar (<= CACHE_MAX_MIB,
+# default 12; `python -m tools.chunk after` keeps it in carry/): carried to the next lease's start, on the same
+# card and code its compiles are loaded instead.
 # POLL_S (default 560): how long the call waits for the queue before it packs and returns.
 # The queue (QUEUE, default "together timed"):
 #   together  at once, the GPU shared (results, not speeds): tools/gpu_quick_table.sh PARTS=main (Table I at the
@@ -33,9 +36,15 @@ if [ "$MODE" = start ] && [ ! -f "$L/started" ]; then
   export PYTHONPATH="$L/site:$PWD"
   python3 -c "import mujoco.mjx" 2>/dev/null || { echo "[lease] import mujoco.mjx fails"; exit 1; }
   mkdir -p "$L/code" && tar --exclude=./.git --exclude=./.whl -cf - . | tar -xf - -C "$L/code"
+  # The compilation cache an earlier lease brought back (carry/jax_cache.tar): the demo rollout, the epochs and
+  # the evaluations of the same code on the same card are loaded, not compiled (minutes of each lease).
+  [ -f carry/jax_cache.tar ] && python3 -m tools.chunk cache-load --src=carry/jax_cache.tar --cache="$L/jc"
   export PYTHONPATH="$L/site:$L/code"
   cat > "$L/queue.sh" <<EOF
 set -u; cd "$L/code"; T0=\$(date +%s); export PYTHONPATH="$PYTHONPATH" PYTHONUNBUFFERED=1 DENSE6D_COMMIT="${DENSE6D_COMMIT:-}" NO_WHEELS=1
+# One persistent compilation cache for the jobs that do not name their own (the paper runs, the timed trainer
+# table), without source locations in its keys (tools/gpu_chunk.sh says why); brought back by the last poll.
+export JAX_COMPILATION_CACHE_DIR=$L/jc JAX_TRACEBACK_IN_LOCATIONS_LIMIT=0
 for q in ${QUEUE:-together timed}; do
   case \$q in
     together)
@@ -88,5 +97,9 @@ done
 ls /tmp/quick_table/main/*/ 2>/dev/null | head -20
 (cd "$L" && tar czf "$OUT/lease.tgz" --exclude='checkpoints' --exclude='packs' *.log done out 2>/dev/null)
 for d in "$L"/out/packs/ckpt_*; do ls "$d"/*.manifest.json > /dev/null 2>&1 && cp -r "$d" "$OUT"/; done  # whole packs
+# Once the queue is done, the compilation cache, where a file is left of the 8 a call returns: carry it next time.
+if grep -q "queue finished" "$L/done" 2>/dev/null && [ "$(find "$OUT" -type f | wc -l)" -lt 8 ]; then
+  python3 -m tools.chunk cache-save --cache="$L/jc" --out="$OUT/jax_cache.tar" --max_mib="${CACHE_MAX_MIB:-12}" || true
+fi
 [ -d /tmp/quick_table ] && (cd /tmp && find quick_table -path '*/res/*' -type f -size -4M -print0 2>/dev/null | tar czf "$OUT/qt_res.tgz" --null -T - 2>/dev/null)
 ls -la "$OUT"
