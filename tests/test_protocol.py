@@ -22,6 +22,7 @@ from dense6d_jax.envs.pour_water import _geometry, demonstrator
 from dense6d_jax.train import config as config_lib, evaluate as eval_lib, loop, step as step_lib
 from dense6d_jax.train._model import Model, build_model
 from test_evaluate import _ToyEnv
+from test_validation_split import _Spy
 from test_train import N, _synthetic_split, quiet, synthetic_config
 
 # The test preset's small PointNet++ with one layer of width 8 after SA2, no norm, no dropout: every stage, a
@@ -201,20 +202,6 @@ def test_twins_train_bit_identically():
 
 # ----------------------------------------------------------------- held-out configurations only at the end
 
-class _Spy:
-  """The env, recording (host callback) the start x of every configuration an episode starts from."""
-
-  def __init__(self, env, seen: list):
-    self._env, self._seen = env, seen
-
-  def __getattr__(self, name):
-    return getattr(self._env, name)
-
-  def reset_from_params(self, params):
-    jax.debug.callback(lambda x: self._seen.extend(np.asarray(x).ravel().tolist()), params.start[0])
-    return self._env.reset_from_params(params)
-
-
 def test_training_rolls_out_validation_and_the_held_out_set_only_at_the_end(tmp_path, monkeypatch,
                                                                             unoptimised_compiles):
   """A 3-epoch run of the trainer evaluating every epoch (synthetic demos, the toy env, the real Evaluator):
@@ -231,7 +218,7 @@ def test_training_rolls_out_validation_and_the_held_out_set_only_at_the_end(tmp_
   dataset.save(tmp_path / "ds", _synthetic_split(rng, 4, range(4)), _synthetic_split(rng, 4, range(100, 104)),
                dataset.flatten_params(held), meta, val_params=dataset.flatten_params(val))
   seen: list[float] = []
-  monkeypatch.setattr(envs, "make", lambda *a, **k: _Spy(_ToyEnv(), seen))
+  monkeypatch.setattr(envs, "make", lambda *a, **k: _Spy(_ToyEnv(), seen, lambda params: params.start[0]))
   # The epoch itself is test_train's: here one that counts an update and keeps the parameters.
   monkeypatch.setattr(step_lib, "jitted_train_epoch", lambda *a, **k: jax.jit(
       lambda st, data: (st.replace(step=st.step + 1), {"loss": jnp.zeros(st.step.shape)})))

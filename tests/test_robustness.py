@@ -138,6 +138,7 @@ def test_state_faults_classify_placed_particles():
   assert (nan, outside, below, at_edge, wall_hits) == (1, 3, 1, 1, 2)
 
 
+@pytest.mark.slow  # ~21 s on 2 cores; a benchmark's bookkeeping
 def test_returned_counts_touched_particles_in_either_box():
   env = envs.make("pour_water", **TINY)
   state = env.reset(jax.random.PRNGKey(5))

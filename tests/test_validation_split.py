@@ -193,16 +193,17 @@ def test_evaluator_rolls_out_each_set_on_its_own_configurations():
 # --------------------------------------------------------------------------- the trainer, end to end
 
 class _Spy:
-  """The env, recording (host callback) the target_x of every configuration an episode starts from."""
+  """The env, recording (host callback) `field(params)` (default: the target_x) of every configuration an
+  episode starts from."""
 
-  def __init__(self, env, seen: list):
-    self._env, self._seen = env, seen
+  def __init__(self, env, seen: list, field=lambda params: params.target_x):
+    self._env, self._seen, self._field = env, seen, field
 
   def __getattr__(self, name):
     return getattr(self._env, name)
 
   def reset_from_params(self, params):
-    jax.debug.callback(lambda x: self._seen.extend(np.asarray(x).ravel().tolist()), params.target_x)
+    jax.debug.callback(lambda x: self._seen.extend(np.asarray(x).ravel().tolist()), self._field(params))
     return self._env.reset_from_params(params)
 
 
