@@ -68,3 +68,12 @@ def test_run_main_help_exits_0_without_running(capsys):
   with pytest.raises(SystemExit) as e:
     cli.parse_flags(_define, "x", ["--help"])
   assert e.value.code == 0 and capsys.readouterr().out == out
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--preset=test", "--num_configs=3"], "the test preset has 2 heldout configurations"),
+    (["--preset=test", "--set=num_particles=64"], "with --preset the env is the preset's own"),
+])
+def test_pour_on_a_preset_s_configurations_names_bad_input(args, says):
+  proc = subprocess.run(["python", "-m", "experiments.pour", *args], capture_output=True, text=True, timeout=120)
+  assert proc.returncode != 0 and says in proc.stderr + proc.stdout
