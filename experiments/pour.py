@@ -52,9 +52,11 @@ def main(argv):
                     else (data.val_seed_start, data.num_val))
     if num > count:
       raise app.UsageError(f"--num_configs={num}: the {_PRESET.value} preset has {count} {_SPLIT.value} configurations")
+    from dense6d_jax.data import collect, dataset
     env = envs.make(data.env_name, data.env)
-    inputs = jnp.arange(first, first + num, dtype=jnp.int32)
-    reset = lambda seed: env.reset_from_params(env.sample_params(jax.random.split(jax.random.key(seed))[0]))
+    seeds = np.arange(first, first + num, dtype=np.int32)
+    inputs = jax.tree.map(jnp.asarray, dataset.unflatten_params(env, collect.sample_configurations(env, seeds)))
+    reset = env.reset_from_params
   else:
     env = envs.make("pour_water", **overrides.parse(_SET.value))
     inputs = jax.random.split(jax.random.PRNGKey(_SEED.value), num)
@@ -72,14 +74,15 @@ def main(argv):
 
   batched = jax.jit(jax.vmap(one))
   t0 = time.perf_counter()
-  compiled = batched.lower(inputs[:chunk]).compile()
+  take = lambda lo, hi: jax.tree.map(lambda x: x[lo:hi], inputs)
+  compiled = batched.lower(take(0, chunk)).compile()
   compile_s = time.perf_counter() - t0
   t0 = time.perf_counter()
   results = []
   for start in range(0, num, chunk):
-    part = inputs[start:start + chunk]
-    if part.shape[0] < chunk:  # pad the last chunk to the compiled size
-      part = jnp.concatenate([part, jnp.repeat(part[-1:], chunk - part.shape[0], 0)])
+    part = take(start, start + chunk)
+    if len(jax.tree.leaves(part)[0]) < chunk:  # pad the last chunk to the compiled size
+      part = jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], chunk - x.shape[0], 0)]), part)
     results.append(jax.tree.map(np.asarray, jax.block_until_ready(compiled(part))))
   run_s = time.perf_counter() - t0
   res = {k: np.concatenate([r[k] for r in results])[:num] for k in results[0]}
