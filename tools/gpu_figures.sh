@@ -24,7 +24,8 @@
 #   trainer benchmarks.bench_trainer at the paper preset (rp_dense): the trainer at 1 seed with fps_chunk=1, and at
 #           fps_chunk=25 with 1 and 3 seeds, each on a time budget (the first B_FIRST s, as it collects the demos on a
 #           fresh machine; then B_TRAINER s), beside its FLOP count and the card's peak, the PyTorch rows of part torch
-#           (the same torch_cluster wheel) and the numerics check's H100 verdict: $OUT/bench_trainer.md and .json
+#           (the same torch_cluster wheel) and the numerics check's H100 verdict: $OUT/bench_trainer.md and .json;
+#           BT_RUNS and BT_TORCH narrow the rows (its --runs and --torch)
 #   eval    benchmarks.bench_eval --stages=evaluator: the trainer's whole final evaluation at the paper preset
 #           (split losses over 10,000 + 1,000 samples, 25 validation + 25 held-out rollouts by RP-Dense and its
 #           SFP-Dense twin), per part, first call (compiles) apart from the warm ones
@@ -118,8 +119,8 @@ fi
 if has trainer; then
   tc_site trainer
   PYTHONPATH="/tmp/tc/site${PYTHONPATH:+:$PYTHONPATH}" part trainer ${T_TRAINER:-560} python -m benchmarks.bench_trainer \
-    --preset=paper --head=rp_dense --runs=s1_chunk1,s1_chunk25,s3_chunk25 --first_budget_s=${B_FIRST:-240} \
-    --budget_s=${B_TRAINER:-60} --margin_s=60 --torch=recomputed,precomputed,plain --torch_timeout_s=90 \
+    --preset=paper --head=rp_dense --runs=${BT_RUNS:-s1_chunk1,s1_chunk25,s3_chunk25} --first_budget_s=${B_FIRST:-240} \
+    --budget_s=${B_TRAINER:-60} --margin_s=60 --torch=${BT_TORCH:-recomputed,precomputed,plain} --torch_timeout_s=90 \
     --numerics=results/bench/numerics/h100_paper/numerics_check.json --out="$OUT"
   grep -h "^|\|^- " "$OUT/bench_trainer.md" 2>/dev/null | cut -c1-240
 fi
