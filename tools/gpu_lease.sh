@@ -22,7 +22,8 @@
 #             is left until T1_END_S after the queue's start (default 1230); beside it, the card shared:
 #             benchmarks.robustness (10,000 episodes; RB_PARTS=build leaves it out), the scale sweep's SWEEP_POINTS
 #             for SWEEP_HEADS (experiments.scale_sweep) and torch_cluster's build; then, the card quiet and if the
-#             time allows, the FINAL_PARTS of tools/gpu_figures.sh (default: torch).
+#             time allows, the FINAL_PARTS of tools/gpu_figures.sh (default: torch). A network whose dataset check
+#             finds other demos than its record (exit 3) ends the list: the rest would train on those demos.
 # The queue runs from a copy of the tree in /tmp/lease/code: a later call's re-sent tree leaves it alone.
 set -u
 MODE=${1:-poll}; POLL=${2:-560}
@@ -64,7 +65,9 @@ for q in ${QUEUE:-together timed}; do
          [ \$left -lt \${T1_MIN_S:-300} ] && { echo "t1 \$h: \${left}s left: not started" >> $L/done; break; }
          OUT=$L/out/packs WORKROOT=/tmp/t1 IN_QUEUE=1 EVAL_ESTIMATE_S=${T1_EVAL_S:-200} JAX_COMPILATION_CACHE_DIR=$L/jc XLA_PYTHON_CLIENT_MEM_FRACTION=0.4 \
            bash tools/gpu_chunk.sh \$h 1 \$left 0 --set epochs=\${T1_EPOCHS:-100} --set eval_every=\${T1_EPOCHS:-100} \$SETS \
-           > $L/t1_\$h.log 2>&1; echo "t1 \$h rc=\$?" >> $L/done
+           > $L/t1_\$h.log 2>&1; rc=\$?; echo "t1 \$h rc=\$rc" >> $L/done
+         # 3: this machine's demos differ from the run's record; networks trained on them would not share a table
+         [ \$rc = 3 ] && { echo "t1: dataset mismatch at \$h: the rest not started" >> $L/done; break; }
        done) &
       (OUT=$L/out/rb XLA_PYTHON_CLIENT_PREALLOCATE=false PARTS="\${RB_PARTS:-build robust}" T_ROBUST=\${T_ROBUST:-700} \
          TC_NICE=10 bash tools/gpu_figures.sh > $L/rb.log 2>&1; echo "rb rc=\$?" >> $L/done) &
