@@ -21,7 +21,7 @@
 #             fps_chunk=1"; "auto": tools/fps_pick.py's choice from an earlier timed fpschunk part), each given what
 #             is left until T1_END_S after the queue's start (default 1230); beside it, the card shared:
 #             benchmarks.robustness (10,000 episodes; RB_PARTS=build leaves it out), the scale sweep's SWEEP_POINTS
-#             for SWEEP_HEADS (experiments.scale_sweep) and torch_cluster's build; then, the card quiet and if the
+#             for SWEEP_HEADS (experiments.scale_sweep; SWEEP_POINTS=none: not run) and torch_cluster's build; then, the card quiet and if the
 #             time allows, the FINAL_PARTS of tools/gpu_figures.sh (default: torch). A network whose dataset check
 #             finds other demos than its record (exit 3) ends the list: the rest would train on those demos.
 # The queue runs from a copy of the tree in /tmp/lease/code: a later call's re-sent tree leaves it alone.
@@ -71,7 +71,7 @@ for q in ${QUEUE:-together timed}; do
        done) &
       (OUT=$L/out/rb XLA_PYTHON_CLIENT_PREALLOCATE=false PARTS="\${RB_PARTS:-build robust}" T_ROBUST=\${T_ROBUST:-700} \
          TC_NICE=10 bash tools/gpu_figures.sh > $L/rb.log 2>&1; echo "rb rc=\$?" >> $L/done) &
-      (mkdir -p $L/out/sw; XLA_PYTHON_CLIENT_PREALLOCATE=false JAX_COMPILATION_CACHE_DIR=$L/jc_sw timeout \${T_SW:-1000} \
+      [ "\${SWEEP_POINTS:-}" = none ] && echo "sw skipped" >> $L/done || (mkdir -p $L/out/sw; XLA_PYTHON_CLIENT_PREALLOCATE=false JAX_COMPILATION_CACHE_DIR=$L/jc_sw timeout \${T_SW:-1000} \
          python -m experiments.scale_sweep --root=/tmp/sweep --points=\${SWEEP_POINTS:-n512@16000,medium@16000} --heads=\${SWEEP_HEADS:-flow,rp_dense} \
          > $L/out/sw/sweep.log 2>&1; echo "sw rc=\$?" >> $L/done;
        (cd /tmp && find sweep \( -name summary.json -o -name metrics.jsonl -o -name config.json -o -name dataset.json \) \
