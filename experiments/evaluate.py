@@ -13,7 +13,8 @@ episodes done, elapsed and ETA. Exit status 1 with the reason on stderr when the
 checkpoint or its dataset is missing or malformed (or holds no validation configurations where they are
 asked for). `--rejection_rules` also records which rule refused each episode's last move (below the ground,
 outside the fluid domain, into the target box) and prints the failed episodes that ended so by rule; the
-rollouts are the same.
+rollouts are the same. `--readouts=tool_mean,...` also reads the same networks out by other test-time rules
+(dense heads: `heads.dense.DenseHead.select`), labelled `<head>[select=<rule>]`: ours, for diagnosis.
 """
 
 from __future__ import annotations
@@ -38,6 +39,11 @@ def define_flags(flag_values=None) -> dict:
                                  "anything) or heldout (a report only: never choose on it).", **fv),
       "heldout": flags.DEFINE_bool("heldout", False, "Also roll out the held-out configurations (a report: "
                                    "never choose on it), as a finished run's final evaluation.", **fv),
+      "readouts": flags.DEFINE_list("readouts", [], "Further test-time rules for a dense head's networks, "
+                                    "read out beside its own (labelled <head>[select=<rule>]): mean, tool_mean "
+                                    "(the mean of the actions implied at the head's points / at the tool "
+                                    "points), pivot, random (heads.dense.DenseHead.select). Ours, for "
+                                    "diagnosis; the file is eval_<epoch>_<split>_select-<rule>.json.", **fv),
       "rejection_rules": flags.DEFINE_bool("rejection_rules", False, "Record which rule refused a move "
                                            "(pour_water Config.rejection_rules).", **fv),
   }
@@ -55,7 +61,8 @@ def run(fl: dict) -> int:
     split = None if split == "validation" else split  # None: both sets
   try:
     out = evaluator.evaluate_workdir(fl["workdir"].value, fl["epoch"].value,
-                                     rejection_rules=fl["rejection_rules"].value, split=split)
+                                     rejection_rules=fl["rejection_rules"].value, split=split,
+                                     readouts=tuple(fl["readouts"].value))
   except (ValueError, DatasetError, WorkdirError, FileNotFoundError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 1

@@ -280,3 +280,39 @@ def test_rejection_rules_leave_the_policy_rollouts_unchanged():
   for k, v in plain.items():
     np.testing.assert_array_equal(np.asarray(ruled[k]), np.asarray(v), err_msg=k)
   np.testing.assert_array_equal(np.max([ruled[n] for n in names], axis=0), ruled["rejected"])
+
+
+@pytest.mark.slow  # ~19 s on 2 cores
+def test_readout_variants_roll_out_as_their_own_programs():
+  """`Evaluator(readouts=("tool_mean",))`: RP-Dense's networks read out by the mean over the tool points, as a
+  third readout of the one rollout program, episode for episode what that head's own program gives."""
+  env = _ToyEnv()
+  cfg = dataclasses.replace(config_lib.apply_overrides(config_lib.get_preset("test"), {
+      "data.num_points": N, "data.num_steps": NUM_STEPS, "head": "rp_dense", "eval_twins": True}), num_seeds=2)
+  model = build_model(cfg)
+  params = jax.jit(jax.vmap(lambda k: model.init(k, N)))(jax.random.split(jax.random.PRNGKey(0), 2))["params"]
+  configs = jax.vmap(env.sample_params)(jax.random.split(jax.random.PRNGKey(6), NUM_CONFIGS))
+  ev = evaluator.Evaluator(env, model, cfg, None, {}, points_per_wall=16, val_params=configs, readouts=("tool_mean",))
+  assert ev.readouts == ("rp_dense", "sfp_dense", "rp_dense[select=tool_mean]")
+  head = dataclasses.replace(model.head, name="rp_dense[select=tool_mean]", select="tool_mean")
+  policy_fn = eval_lib.make_policy_fn(env, dataclasses.replace(model, head=head), N, 16)
+  own = jax.device_get(jax.jit(lambda v, p, k: eval_lib.evaluate_rollouts(
+      env, policy_fn, v, p, k, NUM_STEPS, stacked_seeds=True))({"params": params}, configs,
+                                                               evaluator.evaluation_key(cfg, "validation"))[0])
+  got = ev.rollout({"params": params}, "validation", 2)
+  for k, v in own.items():
+    np.testing.assert_array_equal(np.asarray(got[k]), np.asarray(v), err_msg=k)
+  out = ev(types.SimpleNamespace(params=params, model_state={}))
+  assert out["twins"]["rp_dense[select=tool_mean]"]["validation"]["per_config"] == eval_lib.per_config_metrics(own)
+
+
+def test_readout_variants_refuse_what_they_cannot_read():
+  from dense6d_jax import heads as heads_lib
+  with pytest.raises(ValueError, match="only the dense heads"):
+    evaluator.readout_variants(heads_lib.get("flow"), ("mean",))
+  with pytest.raises(ValueError, match="own rule"):
+    evaluator.readout_variants(heads_lib.get("rp_dense"), ("random",))
+  with pytest.raises(ValueError, match="select must be one of"):
+    evaluator.readout_variants(heads_lib.get("rp_dense"), ("median",))
+  assert list(evaluator.readout_variants(heads_lib.get("sfp_dense"), ("tool_mean", "random"))) == [
+      "sfp_dense[select=tool_mean]", "sfp_dense[select=random]"]

@@ -486,3 +486,38 @@ def test_loss_gradient_matches_finite_differences_float64(name, options):
       e[i] = eps
       fd[i] = (float(f(jnp.asarray(x + e))) - float(f(jnp.asarray(x - e)))) / (2 * eps)
   np.testing.assert_allclose(g, fd, atol=1e-6 * max(1.0, np.abs(fd).max()))
+
+
+@pytest.mark.parametrize("select,dense_points", [("mean", "all"), ("mean", "tool"), ("tool_mean", "all")])
+def test_averaging_readouts_against_numpy(select, dense_points):
+  """select="mean" / "tool_mean" (readouts of ours): the mean of the actions implied at every point of the
+  set, each decoded in float64 NumPy (t = tau - (R - I)(p - o), r), over arbitrary outputs; the points
+  outside the set must not count, and loss's trans_err / rot_err are those of that mean action."""
+  import dataclasses
+  head = dataclasses.replace(heads.get("rp_dense", dense_points=dense_points), name="rp_mean", select=select)
+  batch = make_batch(4)
+  out = jnp.asarray(np.random.default_rng(3).normal(scale=1.5, size=(B, N, 6)), jnp.float32)
+  tool, valid = np_sets(batch)
+  on = tool if (select == "tool_mean" or dense_points == "tool") else valid
+  pts, piv = np.asarray(batch["points"], np.float64), np.asarray(batch["pivot"], np.float64)
+  phys = np.asarray(out, np.float64) * np.array([head.rot_scale] * 3 + [head.trans_scale] * 3)
+  want = np.zeros((B, 6))
+  for b in range(B):
+    acts = [np.concatenate([phys[b, i, 3:] - (np_rodrigues(phys[b, i, :3]) - np.eye(3)) @ (pts[b, i] - piv[b]),
+                            phys[b, i, :3]]) for i in np.flatnonzero(on[b])]
+    want[b] = np.mean(acts, axis=0)
+  got = np.asarray(batched_action(head, out, batch, jax.random.PRNGKey(0)))
+  np.testing.assert_allclose(got, want, atol=2e-6)
+  _, metrics = head.loss(out, batch)
+  t_err = np.linalg.norm(want[:, :3] - np.asarray(batch["action"][:, :3]), axis=-1).mean()
+  r_err = np.linalg.norm(want[:, 3:] - np.asarray(batch["action"][:, 3:]), axis=-1).mean()
+  np.testing.assert_allclose([float(metrics["trans_err"]), float(metrics["rot_err"])], [t_err, r_err], rtol=1e-4)
+  with pytest.raises(ValueError, match="no single point"):
+    head.select_point(batch["points"][0], batch["classes"][0], batch["mask"][0], None)
+
+
+def test_averaging_readouts_are_not_registered_names():
+  with pytest.raises(ValueError, match="select"):
+    heads.get("rp_dense", select="tool_mean")
+  with pytest.raises(ValueError, match="select must be one of"):
+    heads.DenseHead(select="median")

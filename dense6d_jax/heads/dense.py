@@ -39,7 +39,7 @@ from dense6d_jax.heads import _common
 
 DENSE_POINTS = ("all", "tool")
 _TRAIN_ON = ("pivot", "dense")
-_SELECT = ("pivot", "random")
+_SELECT = ("pivot", "random", "mean", "tool_mean")
 _LWP_MODES = ("paper", "decoupled")
 _LWP_WEIGHTINGS = ("literal", "softmax")
 LOSS_UNITS = ("network", "raw")
@@ -84,8 +84,10 @@ class DenseHead:
   Attributes:
     name: registry name.
     train_on: "pivot" (loss on point 0 only, Eq. 1) or "dense" (mean over `dense_points`, Eq. 2).
-    select: test-time point, "pivot" (point 0) or "random" (a uniformly random point of the
-      `dense_points` set, drawn from the key).
+    select: test-time rule: "pivot" (the action implied at point 0), "random" (at a uniformly random
+      point of the `dense_points` set, drawn from the key), or, readouts of ours that no registered head
+      uses (`experiments.evaluate --readouts`), "mean" (the mean of the actions implied at every point of
+      the set) and "tool_mean" (the same over the valid tool points, whatever the set).
     dense_points: "all" or "tool" (module docstring).
     loss_units: "network" (the default: errors in network units) or "raw" (metres and radians, Eqs. 1-2
       as written; module docstring).
@@ -133,6 +135,9 @@ class DenseHead:
       loss = err[0] if self.train_on == "pivot" else _common.masked_mean(err, dense)
       if self.select == "pivot":
         t_err, r_err = _common.action_errors(_actions_at(self, out[0], points[0], pivot), action)
+      elif self.select in ("mean", "tool_mean"):
+        t_err, r_err = _common.action_errors(self._mean_action(_actions_at(self, out, points, pivot),
+                                                               classes, mask), action)
       else:
         t_err, r_err = _common.action_errors(_actions_at(self, out, points, pivot), action[None])
         t_err, r_err = _common.masked_mean(t_err, dense), _common.masked_mean(r_err, dense)
@@ -144,8 +149,22 @@ class DenseHead:
     loss = jnp.mean(loss)
     return loss, {"loss": loss, "trans_err": jnp.mean(t_err), "rot_err": jnp.mean(r_err)}
 
+  def _mean_action(self, actions, classes, mask) -> jax.Array:
+    """(6,) mean of (N, 6) per-point actions over the readout's points ("mean": the `dense_points` set;
+    "tool_mean": the valid tool points); the pivot's action if that set is empty. Rotations are averaged
+    as axis-angle vectors: a policy step turns by ~0.07 rad, where that mean and the rotations' Frechet
+    mean differ by O(|r|^3)."""
+    on = (point_set(self.dense_points, classes, mask) if self.select == "mean"
+          else _common.tool_mask(classes, mask))
+    n = jnp.sum(on)
+    mean = jnp.sum(jnp.where(on[:, None], actions, 0.0), axis=0) / jnp.maximum(n, 1)
+    return jnp.where(n > 0, mean, actions[0])
+
   def select_point(self, points, classes, mask, key) -> jax.Array:
-    """Index of the test-time frame-centre point (int32 scalar); 0 if the set is empty."""
+    """Index of the test-time frame-centre point (int32 scalar); 0 if the set is empty. Not defined for the
+    averaging readouts ("mean", "tool_mean"), which read every point of theirs."""
+    if self.select in ("mean", "tool_mean"):
+      raise ValueError(f"{self.name}: select={self.select!r} averages over points; it has no single point")
     if self.select == "pivot":
       return jnp.zeros((), jnp.int32)
     if key is None:
@@ -166,6 +185,10 @@ class DenseHead:
       (6,) action (t [m], r [rad]) about points[0], world frame.
     """
     _common.check_single(self.name, self.out_dim, outputs, points, classes, mask)
+    if self.select in ("mean", "tool_mean"):
+      phys = self.normalizer.decode_dense(outputs)
+      acts = jax.vmap(geometry.dense_to_action, in_axes=(0, 0, None))(phys, points, points[0])
+      return self._mean_action(acts, classes, mask)
     i = self.select_point(points, classes, mask, key)
     return geometry.dense_to_action(self.normalizer.decode_dense(outputs[i]), points[i], points[0])
 

@@ -9,13 +9,14 @@ runs a set's rollouts again with every step's env state recorded (pictures of th
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import functools
 import json
 import os
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -55,6 +56,25 @@ def evaluation_key(config: TrainConfig, configs: str = "heldout") -> jax.Array:
   return jax.random.fold_in(key, VALIDATION_STREAM) if configs == "validation" else key
 
 
+def readout_variants(head, selects: Sequence[str]) -> dict:
+  """{"<head>[select=<s>]": head with test-time rule s} for each s of `selects`: the same networks read out
+  by another rule (`heads.dense.DenseHead.select`; e.g. "tool_mean", the mean of the actions the valid tool
+  points imply). Labelled variants of ours for diagnosis, beside the head and its twins in an evaluation.
+  Raises ValueError for a head without a `select` rule or an unknown rule."""
+  if not selects:
+    return {}
+  if not isinstance(head, heads_lib.DenseHead):
+    raise ValueError(f"readouts {list(selects)}: only the dense heads with a test-time rule (DenseHead: "
+                     f"sfp_single, rp_dense, sfp_dense) take one; the run's head is {head.name!r}")
+  out = {}
+  for s in selects:
+    if s == head.select:
+      raise ValueError(f"readout {s!r} is the head {head.name!r}'s own rule; it is read out already")
+    name = f"{head.name}[select={s}]"
+    out[name] = dataclasses.replace(head, name=name, select=s)  # DenseHead validates s
+  return out
+
+
 class Evaluator:
   """Rollouts on the validation and held-out configurations (one jitted call per set and readout, vmapped
   over seeds and configurations) and the split losses (eval mode), for a stacked TrainState.
@@ -77,12 +97,13 @@ class Evaluator:
 
   def __init__(self, env, model: Model, config: TrainConfig, eval_params, splits: dict[str, dict],
                points_per_wall: int | None = None, val_params=None, observe_kwargs: dict | None = None,
-               log: Callable[[str], None] | None = None):
+               log: Callable[[str], None] | None = None, readouts: Sequence[str] = ()):
     self.config, self.eval_params, self.splits, self.log = config, eval_params, splits, log
     self.configs = {name: p for name, p in (("validation", val_params), ("heldout", eval_params))
                     if p is not None}
     # config.eval_twins: the same networks read out by each head that trains like this one (same loss).
     twins = heads_lib.readout_twins(config.head, **dict(config.head_options)) if config.eval_twins else {}
+    twins.update(readout_variants(model.head, readouts))
     self.readouts = (config.head, *twins)  # readout r of the rollout program: the head, then its twins
     policy_fn = eval_lib.make_readout_policy_fn(env, model, (model.head, *twins.values()), config.data.num_points,
                                                 points_per_wall, observe_kwargs)
@@ -318,11 +339,12 @@ def success_lines(record: dict) -> list[str]:
 
 def workdir_evaluator(workdir: str | os.PathLike, epoch: int | None = None,
                       log: Callable[[str], None] | None = print, rejection_rules: bool = False,
-                      split: str | None = None, split_losses: bool = True) -> dict:
+                      split: str | None = None, split_losses: bool = True, readouts: Sequence[str] = ()) -> dict:
   """The Evaluator of checkpoint `epoch` (default: latest) of `workdir` as training's evaluation builds it
   (same dataset, env, configurations, readouts and evaluation keys): a dict of `config`, `model`, `state`
   (seed-stacked), `epoch`, `dataset`, `env` and `evaluator`. `split`, `rejection_rules`: as `evaluate_workdir`;
-  `split_losses` False leaves the train / test splits out (rollouts only, no PointNet++ precompute)."""
+  `split_losses` False leaves the train / test splits out (rollouts only, no PointNet++ precompute);
+  `readouts`: further test-time rules for the same networks (`readout_variants`), evaluated as twins are."""
   if split is not None and split not in CONFIG_SETS:
     raise ValueError(f"unknown split {split!r}; valid: {', '.join(CONFIG_SETS)}")
   config, model, state, epoch = ckpt_lib.load_state(workdir, epoch)
@@ -337,14 +359,14 @@ def workdir_evaluator(workdir: str | os.PathLike, epoch: int | None = None,
   splits = ({name: _inputs.device_split(model, getattr(ds, name)) for name in ("train", "test")}
             if split_losses else {})
   ev = Evaluator(env, model, config, eval_params, splits, ds.meta.get("points_per_wall"), val_params=val_params,
-                 observe_kwargs=observation.observe_kwargs_from_meta(ds.meta), log=log)
+                 observe_kwargs=observation.observe_kwargs_from_meta(ds.meta), log=log, readouts=readouts)
   return {"config": config, "model": model, "state": state, "epoch": epoch, "dataset": ds, "env": env,
           "evaluator": ev}
 
 
 def evaluate_workdir(workdir: str | os.PathLike, epoch: int | None = None,
                      log: Callable[[str], None] = print, rejection_rules: bool = False,
-                     split: str | None = None) -> dict:
+                     split: str | None = None, readouts: Sequence[str] = ()) -> dict:
   """Evaluates checkpoint `epoch` (default: latest) of `workdir` exactly as training's evaluation does
   (same dataset, configurations and evaluation keys: `workdir_evaluator`); writes `WORKDIR/eval_<epoch>.json`,
   or `eval_<epoch>_<split>.json` with `split`.
@@ -353,13 +375,16 @@ def evaluate_workdir(workdir: str | os.PathLike, epoch: int | None = None,
   dataset that holds one (DatasetError otherwise); the held-out set alone works on any.
   `rejection_rules`: the env also records which rule refused a move (pour_water `Config.rejection_rules`),
   so `per_config` gains rejected_ground / rejected_domain / rejected_target (of the last move, as
-  `rejected`); the simulation itself is the same."""
-  built = workdir_evaluator(workdir, epoch, log, rejection_rules, split)
+  `rejected`); the simulation itself is the same. `readouts` (`readout_variants`): further test-time rules
+  read out beside the head and its twins, under "twins"; the file's name then ends in `_select-<s>-...`
+  so the run's own evaluation files stay as training wrote them."""
+  built = workdir_evaluator(workdir, epoch, log, rejection_rules, split, readouts=readouts)
   config, epoch = built["config"], built["epoch"]
   result = built["evaluator"](built["state"])
   out = {"head": config.head, "epoch": epoch, "seeds": list(config.seeds), **result,
          "hardware": hardware.describe(), "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
-  name = f"eval_{epoch}.json" if split is None else f"eval_{epoch}_{split}.json"
+  name = f"eval_{epoch}" + ("" if split is None else f"_{split}") + "".join(f"_select-{r}" for r in readouts)
+  name += ".json"
   atomic.write_text(Path(workdir) / name, json.dumps(out, indent=2, default=jsonable) + "\n")
   log(eval_line(epoch, result))
   return out
