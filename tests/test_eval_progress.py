@@ -103,14 +103,16 @@ def test_the_trainer_reports_validation_first_and_held_out_as_a_report(capsys):
 
 
 @pytest.mark.parametrize("argv, split", [([], "validation"), (["--split=heldout"], "heldout"),
-                                         (["--heldout"], None), (["--heldout", "--split=heldout"], "heldout")])
+                                         (["--heldout"], None), (["--heldout", "--split=heldout"], "heldout"),
+                                         (["--readouts=tool_mean,mean"], "validation")])
 def test_evaluate_rolls_out_held_out_only_when_asked(monkeypatch, capsys, argv, split):
   """--split and --heldout reach evaluate_workdir (default: validation only; --heldout adds the held-out
   configurations, None = both sets) and the lines lead with validation."""
   asked = []
 
-  def fake(workdir, epoch=None, log=print, rejection_rules=False, split=None):
+  def fake(workdir, epoch=None, log=print, rejection_rules=False, split=None, readouts=()):
     asked.append(split)
+    assert readouts == (tuple(argv[-1].split("=")[1].split(",")) if argv[-1:] and "readouts" in argv[-1] else ())
     rec = {**_record(heldout=split != "validation"), "epoch": 7}
     if split == "heldout":
       del rec["validation"], rec["twins"]["sfp_dense"]["validation"]
