@@ -13,6 +13,9 @@ losses: with the backbone's random FPS start, drawn from a fixed key) and report
   percentile  the share of the set's points whose e_i is below the pivot's (0: the pivot is the most accurate)
   sfp action  translation [m] / rotation [rad] error of the action read out at point 0 (SFP-Dense's rule)
   rp action   the same, averaged over the set's points (RP-Dense's rule: the expectation over its random point)
+  mean action the error of the mean of the set's implied actions (`select="mean"`), and of the tool points'
+              (`"tool_mean"`): averaging readouts of ours; below the rp figure where the points' errors
+              scatter around the label, equal to it where they share one bias
 
 So two runs that differ in one setting (e.g. `backbone_overrides.fps_start`) say whether it makes the pivot a
 better or worse point to read the action at, which is what separates SFP-Dense from RP-Dense. Exit status 1
@@ -21,6 +24,7 @@ with the reason on stderr for a run of another head or without a checkpoint.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 
@@ -106,9 +110,14 @@ def point_stats(head, outputs, batch) -> dict[str, np.ndarray]:
     mean = _common.masked_mean(err, on)
     below = _common.masked_mean((err < err[0]).astype(jnp.float32), on)
     t0, r0 = _common.action_errors(dense_heads._actions_at(head, out[0], points[0], pivot), action)  # pylint: disable=protected-access
-    t, r = _common.action_errors(dense_heads._actions_at(head, out, points, pivot), action[None])  # pylint: disable=protected-access
+    acts = dense_heads._actions_at(head, out, points, pivot)  # pylint: disable=protected-access
+    t, r = _common.action_errors(acts, action[None])
+    means = {s: _common.action_errors(dataclasses.replace(head, select=s)._mean_action(acts, classes, mask), action)  # pylint: disable=protected-access
+             for s in ("mean", "tool_mean")}
     return dict(e_pivot=err[0], e_mean=mean, percentile=below, sfp_trans=t0, sfp_rot=r0,
-                rp_trans=_common.masked_mean(t, on), rp_rot=_common.masked_mean(r, on))
+                rp_trans=_common.masked_mean(t, on), rp_rot=_common.masked_mean(r, on),
+                mean_trans=means["mean"][0], mean_rot=means["mean"][1],
+                tool_mean_trans=means["tool_mean"][0], tool_mean_rot=means["tool_mean"][1])
 
   stats = jax.jit(jax.vmap(one))(outputs, batch["points"], batch["classes"], batch["mask"], batch["action"],
                                  batch["pivot"])
@@ -142,7 +151,11 @@ def render(rows: list[dict]) -> str:
                    ("percentile", "share of the set more accurate than point 0"),
                    ("sfp_trans", "point-0 action: translation error [m]"), ("sfp_rot", "point-0 action: rotation error [rad]"),
                    ("rp_trans", "random-point action: translation error [m]"),
-                   ("rp_rot", "random-point action: rotation error [rad]")):
+                   ("rp_rot", "random-point action: rotation error [rad]"),
+                   ("mean_trans", "mean action over the set: translation error [m]"),
+                   ("mean_rot", "mean action over the set: rotation error [rad]"),
+                   ("tool_mean_trans", "mean action over the tool points: translation error [m]"),
+                   ("tool_mean_rot", "mean action over the tool points: rotation error [rad]")):
     lines.append(f"| {label} | " + " | ".join(f"{r[k]:.4g}" for r in rows) + " |")
   return "\n".join(lines)
 

@@ -26,6 +26,15 @@ def test_point_stats_match_hand_computed_values(dense_points):
   np.testing.assert_allclose(s["sfp_trans"][0], 0.3 * head.trans_scale, rtol=1e-4)
   np.testing.assert_allclose(s["rp_trans"][0], err[on].mean() * head.trans_scale, rtol=1e-4)
   np.testing.assert_allclose([s["sfp_rot"][0], s["rp_rot"][0]], 0.0, atol=1e-5)
+  # the errors all lie along +x, so the mean action's error is the mean error (set) or the tool points' mean
+  np.testing.assert_allclose(s["mean_trans"][0], err[on].mean() * head.trans_scale, rtol=1e-4)
+  np.testing.assert_allclose(s["tool_mean_trans"][0], err[:4].mean() * head.trans_scale, rtol=1e-4)
+  np.testing.assert_allclose([s["mean_rot"][0], s["tool_mean_rot"][0]], 0.0, atol=1e-5)
+  # errors of both signs: the mean action cancels them, the random point's expectation does not
+  off[:, 3] = np.where(np.arange(N) % 2, -1.0, 1.0) * (np.arange(N) < 4)
+  s = point_errors.point_stats(head, (labels + jnp.asarray(off, jnp.float32))[None], batch)
+  np.testing.assert_allclose(s["tool_mean_trans"][0], 0.0, atol=1e-6)
+  np.testing.assert_allclose(s["rp_trans"][0], on[:4].sum() / on.sum() * head.trans_scale, rtol=1e-4)
 
 
 def test_bad_workdir_names_the_problem(tmp_path, capsys):
