@@ -21,8 +21,9 @@ Presets:
     results/scale_sweep/: the largest min(ToolFlowNet, RP-Dense) validation success among the points that fit
     30 minutes on 2 CPU cores): validation success ToolFlowNet 0.39 +- 0.02, RP-Dense 0.08 +- 0.01 (3 seeds x 50
     configurations, H200, 2026-12-24); neither head reaches 0.5 at any point swept (BUILD_NOTES, Reproduction).
-    One head's whole run on 2 idle CPU cores: ~18 minutes estimated from its parts' measured rates (demos,
-    ~40 updates/s, the final evaluation), not yet timed end to end (BUILD_NOTES, Training).
+    One head's whole run on 2 idle CPU cores, timed end to end (`python -m experiments.train --head=flow
+    --preset=quick`, fresh checkout, jax 0.10.2, d5b6eba, 2026-12-25): 23.6 minutes, of which demos 198 s and
+    the final evaluation of both sets 581 s; validation 0.40, held-out 0.36 (BUILD_NOTES, Training).
     The optimiser values were first chosen on held-out configurations and checked on validation ones against
     the paper's (lr 1e-4 constant, dropout 0.5; RP-Dense, 3 seeds x 25, 2026-12-23): 6 / 75 successes against
     3 / 75, kept by the rule fixed before the check (a check too small to separate them: McNemar p = 0.38).
