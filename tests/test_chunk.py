@@ -121,6 +121,12 @@ def test_record_keeps_the_small_files_and_refuses_an_older_epoch(chunked, tmp_pa
   assert ckpt_lib.read_config(rec) == ckpt_lib.read_config(work)  # what --assemble reads
   assert not [p for p in dest.iterdir() if p.name.startswith(".")]
 
+  # A later record of the run keeps the chunk logs committed beside the earlier one.
+  (rec / "chunk_h100_abc1234_2026-12-25.log").write_text("epoch 1/2\n")
+  assert chunk.main(["record", f"--src={out}", f"--dest={dest}"]) == 0
+  assert (rec / "chunk_h100_abc1234_2026-12-25.log").read_text() == "epoch 1/2\n"
+  assert sorted(p.name for p in rec.iterdir()) == sorted([*names, "chunk_h100_abc1234_2026-12-25.log"])
+
   # A newer record is not replaced by an older pack.
   newer = json.loads((rec / chunk.RECORD_MANIFEST).read_text())
   (rec / chunk.RECORD_MANIFEST).write_text(json.dumps({**newer, "epoch": 3}))

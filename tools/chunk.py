@@ -339,7 +339,8 @@ RECORD_MANIFEST = "pack.manifest.json"
 
 
 def record(src: str | os.PathLike, dest: str | os.PathLike, *, name: str | None = None) -> Path:
-  """Verifies the pack in `src` and writes its top-level files + manifest to `dest/<name>/` (atomically).
+  """Verifies the pack in `src` and writes its top-level files + manifest to `dest/<name>/` (atomically),
+  keeping the `*.log` files an earlier record there holds (the chunks' logs).
 
   Raises:
     ChunkError: a bad pack, or `dest/<name>` already records a newer epoch.
@@ -367,6 +368,10 @@ def record(src: str | os.PathLike, dest: str | os.PathLike, *, name: str | None 
     if not (tmp / "config.json").is_file():
       raise ChunkError(f"the pack in {src} holds no config.json")
     write_text_atomic(tmp / RECORD_MANIFEST, json.dumps(manifest, indent=1) + "\n")
+    # The chunk logs committed beside an earlier record of this run (`chunk_<card>_<commit>_<date>.log`) are
+    # its history: the new record keeps them.
+    for log in (sorted(target.glob("*.log")) if target.is_dir() else []):
+      shutil.copy2(log, tmp / log.name)
     replace_dir(tmp, target)
   finally:
     if tmp.exists():
