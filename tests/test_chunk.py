@@ -104,6 +104,15 @@ def test_too_big_a_pack_is_refused_saying_how_big(chunked, tmp_path, capsys):
     chunk.pack(tmp_path, tmp_path / "c")
 
 
+def test_chunk_log_needs_a_commit_and_a_card():
+  head = "== gpu_chunk preset=paper flow seeds=1 first_seed=0 budget=9s tag=flow workdir=/tmp/t1/flow "
+  assert chunk.chunk_log(head + "2026-12-25T12:19:34Z\nNVIDIA H200, 143771 MiB\n") is None  # no commit
+  assert chunk.chunk_log(head + "commit=unknown 2026-12-25T12:19:34Z\nNVIDIA H200\n") is None
+  assert chunk.chunk_log(head + "commit=1d3a9c8 2026-12-25T12:19:34Z\n") is None  # no card line
+  assert chunk.chunk_log(head + "commit=1d3a9c8 2026-12-25T12:19:34Z\nNVIDIA H200, 143771 MiB\n")[0] == (
+      "chunk_h200_1d3a9c8_2026-12-25.log")
+
+
 def test_record_keeps_the_small_files_and_refuses_an_older_epoch(chunked, tmp_path, capsys):
   cfg, straight, work = chunked
   out = tmp_path / "OUT" / "ckpt_rp_dense"
@@ -204,6 +213,15 @@ def test_after_brings_a_calls_files_into_carry_records_and_lists_the_next_carry(
   (cache_dir / "entry-1").write_bytes(b"x" * 100)
   assert chunk.cache_save(cache_dir, files / "jax_cache.tar", 1 << 20)["saved"]
   (files / "queue.log").write_text("== gpu_queue: done\n")
+  chunk_text = ("== gpu_chunk preset=paper rp_dense seeds=1 first_seed=0 budget=474s tag=rp_dense "
+                "workdir=/tmp/t1/rp_dense commit=abc1234 2026-12-25T12:19:34Z\n"
+                "NVIDIA H100 80GB HBM3, 81559 MiB, 580.178.04\nI1225 12:20:00 absl line\nepoch 1/2 | loss 0.8\n")
+  import io
+  import tarfile
+  with tarfile.open(files / "lease.tgz", "w:gz") as tar:
+    info = tarfile.TarInfo("t1_rp_dense.log")
+    info.size = len(chunk_text.encode())
+    tar.addfile(info, io.BytesIO(chunk_text.encode()))
   for p in [files, *files.rglob("*")]:
     p.chmod(p.stat().st_mode & ~(stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH))
   repo = tmp_path / "repo"
@@ -224,6 +242,10 @@ def test_after_brings_a_calls_files_into_carry_records_and_lists_the_next_carry(
   assert chunk.verify(carry / "ckpt_rp_dense")["epoch"] == 2
   assert os.access(carry / "ckpt_rp_dense", os.W_OK)  # ours to replace next time
   assert json.loads((records / "rp_dense" / chunk.RECORD_MANIFEST).read_text())["epoch"] == 2
+  # the chunk's log from lease.tgz, named by card, commit and date, absl's lines left out
+  assert (records / "rp_dense" / "chunk_h100_abc1234_2026-12-25.log").read_text() == "".join(
+      ln for ln in chunk_text.splitlines(keepends=True) if not ln.startswith("I1"))
+  assert "its log " in out
   assert (carry / "jax_cache.tar").read_bytes() == (files / "jax_cache.tar").read_bytes()
   assert (logs / "queue.log").read_text() == "== gpu_queue: done\n"
   assert not [p for p in carry.iterdir() if p.name.startswith(".")]

@@ -500,13 +500,41 @@ def _path_bytes(p: Path) -> int:
   return sum(f.stat().st_size for f in p.rglob("*") if f.is_file()) if p.is_dir() else p.stat().st_size
 
 
+_CHUNK_HEAD = re.compile(r"^== gpu_chunk .* commit=([0-9a-f]{7,40}) (\d{4}-\d{2}-\d{2})T", re.M)
+_CARD = re.compile(r"^NVIDIA (H100|H200|A100|L40S|[A-Z]\d+)", re.M)
+
+
+def chunk_log(text: str) -> tuple[str, str] | None:
+  """A queue's chunk log (`tools/gpu_chunk.sh`'s output) as committed beside its record: (file name, text)
+  with the name `chunk_<card>_<commit>_<date>.log` from the log's first `== gpu_chunk` header and the card's
+  `nvidia-smi` line, and the text without absl's I/W lines; None when the log names no commit or card."""
+  head, card = _CHUNK_HEAD.search(text), _CARD.search(text)
+  if not head or not card:
+    return None
+  kept = "".join(ln for ln in text.splitlines(keepends=True) if not ln.startswith(("I1", "W1")))
+  return f"chunk_{card.group(1).lower()}_{head.group(1)[:7]}_{head.group(2)}.log", kept
+
+
+def _lease_member(tgz: Path, name: str) -> str | None:
+  """The text of member `name` of a lease's tarball, or None (no tarball, no such member)."""
+  if not tgz.is_file():
+    return None
+  with tarfile.open(tgz, "r:gz") as tar:
+    try:
+      f = tar.extractfile(name)
+    except KeyError:
+      return None
+    return f.read().decode(errors="replace") if f is not None else None
+
+
 def after(files_at: str | os.PathLike, *, carry: str | os.PathLike = "carry",
           records: str | os.PathLike = "results/runs/table1_paper", logs: str | os.PathLike | None = None,
           repo: str | os.PathLike = ".") -> dict:
   """Everything to do with a device call's returned files, in one step (the machine stays warm ~30 s):
   verifies every returned pack `files_at/ckpt_<tag>/` (all before any is used) and copies it into
   `carry/ckpt_<tag>/` (atomically; refused when carry holds a newer epoch), records it under `records`,
-  puts a readable `jax_cache.tar` at `carry/jax_cache.tar`, copies the call's top-level logs into `logs`,
+  writes each pack's chunk log from `lease.tgz` (`t1_<tag>.log`) beside its record (`chunk_log`), puts a
+  readable `jax_cache.tar` at `carry/jax_cache.tar`, copies the call's top-level logs into `logs`,
   and returns what the next call should carry: the pre-installed MuJoCo (`carry/site.tar.xz`, else
   `.whl`), every unfinished pack in carry, the cache, with their sizes (+ the tracked files) against the
   64 MiB a call carries. Paths in the result are relative to `repo`.
@@ -536,6 +564,12 @@ def after(files_at: str | os.PathLike, *, carry: str | os.PathLike = "carry",
     rec = record(target, records)
     out["packs"].append({"tag": d.name, "epoch": int(m["epoch"]), "complete": bool(m.get("complete")),
                          "record": str(rec)})
+    # gpu_lease.sh's lease.tgz holds the chunk's log as t1_<tag>.log: it goes beside the record.
+    log = _lease_member(files_at / "lease.tgz", f"t1_{d.name.removeprefix('ckpt_')}.log")
+    named = chunk_log(log) if log is not None else None
+    if named:
+      write_text_atomic(rec / named[0], named[1])
+      out["packs"][-1]["chunk_log"] = str(rec / named[0])
   cache = files_at / "jax_cache.tar"
   if cache.is_file():
     with tarfile.open(cache, "r") as tar:
@@ -757,7 +791,7 @@ def main(argv: list[str] | None = None) -> int:
       r = after(args.files, carry=args.carry, records=args.records, logs=args.logs)
       for q in r["packs"]:
         print(f"{q['tag']}: epoch {q['epoch']} (complete: {q['complete']}) -> {args.carry}/{q['tag']}, "
-              f"recorded in {q['record']}")
+              f"recorded in {q['record']}" + (f", its log {q['chunk_log']}" if "chunk_log" in q else ""))
       if r["cache"]:
         print(f"compilation cache: {r['cache']['files']} files, {r['cache']['bytes'] / MiB:.1f} MiB -> "
               f"{args.carry}/jax_cache.tar")

@@ -67,7 +67,7 @@ LOG=${CHUNK_LOG:-$OUTROOT/$TAG.log}  # CHUNK_LOG: append to this file instead (t
 
 chunk() {
   local tstart=$SECONDS
-  echo "== gpu_chunk preset=$PRESET $HEAD seeds=$SEEDS first_seed=$SEED budget=${BUDGET}s tag=$TAG workdir=$WORKDIR $(date -u +%FT%TZ)"
+  echo "== gpu_chunk preset=$PRESET $HEAD seeds=$SEEDS first_seed=$SEED budget=${BUDGET}s tag=$TAG workdir=$WORKDIR commit=${DENSE6D_COMMIT:-unknown} $(date -u +%FT%TZ)"
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null || true
   if [ -n "${NO_WHEELS:-}" ]; then
     export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
