@@ -43,7 +43,7 @@ def define_flags(flag_values=None) -> dict:
                                     "read out beside its own (labelled <head>[select=<rule>]): mean, tool_mean "
                                     "(the mean of the actions implied at the head's points / at the tool "
                                     "points), pivot, random (heads.dense.DenseHead.select). Ours, for "
-                                    "diagnosis; the file is eval_<epoch>_<split>_select-<rule>.json.", **fv),
+                                    "diagnosis; the file is eval_<epoch>_<split>_select-<rule>[_select-<rule>...].json.", **fv),
       "rejection_rules": flags.DEFINE_bool("rejection_rules", False, "Record which rule refused a move "
                                            "(pour_water Config.rejection_rules).", **fv),
   }

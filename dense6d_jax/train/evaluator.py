@@ -376,8 +376,8 @@ def evaluate_workdir(workdir: str | os.PathLike, epoch: int | None = None,
   `rejection_rules`: the env also records which rule refused a move (pour_water `Config.rejection_rules`),
   so `per_config` gains rejected_ground / rejected_domain / rejected_target (of the last move, as
   `rejected`); the simulation itself is the same. `readouts` (`readout_variants`): further test-time rules
-  read out beside the head and its twins, under "twins"; the file's name then ends in `_select-<s>-...`
-  so the run's own evaluation files stay as training wrote them."""
+  read out beside the head and its twins, under "twins"; the file's name then gains `_select-<s>` per
+  rule, so the run's own evaluation files stay as training wrote them."""
   built = workdir_evaluator(workdir, epoch, log, rejection_rules, split, readouts=readouts)
   config, epoch = built["config"], built["epoch"]
   result = built["evaluator"](built["state"])
