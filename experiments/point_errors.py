@@ -24,7 +24,6 @@ with the reason on stderr for a run of another head or without a checkpoint.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import sys
 
@@ -112,8 +111,8 @@ def point_stats(head, outputs, batch) -> dict[str, np.ndarray]:
     t0, r0 = _common.action_errors(dense_heads._actions_at(head, out[0], points[0], pivot), action)  # pylint: disable=protected-access
     acts = dense_heads._actions_at(head, out, points, pivot)  # pylint: disable=protected-access
     t, r = _common.action_errors(acts, action[None])
-    means = {s: _common.action_errors(dataclasses.replace(head, select=s)._mean_action(acts, classes, mask), action)  # pylint: disable=protected-access
-             for s in ("mean", "tool_mean")}
+    means = {s: _common.action_errors(dense_heads.mean_action(acts, pts), action)
+             for s, pts in (("mean", on), ("tool_mean", _common.tool_mask(classes, mask)))}
     return dict(e_pivot=err[0], e_mean=mean, percentile=below, sfp_trans=t0, sfp_rot=r0,
                 rp_trans=_common.masked_mean(t, on), rp_rot=_common.masked_mean(r, on),
                 mean_trans=means["mean"][0], mean_rot=means["mean"][1],

@@ -501,7 +501,7 @@ def _path_bytes(p: Path) -> int:
 
 
 _CHUNK_HEAD = re.compile(r"^== gpu_chunk .* commit=([0-9a-f]{7,40}) (\d{4}-\d{2}-\d{2})T", re.M)
-_CARD = re.compile(r"^NVIDIA (H100|H200|A100|L40S|[A-Z]\d+)", re.M)
+_CARD = re.compile(r"^NVIDIA ([A-Z]+\d+[A-Z]?)\b", re.M)  # H100, H200, A100, L40S
 
 
 def chunk_log(text: str) -> tuple[str, str] | None:

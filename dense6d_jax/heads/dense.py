@@ -67,6 +67,15 @@ def _actions_at(head, out6, points, pivot):
   return jax.vmap(geometry.dense_to_action, in_axes=(0, 0, None))(phys, points, pivot)
 
 
+def mean_action(actions: jax.Array, on: jax.Array) -> jax.Array:
+  """(6,) mean of (N, 6) per-point actions over the points `on` (N,) bool; the pivot's action if none is on.
+  Rotations are averaged as axis-angle vectors: a policy step turns by ~0.07 rad, where that mean and the
+  rotations' Frechet mean differ by O(|r|^3)."""
+  n = jnp.sum(on)
+  mean = jnp.sum(jnp.where(on[:, None], actions, 0.0), axis=0) / jnp.maximum(n, 1)
+  return jnp.where(n > 0, mean, actions[0])
+
+
 def _check_dense_points(name, value):
   if value not in DENSE_POINTS:
     raise ValueError(f"{name}: dense_points must be one of {DENSE_POINTS}, got {value!r}")
@@ -150,15 +159,11 @@ class DenseHead:
     return loss, {"loss": loss, "trans_err": jnp.mean(t_err), "rot_err": jnp.mean(r_err)}
 
   def _mean_action(self, actions, classes, mask) -> jax.Array:
-    """(6,) mean of (N, 6) per-point actions over the readout's points ("mean": the `dense_points` set;
-    "tool_mean": the valid tool points); the pivot's action if that set is empty. Rotations are averaged
-    as axis-angle vectors: a policy step turns by ~0.07 rad, where that mean and the rotations' Frechet
-    mean differ by O(|r|^3)."""
+    """(6,) `mean_action` over the readout's points ("mean": the `dense_points` set; "tool_mean": the valid
+    tool points)."""
     on = (point_set(self.dense_points, classes, mask) if self.select == "mean"
           else _common.tool_mask(classes, mask))
-    n = jnp.sum(on)
-    mean = jnp.sum(jnp.where(on[:, None], actions, 0.0), axis=0) / jnp.maximum(n, 1)
-    return jnp.where(n > 0, mean, actions[0])
+    return mean_action(actions, on)
 
   def select_point(self, points, classes, mask, key) -> jax.Array:
     """Index of the test-time frame-centre point (int32 scalar); 0 if the set is empty. Not defined for the
