@@ -111,3 +111,24 @@ def test_fps_pick_takes_chunking_only_when_faster_than_both_baselines(tmp_path):
       tar.add(tmp_path / name, arcname=name)
       (tmp_path / name).unlink()
   assert fps_pick.pick(tmp_path) == "--set fps_chunk=25"
+
+
+@pytest.mark.slow
+def test_profile_part_summarises_both_index_modes_against_the_roofline(tmp_path):
+  # tools/gpu_figures.sh's `profile` part on the CPU at a tiny size: each mode's summary is a profile that
+  # benchmarks.roofline reads, and its report names the mode.
+  from benchmarks import roofline
+  out = tmp_path / "out"
+  env = dict(os.environ, OUT=str(out), NO_WHEELS="1", PARTS="profile", PYTHONPATH=str(REPO),
+             PROFILE_ARGS="--preset small --batch 2 --num_points 64 --scan 2 --repeats 1",
+             ROOFLINE_ARGS="--train_preset=quick --batch=2 --num_points=64")
+  proc = subprocess.run(["bash", str(REPO / "tools" / "gpu_figures.sh")], cwd=REPO, env=env, capture_output=True,
+                        text=True, timeout=300)
+  assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+  for mode in ("inside", "precomputed"):
+    assert f"[profile_{mode}] rc=0" in proc.stdout and f"[roofline_{mode}] rc=0" in proc.stdout
+    prof = roofline.parse_profile(str(out / f"profile_{mode}.md"))
+    assert ("sa1", "fwd") in prof["rows"] and ("sa1", "bwd") in prof["rows"]
+    assert prof["total_ms"] == pytest.approx(sum(prof["rows"].values()), rel=0.01)
+    report = (out / f"roofline_{mode}.md").read_text()
+    assert f"indices {mode}" in report and "**Update roofline:" in report

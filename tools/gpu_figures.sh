@@ -29,6 +29,11 @@
 #   eval    benchmarks.bench_eval --stages=evaluator: the trainer's whole final evaluation at the paper preset
 #           (split losses over 10,000 + 1,000 samples, 25 validation + 25 held-out rollouts by RP-Dense and its
 #           SFP-Dense twin), per part, first call (compiles) apart from the warm ones
+#   profile the paper preset's backbone update (benchmarks.bench_backbone --fused --fps_impl=auto, out_dim 6; fused SA1,
+#           the Pallas FPS) traced by jax.profiler, once with FPS, ball query and kNN inside every update (--modes=inside,
+#           the preset's redraw, one FPS launch per update) and once with the indices precomputed, each summarised by
+#           module and kernel ($OUT/profile_<mode>.md) and set against benchmarks.roofline's floors for the card
+#           ($OUT/roofline_<mode>.md). PROFILE_ARGS replaces the sizes (default: the preset's batch 16, N = 2000)
 #   grad    benchmarks.grad_horizon's memory table at the paper preset's env (full size), float32, one env, over
 #           100 policy steps (its compile took > 120 s at T = 1: give it T_GRAD >= 300)
 set -u
@@ -127,6 +132,21 @@ fi
 if has eval; then
   part eval ${T_EVAL:-420} python -m benchmarks.bench_eval --stages=evaluator --repeats=2 --out="$OUT/evaluator.json"
   grep -h "^|\|evaluator\]" "$OUT/eval.log" | cut -c1-170 | tail -12
+fi
+if has profile; then
+  card=h100; grep -qi "H200" "$OUT/gpu.txt" 2>/dev/null && card=h200
+  for mode in inside precomputed; do
+    part profile_$mode ${T_PROFILE:-240} python -m benchmarks.bench_backbone --fused --fps_impl=auto --modes=$mode \
+      --out_dims=6 --repeats=3 ${PROFILE_ARGS:-} --profile=/tmp/profile_$mode --out="$OUT/profile_$mode.json"
+    # The summary bench_backbone printed: from its "--profile '<device>': ... ms of events per update" line on.
+    awk '/^--profile .*ms of events per update/{p=1} /^--profile: trace/{p=0} p' "$OUT/profile_$mode.log" \
+      > "$OUT/profile_$mode.md"
+    rm -rf /tmp/profile_$mode
+    part roofline_$mode 60 python -m benchmarks.roofline --card=$card --out_dim=6 --profile="$OUT/profile_$mode.md" \
+      "--measured_on=$(grep -m1 "^NVIDIA" "$OUT/gpu.txt" | cut -d, -f1 || true) ${DENSE6D_COMMIT:+at commit $DENSE6D_COMMIT,} $(date -u +%F), indices $mode" \
+      ${ROOFLINE_ARGS:-} --out="$OUT/roofline_$mode.md"
+    grep -h "^| \*\*total\|^\*\*Update roofline" "$OUT/roofline_$mode.md" 2>/dev/null | cut -c1-240
+  done
 fi
 if has grad; then
   part grad ${T_GRAD:-300} python -m benchmarks.grad_horizon --preset=paper --horizons=100 --modes=walls \
