@@ -45,6 +45,7 @@ from dense6d_jax.data import collect as collect_lib
 from dense6d_jax.data.collect import CollectConfig
 
 LR_SCHEDULES = ("constant", "cosine")
+EVAL_COMPILE_AHEAD = ("auto", "on", "off")  # TrainConfig.eval_compile_ahead
 
 # Fields that may differ when a run is resumed on an existing work directory: they change how long or how
 # often things happen, not what one training step computes.
@@ -53,7 +54,7 @@ LR_SCHEDULES = ("constant", "cosine")
 # it (an episode that exceeds it counts `overflow`).
 RESUMABLE_FIELDS = frozenset({"epochs", "eval_every", "ckpt_every", "max_to_keep", "log_every", "preset",
                               "max_train_seconds", "eval_twins", "final_heldout", "data.env.pbf.row_capacity",
-                              "fps_chunk"})
+                              "fps_chunk", "eval_compile_ahead"})
 # The collection fields that name the dataset on their own in `dataset_path` (the others by their changes).
 _DATA_KEY_FIELDS = ("num_demos", "num_test_demos", "num_points", "num_steps", "num_eval")
 
@@ -108,6 +109,12 @@ class TrainConfig:
       each update. (On a GPU the trainer does not repeat itself bit for bit: the same run twice differs in its
       first epoch's loss by ~6e-4, as 1 against 25 do; BUILD_NOTES, Backbone and kernels.) Memory: that many
       minibatches' indices and ball-query distance matrices. Resumable; the paper preset sets 25.
+    eval_compile_ahead: "auto" (the default: "on" where the backend is not the CPU), "on" or "off". On: once
+      this process has trained an epoch and an evaluation lies ahead (within `max_train_seconds`, if set), a
+      background thread compiles the evaluation's programs (rollouts, split losses) while training goes on, so
+      the evaluation only runs them (a paper-preset final evaluation: 5.6 s warm on an H100, 109-157 s with its
+      compile on an H100 or H200). The same programs, so the same results (bit for bit on a CPU, tested). Off
+      on a CPU by default: there the compile and the training share the cores. Resumable.
     max_train_seconds: wall-clock budget of one `train_and_evaluate` call, counted from its start (dataset
       load or collection, index precompute and compile included); 0 = no limit. The loop stops after the
       first epoch at which the time elapsed plus the expected cost of one more epoch (its slowest recent
@@ -144,6 +151,7 @@ class TrainConfig:
   max_to_keep: int = 2
   log_every: int = 1
   fps_chunk: int = 1
+  eval_compile_ahead: str = "auto"
   max_train_seconds: float = 0.0
 
   def __post_init__(self):
@@ -239,6 +247,9 @@ def validate(c: TrainConfig) -> None:
   for name in ("eval_twins", "final_heldout"):
     if not isinstance(getattr(c, name), bool):
       raise ValueError(f"config field {name!r} must be true or false, got {getattr(c, name)!r}")
+  if c.eval_compile_ahead not in EVAL_COMPILE_AHEAD:
+    raise ValueError(f"config field 'eval_compile_ahead' must be one of {', '.join(EVAL_COMPILE_AHEAD)}, got "
+                     f"{c.eval_compile_ahead!r}")
   if c.lr_schedule not in LR_SCHEDULES:
     raise ValueError(f"config field 'lr_schedule' must be one of {', '.join(LR_SCHEDULES)}, got {c.lr_schedule!r}")
   for name in ("backbone_overrides", "head_options"):

@@ -130,12 +130,27 @@ class Evaluator:
     """`fn` compiled for `args` (once per argument shapes, dtypes and placements) and the seconds this
     call spent compiling it (0 when it was compiled before)."""
     leaves, tree = jax.tree.flatten(args)
-    sig = (fn, tree, tuple((np.shape(x), np.result_type(x), getattr(x, "sharding", None)) for x in leaves))
+    sig = (fn, tree, tuple(_arg_type(x) for x in leaves))
     if sig not in self._executables:
       t = time.perf_counter()
       self._executables[sig] = fn.lower(*args).compile()
       return self._executables[sig], time.perf_counter() - t
     return self._executables[sig], 0.0
+
+  def compile_ahead(self, variables: dict, sets=None) -> float:
+    """Compiles every program `__call__(state, sets)` runs, for `variables` of its state's types (as
+    `{"params": ..., **model_state}`; `abstract(...)` of them will do, so the state may be donated
+    meanwhile): the split losses and the rollouts of each set. Returns the seconds it took. A later call
+    finds them compiled and only runs them (TrainConfig.eval_compile_ahead: the trainer calls this from a
+    background thread while it trains, and joins it before it evaluates)."""
+    t = time.perf_counter()
+    names = [n for n in CONFIG_SETS if n in self.configs and (sets is None or n in sets)]
+    for data in self.splits.values():
+      self._executable(self._split_loss, (variables, data))
+    for name in names:
+      self._executable(self._rollouts, self.rollout_args(variables, name, 0))
+    self.compiled = True
+    return time.perf_counter() - t
 
   def rollout_args(self, variables: dict, name: str, readout: int) -> tuple:
     """The arguments of the rollout program for set `name` read out by `self.readouts[readout]`."""
@@ -233,6 +248,21 @@ class Evaluator:
     self.compiled = True
     progress.summary(out["eval_s"])
     return out
+
+
+def _arg_type(x) -> tuple:
+  """What a compiled program is specialised to in an argument: shape, dtype and placement (a jax.Array's or a
+  ShapeDtypeStruct's sharding; None for host values)."""
+  if isinstance(x, (jax.Array, jax.ShapeDtypeStruct)):
+    return tuple(x.shape), np.dtype(x.dtype), x.sharding
+  return np.shape(x), np.result_type(x), None
+
+
+def abstract(tree):
+  """`tree` with each jax.Array replaced by a ShapeDtypeStruct of its shape, dtype and sharding: the types a
+  program is compiled for, without the buffers (which a donating step may free meanwhile)."""
+  return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding)
+                      if isinstance(x, jax.Array) else x, tree)
 
 
 def evaluated_variables(state) -> dict:
