@@ -11,14 +11,13 @@ import inspect
 import os
 import re
 import shlex
-import subprocess
 import sys
 import textwrap
 from collections.abc import Sequence
 
 from absl import app, flags
 
-from dense6d_jax import overrides
+from dense6d_jax import hardware, overrides
 
 
 def compiler_options(items: Sequence[str]) -> tuple[tuple[str, object], ...]:
@@ -31,17 +30,8 @@ def compiler_options(items: Sequence[str]) -> tuple[tuple[str, object], ...]:
 
 
 def git_commit() -> str:
-  """The short hash of the checkout's HEAD (the code a record was made with), or "unknown" outside git. Call
-  it when the run starts: a commit made while it runs is not the code it ran. ``$DENSE6D_COMMIT``, where set,
-  names it instead: for a copied tree whose ``.git`` is not the code that was copied (an export, a job's
-  snapshot)."""
-  if os.environ.get("DENSE6D_COMMIT"):
-    return os.environ["DENSE6D_COMMIT"]
-  try:
-    return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                          check=True).stdout.strip()
-  except (OSError, subprocess.CalledProcessError):
-    return "unknown"
+  """The code's commit, for records (`dense6d_jax.hardware.code_commit`: ``$DENSE6D_COMMIT`` or git's HEAD)."""
+  return hardware.code_commit()
 
 
 def command_line(module: str, fl: dict, repeatable: Sequence[str] = ()) -> str:

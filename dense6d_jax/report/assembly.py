@@ -16,6 +16,7 @@ from dense6d_jax.report.table import COLUMNS
 from dense6d_jax.train import checkpoint as ckpt_lib
 from dense6d_jax.train import config as config_lib
 from dense6d_jax.train.loop import SUMMARY_FILE
+from dense6d_jax.train.metrics_log import MetricsLog
 
 
 def readout_summary(summary: dict, head: str, twin: str) -> dict | None:
@@ -30,6 +31,60 @@ def readout_summary(summary: dict, head: str, twin: str) -> dict | None:
   out.update(readout or {})
   out.update(head=head, readout_of=twin)
   return out
+
+
+def training_history(workdir: Path) -> list[dict]:
+  """Which process trained which epochs of the run in `workdir`, from its metrics.jsonl: one entry per stretch
+  of consecutive epochs one process trained, `{"first", "last", "devices", "commit", "date"}` (its "process"
+  record; None for the three where the run's records predate them), the last also with "final_eval" True
+  when that process ran the run's final evaluation (an eval record at the run's last epoch)."""
+  history: list[dict] = []
+  proc: dict | None = None
+  for r in MetricsLog(workdir).read():
+    kind = r.get("kind")
+    if kind == "process":
+      proc = r
+    elif kind == "compile" and (proc is None or proc.get("epoch") != r.get("epoch") or proc.get("compiled")):
+      proc = {"epoch": r.get("epoch"), "compiled": True}  # a process of a run older than the process records
+    elif kind == "compile":
+      proc["compiled"] = True
+    elif kind == "train":
+      e = int(r["epoch"])
+      if history and history[-1]["process"] is proc and history[-1]["last"] == e - 1:
+        history[-1]["last"] = e
+      else:
+        history.append({"first": e, "last": e, "process": proc})
+    elif kind == "eval" and history and int(r.get("epoch", -1)) == history[-1]["last"]:
+      history[-1]["eval_by"] = proc
+  out = []
+  for h in history:
+    p = h["process"] or {}
+    entry = {"first": h["first"], "last": h["last"], "devices": (p.get("hardware") or {}).get("devices"),
+             "commit": p.get("commit"), "date": p.get("date")}
+    if "eval_by" in h:
+      entry["eval_by"] = {"devices": ((h["eval_by"] or {}).get("hardware") or {}).get("devices"),
+                          "commit": (h["eval_by"] or {}).get("commit")}
+    out.append(entry)
+  return out
+
+
+def history_line(history: Sequence[dict]) -> str:
+  """`training_history` as text: "epochs 1-89 on NVIDIA H100 80GB HBM3 at b56f800 (2026-12-25); 90-100 on ...;
+  final evaluation on ...", or, for a run whose records predate the process records, its stretches alone."""
+  if not history:
+    return "no epochs recorded"
+  span = lambda h: f"{h['first']}" if h["first"] == h["last"] else f"{h['first']}-{h['last']}"
+  if not any(h["devices"] or h["commit"] for h in history):
+    return (f"epochs {', '.join(span(h) for h in history)} ({len(history)} process(es); their cards and commits "
+            "are not in these records)")
+  def who(devices, commit, date=None) -> str:
+    return (f"on {', '.join(sorted(set(devices or ['?'])))} at {commit or '?'}"
+            + (f" ({str(date)[:10]})" if date else ""))
+  text = "epochs " + "; ".join(f"{span(h)} {who(h['devices'], h['commit'], h['date'])}" for h in history)
+  ev = history[-1].get("eval_by")
+  if ev and (ev["devices"] or ev["commit"]):
+    text += f"; final evaluation {who(ev['devices'], ev['commit'])}"
+  return text
 
 
 def find_seed_runs(root: Path, head: str, seeds: Sequence[int]) -> dict[int, tuple[Path, int]]:
@@ -93,7 +148,7 @@ def assemble(root: Path, heads: Sequence[str], seeds: Sequence[int], base) -> tu
       pending.append(f"{head} ({'; '.join(what)})" if src == head else
                      f"{head} (from the {src} runs: {'; '.join(what)})")
       continue
-    merged = {"head": head, "seeds": list(seeds), "epoch": [], "dirs": []}
+    merged = {"head": head, "seeds": list(seeds), "epoch": [], "dirs": [], "history": []}
     if src != head:
       merged["readout_of"] = src
     for key in COLUMNS:
@@ -106,6 +161,7 @@ def assemble(root: Path, heads: Sequence[str], seeds: Sequence[int], base) -> tu
       summ, i = per_seed[seed]
       merged["epoch"].append(int(summ["epoch"]))
       merged["dirs"].append(str(found[seed][0]))
+      merged["history"].append(history_line(training_history(found[seed][0])))
       for key in COLUMNS:
         if key in summ:
           merged[key].append(float(summ[key][i]))

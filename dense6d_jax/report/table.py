@@ -86,6 +86,13 @@ def render_table(summaries: dict[str, dict], command: str, hardware: dict, confi
                 f"losses are {src}'s and its rollouts use the same configurations and noise, so the two rows "
                 f"differ only by the readout (`heads.readout_twins`, config `eval_twins`).", ""]
   lines += per_config_lines(summaries)
+  hist = [(key, s) for key, s in summaries.items() if s.get("history") and not s.get("readout_of")]
+  if hist:
+    lines += ["Where each run was trained (its metrics.jsonl: the card and commit of each process that trained it):",
+              ""]
+    lines += [f"- {display_name(key, s)}, seed {seed}: {h}" for key, s in hist for seed, h in zip(s["seeds"],
+                                                                                                s["history"])]
+    lines += [""]
   if pending:
     lines += [f"Not finished (yet): {', '.join(pending)}.", ""]
   return "\n".join(lines)

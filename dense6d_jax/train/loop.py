@@ -102,6 +102,10 @@ def train_and_evaluate(config: TrainConfig, workdir: str | os.PathLike,
     state, _ = ckpt.restore(start, state)
     log(f"resumed from the checkpoint of epoch {start}")
   metrics.truncate_after(start)
+  # Who trains from here: the code's commit and the machine (report.assembly reads which epochs each trained).
+  commit = hardware.code_commit()
+  metrics.append({"kind": "process", "epoch": start, "commit": commit, "hardware": hardware.describe(),
+                  "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")})
   eval_records = [r for r in metrics.read() if r.get("kind") == "eval" and "eval_s" in r]
   state = jax.device_put(state, repl)
 
@@ -219,7 +223,7 @@ def train_and_evaluate(config: TrainConfig, workdir: str | os.PathLike,
     ahead.join()  # a compile still running (a run stopped on its budget): no thread outlives the call
 
   common = {"compile_s": compile_s, "train_s": float(np.sum(epoch_times)), "dataset_sha256": fingerprint,
-            "hardware": hardware.describe(),
+            "hardware": hardware.describe(), "commit": commit,
             "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
   if stopped is not None:  # no final evaluation: the run goes on in a later call
     summary = {"head": config.head, "preset": config.preset, "epoch": last_good, "epochs": config.epochs,
