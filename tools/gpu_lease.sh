@@ -8,7 +8,8 @@
 # The poll after the queue has finished also returns the compilation cache as $OUT/jax_cache.tar (<= CACHE_MAX_MIB,
 # default 12; `python -m tools.chunk after` keeps it in carry/): carried to the next lease's start, on the same
 # card and code its compiles are loaded instead.
-# POLL_S (default 560): how long the call waits for the queue before it packs and returns.
+# POLL_S (default 560): how long the call waits for the queue before it packs and returns. Each pack is returned
+# by the first poll that finds it finished (save every call's files: `python -m tools.chunk after` for each).
 # The queue (QUEUE, default "together timed"):
 #   together  at once, the GPU shared (results, not speeds): tools/gpu_quick_table.sh PARTS=main (Table I at the
 #             quick scale, 3 seeds a head), benchmarks.robustness (10,000 random-action episodes),
@@ -99,7 +100,15 @@ for f in "$L"/qt.log "$L"/rb.log "$L"/tm.log "$L"/fin.log "$L"/out/nc/run.log "$
 done
 ls /tmp/quick_table/main/*/ 2>/dev/null | head -20
 (cd "$L" && tar czf "$OUT/lease.tgz" --exclude='checkpoints' --exclude='packs' *.log done out 2>/dev/null)
-for d in "$L"/out/packs/ckpt_*; do ls "$d"/*.manifest.json > /dev/null 2>&1 && cp -r "$d" "$OUT"/; done  # whole packs
+# Whole packs, each once: a pack an earlier poll returned (its .sent newer than its manifest) is not sent again,
+# so the compilation cache below finds room among the 8 files a call returns (FRESH_PACKS=0: send them all).
+for d in "$L"/out/packs/ckpt_*; do
+  ls "$d"/*.manifest.json > /dev/null 2>&1 || continue
+  if [ "${FRESH_PACKS:-1}" = 1 ] && [ "$d/.sent" -nt "$(ls "$d"/*.manifest.json | head -1)" ]; then
+    echo "[lease] $(basename "$d"): returned by an earlier poll, not sent again"; continue
+  fi
+  mkdir -p "$OUT/$(basename "$d")" && cp "$d"/*.manifest.json "$d"/*.part* "$OUT/$(basename "$d")/" && touch "$d/.sent"
+done
 # Once the queue is done, the compilation cache, where a file is left of the 8 a call returns: carry it next time.
 if grep -q "queue finished" "$L/done" 2>/dev/null && [ "$(find "$OUT" -type f | wc -l)" -lt 8 ]; then
   python3 -m tools.chunk cache-save --cache="$L/jc" --out="$OUT/jax_cache.tar" --max_mib="${CACHE_MAX_MIB:-12}" || true
