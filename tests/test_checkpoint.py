@@ -1,4 +1,5 @@
-"""Checkpoints: round trip to identical actions, resume == uninterrupted, a workdir of another config."""
+"""Checkpoints: round trip to identical actions, resume == uninterrupted (and the record of which process trained
+which epochs), a workdir of another config."""
 
 import dataclasses
 import json
@@ -14,6 +15,7 @@ import numpy as np
 import pytest
 
 from dense6d_jax.data import dataset
+from dense6d_jax.report import assembly as report_assembly
 from dense6d_jax.train import checkpoint as ckpt_lib, fingerprint, loop, metrics_log, step as step_lib
 from test_train import N, _device_data, quiet, synthetic_config, synthetic_dataset
 
@@ -78,6 +80,24 @@ def test_resume_equals_uninterrupted(tmp_path):
   check_resume_equals_uninterrupted(synthetic_config(ds_path, epochs=3), tmp_path)
   epochs = [r["epoch"] for r in metrics_log.MetricsLog(tmp_path / "resumed").read() if r["kind"] == "train"]
   assert epochs == [1, 2, 3]
+
+
+def test_a_resumed_run_names_each_process_and_the_final_evaluation(tmp_path, monkeypatch):
+  ds = synthetic_dataset(tmp_path / "ds")
+  run = tmp_path / "run"
+  monkeypatch.setenv("DENSE6D_COMMIT", "aaaaaaa")
+  loop.train_and_evaluate(synthetic_config(ds, epochs=1), run, log=quiet)
+  monkeypatch.setenv("DENSE6D_COMMIT", "bbbbbbb")
+  summary = loop.train_and_evaluate(synthetic_config(ds, epochs=3), run, log=quiet)  # resumes at epoch 1
+  assert summary["commit"] == "bbbbbbb"
+  hist = report_assembly.training_history(run)
+  assert [(h["first"], h["last"], h["commit"]) for h in hist] == [(1, 1, "aaaaaaa"), (2, 3, "bbbbbbb")]
+  # each call evaluated its last epoch (the 1-epoch run's final evaluation, then the 3-epoch run's)
+  assert hist[0]["eval_by"]["commit"] == "aaaaaaa" and hist[-1]["eval_by"]["commit"] == "bbbbbbb"
+  line = report_assembly.history_line(hist)
+  device = summary["hardware"]["devices"][0]
+  assert line.startswith(f"epochs 1 on {device} at aaaaaaa (") and f"; 2-3 on {device} at bbbbbbb (" in line
+  assert line.endswith(f"; final evaluation on {device} at bbbbbbb")
 
 
 def test_time_budget_stops_off_grid_and_resuming_equals_uninterrupted(tmp_path, capsys):

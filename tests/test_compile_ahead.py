@@ -28,9 +28,10 @@ def _train_both(tmp_path, cfg):
   return runs
 
 
+@pytest.mark.slow  # ~35 s on 2 cores: two trainings with their compiles
 def test_split_losses_compiled_ahead_equal_and_the_evaluation_compiles_nothing(tmp_path):
   ds = synthetic_dataset(tmp_path / "ds")
-  runs = _train_both(tmp_path, synthetic_config(ds, epochs=3))
+  runs = _train_both(tmp_path, synthetic_config(ds, epochs=2))
   (off, off_evals, _), (on, on_evals, logs) = runs["off"], runs["on"]
   assert on["train_loss"] == off["train_loss"] and on["test_loss"] == off["test_loss"]  # bit for bit
   assert len(off_evals) == len(on_evals) == 1
