@@ -35,19 +35,21 @@ def readout_summary(summary: dict, head: str, twin: str) -> dict | None:
 
 def training_history(workdir: Path) -> list[dict]:
   """Which process trained which epochs of the run in `workdir`, from its metrics.jsonl: one entry per stretch
-  of consecutive epochs one process trained, `{"first", "last", "devices", "commit", "date"}` (its "process"
-  record; None for the three where the run's records predate them), the last also with "final_eval" True
-  when that process ran the run's final evaluation (an eval record at the run's last epoch)."""
+  of consecutive epochs one process trained, `{"first", "last", "devices", "commit", "date"}` (from its
+  "process" record; None for the last three where the records predate them, a "compile" record then marking
+  each process), with "eval_by" (`{"devices", "commit"}`) where an evaluation of the stretch's last epoch is
+  recorded."""
   history: list[dict] = []
   proc: dict | None = None
   for r in MetricsLog(workdir).read():
     kind = r.get("kind")
     if kind == "process":
       proc = r
-    elif kind == "compile" and (proc is None or proc.get("epoch") != r.get("epoch") or proc.get("compiled")):
-      proc = {"epoch": r.get("epoch"), "compiled": True}  # a process of a run older than the process records
-    elif kind == "compile":
-      proc["compiled"] = True
+    elif kind == "compile":  # the epoch's compile: of the process just recorded, or of an unrecorded one
+      if proc is not None and "commit" in proc and not proc.get("compiled"):
+        proc["compiled"] = True
+      else:
+        proc = {"compiled": True}  # a process of a run older than the process records
     elif kind == "train":
       e = int(r["epoch"])
       if history and history[-1]["process"] is proc and history[-1]["last"] == e - 1:

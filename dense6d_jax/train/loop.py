@@ -142,6 +142,9 @@ def train_and_evaluate(config: TrainConfig, workdir: str | os.PathLike,
     ckpt.save(epoch, state, config)
     save_times.append(time.perf_counter() - t0)
 
+  def save_reserve() -> float:  # the expected cost of a checkpoint save
+    return max(save_times) if save_times else DEFAULT_SAVE_S
+
   def eval_reserve() -> float:  # the expected cost of the next evaluation
     if not eval_times:
       return float(eval_estimate_s)
@@ -194,8 +197,7 @@ def train_and_evaluate(config: TrainConfig, workdir: str | os.PathLike,
         # Would one more epoch (the slowest of the last few), its checkpoint save and its evaluation, if it
         # has one, still end inside the budget? If not, stop here with a checkpoint of this epoch.
         elapsed = time.perf_counter() - t_start
-        need = (max(epoch_times[-3:]) + (max(save_times) if save_times else DEFAULT_SAVE_S)
-                + (eval_reserve() if is_eval_epoch(epoch + 1) else 0.0))
+        need = max(epoch_times[-3:]) + save_reserve() + (eval_reserve() if is_eval_epoch(epoch + 1) else 0.0)
         if elapsed + need > budget:
           if last_good != epoch:
             save(epoch)  # off the ckpt_every grid
@@ -209,7 +211,7 @@ def train_and_evaluate(config: TrainConfig, workdir: str | os.PathLike,
       if ahead is not None and not ahead.started() and nxt is not None:
         # Start compiling the evaluation's programs now if its epoch is expected inside the budget (its
         # compile included: the reserve of an evaluation not compiled ahead).
-        need = ((nxt - epoch) * max(epoch_times[-3:]) + (max(save_times) if save_times else DEFAULT_SAVE_S)
+        need = ((nxt - epoch) * max(epoch_times[-3:]) + save_reserve()
                 + (max(eval_times) if eval_times else float(eval_estimate_s)))
         if not budget or time.perf_counter() - t_start + need <= budget:
           ahead.start(abstract(evaluated_variables(state)),
@@ -233,9 +235,7 @@ def train_and_evaluate(config: TrainConfig, workdir: str | os.PathLike,
     return summary
   final_epoch = max(start, config.epochs)
   if result is None:  # nothing left to train: the run had finished; evaluate the final checkpoint again
-    t_eval = time.perf_counter()
     result = evaluator(state, None if config.final_heldout else PERIODIC_SETS)
-    result["eval_s"] = time.perf_counter() - t_eval
   summary = {"head": config.head, "preset": config.preset, "epoch": final_epoch, "epochs": config.epochs,
              "complete": True, "seeds": list(config.seeds), **result, **common}
   atomic.write_text(workdir / SUMMARY_FILE, json.dumps(summary, indent=2, default=jsonable) + "\n")
